@@ -1,0 +1,9 @@
+# Progress of the observer's own policy, scored on the TRUE reward (evaluation only).
+std_msgs/Header header
+string run_id
+uint32 reward_model_version  # the reward model the policy is being trained on
+uint32 update_index          # the observer's own policy updates so far
+uint64 env_steps
+float64 return_mean          # mean true episodic return (grid world: soft score J)
+float64 return_std
+uint32 num_episodes

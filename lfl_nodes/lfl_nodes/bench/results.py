@@ -1,0 +1,72 @@
+"""Writing benchmark results: a markdown table and a JSON file, stamped with date, machine, commit."""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import subprocess
+from pathlib import Path
+
+
+def repo_root() -> Path:
+    env = os.environ.get("LFL_ROOT")
+    if env:
+        return Path(env)
+    out = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True)
+    return Path(out.stdout.strip() or ".")
+
+
+def git_commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo_root())
+    dirty = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=no"],
+        capture_output=True,
+        text=True,
+        cwd=repo_root(),
+    ).stdout.strip()
+    return (out.stdout.strip() or "unknown") + ("-dirty" if dirty else "")
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()} ({os.cpu_count()} cores, {cpu}, Python {platform.python_version()})"
+
+
+def stamp() -> dict:
+    return {
+        "date": datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "machine": machine(),
+        "commit": git_commit(),
+    }
+
+
+def markdown_table(header: list[str], rows: list[list]) -> str:
+    def fmt(x):
+        return f"{x:.4g}" if isinstance(x, float) else str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(x) for x in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_results(name: str, data: dict, markdown_body: str, out_dir: Path | None = None) -> Path:
+    """Write docs/results/<name>.json (data + stamp) and <name>.md; return the md path."""
+    out_dir = out_dir or repo_root() / "docs" / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    meta = stamp()
+    data = {**data, **meta}
+    (out_dir / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    md = out_dir / f"{name}.md"
+    md.write_text(
+        f"{markdown_body.rstrip()}\n\n_Date {meta['date']}, machine {meta['machine']}, commit {meta['commit']}._\n"
+    )
+    return md

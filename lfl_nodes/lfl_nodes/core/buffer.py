@@ -1,0 +1,119 @@
+"""The observer's trajectory buffer: chunks in, complete per-policy trajectories out.
+
+Every chunk is either accepted or rejected with a reason that is counted, so a node can drop bad
+input with a log line and keep serving. Reliable DDS delivers one publisher's chunks in order, so
+a chunk that skips ahead is a fault (dropped, counted), not something to reorder.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from lfl_nodes.core.trajectory import Trajectory, TrajectoryError
+
+REJECT_REASONS = ("malformed", "foreign_run", "duplicate", "out_of_order", "inconsistent_dims", "wrong_env")
+
+
+class ChunkRejected(Exception):
+    def __init__(self, reason: str, detail: str):
+        assert reason in REJECT_REASONS, reason
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclass
+class _Partial:
+    pieces: list[Trajectory] = field(default_factory=list)
+
+    @property
+    def next_index(self) -> int:
+        return len(self.pieces)
+
+
+class TrajectoryBuffer:
+    """Per (policy_index, env_index) assembly of chunks of one learner run.
+
+    ``run_id=""`` binds to the run of the first accepted chunk. ``env_index=-1`` keeps every env
+    (each (policy, env) pair is its own trajectory); otherwise only that env is kept.
+    """
+
+    def __init__(self, run_id: str = "", env_index: int = -1):
+        self.run_id = run_id
+        self.env_index = env_index
+        self.partial: dict[tuple[int, int], _Partial] = {}
+        self.complete: dict[tuple[int, int], Trajectory] = {}
+        self.rejected: Counter[str] = Counter()
+        self.accepted_chunks = 0
+        self.dims: tuple[int, int, int, int] | None = None
+
+    def add(self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Trajectory | None:
+        """Accept a validated chunk; return the whole trajectory when this chunk completes it.
+
+        Raises ChunkRejected (and counts it) otherwise. Nothing is changed by a rejected chunk.
+        """
+        try:
+            done = self._add(run_id, chunk_index, last_chunk, piece)
+        except ChunkRejected as e:
+            self.rejected[e.reason] += 1
+            raise
+        self.accepted_chunks += 1
+        return done
+
+    def reject_malformed(self, error: TrajectoryError) -> ChunkRejected:
+        """Count a chunk the conversion layer refused; return the exception to log or raise."""
+        self.rejected["malformed"] += 1
+        return ChunkRejected("malformed", str(error))
+
+    def _add(self, run_id, chunk_index, last_chunk, piece):
+        if self.run_id and run_id != self.run_id:
+            raise ChunkRejected("foreign_run", f"run_id {run_id!r}, this observer follows {self.run_id!r}")
+        if self.env_index >= 0 and piece.env_index != self.env_index:
+            raise ChunkRejected("wrong_env", f"env_index {piece.env_index}, observing {self.env_index}")
+        dims = (piece.obs_dim, piece.act_dim, piece.num_states, piece.num_actions)
+        if self.dims is not None and dims != self.dims:
+            raise ChunkRejected("inconsistent_dims", f"(obs, act, states, actions) {dims} != {self.dims}")
+        key = (piece.policy_index, piece.env_index)
+        if key in self.complete:
+            raise ChunkRejected("duplicate", f"policy {key[0]} env {key[1]} is already complete")
+        part = self.partial.get(key, _Partial())
+        if chunk_index < part.next_index:
+            raise ChunkRejected("duplicate", f"chunk {chunk_index} of policy {key[0]} env {key[1]} seen")
+        if chunk_index > part.next_index:
+            raise ChunkRejected(
+                "out_of_order",
+                f"chunk {chunk_index} of policy {key[0]} env {key[1]}, expected {part.next_index}",
+            )
+        # Accepted from here on.
+        self.run_id = self.run_id or run_id
+        self.dims = dims
+        part.pieces.append(piece)
+        if not last_chunk:
+            self.partial[key] = part
+            return None
+        self.partial.pop(key, None)
+        whole = Trajectory.concatenate(part.pieces)
+        self.complete[key] = whole
+        return whole
+
+    def complete_policies(self) -> list[int]:
+        return sorted({p for p, _ in self.complete})
+
+    def partial_policies(self) -> list[int]:
+        return sorted({p for p, _ in self.partial})
+
+    def buffered_steps(self) -> int:
+        return sum(t.num_steps for t in self.complete.values()) + sum(
+            p.num_steps for part in self.partial.values() for p in part.pieces
+        )
+
+    def trajectories(self, window: int = 0) -> list[Trajectory]:
+        """Complete trajectories of the last ``window`` policies (0 = all), in policy order; a
+        policy observed on several envs contributes their concatenation."""
+        policies = self.complete_policies()
+        if window > 0:
+            policies = policies[-window:]
+        return [
+            Trajectory.concatenate([self.complete[k] for k in sorted(self.complete) if k[0] == p]) for p in policies
+        ]

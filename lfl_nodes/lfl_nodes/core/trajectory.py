@@ -1,0 +1,124 @@
+"""The observer's unit of data: the steps ONE learner policy produced on ONE environment.
+
+It is exactly what the learner publishes (as TrajectoryChunk messages) and what Algorithm 1
+consumes. There are no rewards in it on purpose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class TrajectoryError(ValueError):
+    """A trajectory (or a message carrying one) is inconsistent. ``field`` names the culprit."""
+
+    def __init__(self, field: str, problem: str):
+        super().__init__(f"{field}: {problem}")
+        self.field = field
+        self.problem = problem
+
+
+@dataclass
+class Trajectory:
+    """Steps of one policy on one env.
+
+    Shapes: observations, next_observations (T, obs_dim) float32; actions (T, act_dim) float32;
+    terminated, truncated (T,) bool. Discrete spaces store indices as float32 with dim 1 and
+    set ``num_states`` / ``num_actions`` > 0. ``next_observations[t]`` is the true s' of step t,
+    also where the episode ended there (never the next episode's first state).
+    """
+
+    observations: np.ndarray
+    next_observations: np.ndarray
+    actions: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    policy_index: int = 0
+    env_index: int = 0
+    num_states: int = 0
+    num_actions: int = 0
+    obs_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obs_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    obs_count: float = 0.0
+
+    @property
+    def num_steps(self) -> int:
+        return int(self.observations.shape[0])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    def validate(self) -> Trajectory:
+        """Raise TrajectoryError naming the first inconsistent field; return self."""
+        if self.observations.ndim != 2:
+            raise TrajectoryError("observations", f"expected 2-D, got shape {self.observations.shape}")
+        t, d = self.observations.shape
+        if d == 0:
+            raise TrajectoryError("obs_dim", "must be > 0")
+        if self.actions.ndim != 2 or self.actions.shape[0] != t or self.actions.shape[1] == 0:
+            raise TrajectoryError("actions", f"expected shape ({t}, act_dim>0), got {self.actions.shape}")
+        if self.next_observations.shape != (t, d):
+            raise TrajectoryError("next_observations", f"expected shape {(t, d)}, got {self.next_observations.shape}")
+        for name in ("terminated", "truncated"):
+            if getattr(self, name).shape != (t,):
+                raise TrajectoryError(name, f"expected shape ({t},), got {getattr(self, name).shape}")
+        for name in ("observations", "next_observations", "actions"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise TrajectoryError(name, "contains NaN or inf")
+        for name, n, dim in (
+            ("observations", self.num_states, d),
+            ("actions", self.num_actions, self.act_dim),
+        ):
+            if n > 0:
+                if dim != 1:
+                    raise TrajectoryError(name, f"discrete (n={n}) needs dim 1, got {dim}")
+                arrays = [self.observations, self.next_observations] if name == "observations" else [self.actions]
+                for a in arrays:
+                    if a.size and (a.min() < 0 or a.max() >= n or np.any(a != np.round(a))):
+                        raise TrajectoryError(name, f"discrete indices must be integers in [0, {n})")
+        for name in ("obs_mean", "obs_var"):
+            size = getattr(self, name).size
+            if size not in (0, d):
+                raise TrajectoryError(name, f"expected length 0 or obs_dim={d}, got {size}")
+        if self.obs_mean.size != self.obs_var.size:
+            raise TrajectoryError("obs_var", "obs_mean and obs_var lengths differ")
+        if not (np.all(np.isfinite(self.obs_mean)) and np.all(np.isfinite(self.obs_var))):
+            raise TrajectoryError("obs_mean", "normalisation statistics contain NaN or inf")
+        return self
+
+    def split(self, max_steps: int) -> list[Trajectory]:
+        """Consecutive pieces of at most ``max_steps`` steps (at least one, even when empty)."""
+        if max_steps <= 0:
+            raise ValueError("max_steps must be > 0")
+        starts = range(0, max(self.num_steps, 1), max_steps)
+        return [self._slice(s, s + max_steps) for s in starts]
+
+    def _slice(self, a: int, b: int) -> Trajectory:
+        return Trajectory(
+            self.observations[a:b], self.next_observations[a:b], self.actions[a:b],
+            self.terminated[a:b], self.truncated[a:b], self.policy_index, self.env_index,
+            self.num_states, self.num_actions, self.obs_mean, self.obs_var, self.obs_count,
+        )  # fmt: skip
+
+    @staticmethod
+    def concatenate(parts: list[Trajectory]) -> Trajectory:
+        """Inverse of ``split``: join pieces in order (metadata from the first)."""
+        if not parts:
+            raise ValueError("nothing to concatenate")
+        p0 = parts[0]
+        return Trajectory(
+            np.concatenate([p.observations for p in parts]),
+            np.concatenate([p.next_observations for p in parts]),
+            np.concatenate([p.actions for p in parts]),
+            np.concatenate([p.terminated for p in parts]),
+            np.concatenate([p.truncated for p in parts]),
+            p0.policy_index, p0.env_index, p0.num_states, p0.num_actions,
+            p0.obs_mean, p0.obs_var, p0.obs_count,
+        )  # fmt: skip

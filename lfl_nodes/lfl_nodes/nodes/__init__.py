@@ -1,0 +1,1 @@
+"""Thin rclpy adapters: convert messages to numpy, validate, call the core, publish."""

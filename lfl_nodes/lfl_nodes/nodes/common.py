@@ -1,0 +1,78 @@
+"""What every lfl node shares: topic names, QoS profiles, parameters from config dataclasses,
+and the init/spin/shutdown sequence that shut down cleanly in every trial here."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import sys
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+TRAJECTORY_TOPIC = "lfl/trajectory"
+LEARNER_PROGRESS_TOPIC = "lfl/learner_progress"
+REWARD_MODEL_TOPIC = "lfl/reward_model"
+OBSERVER_PROGRESS_TOPIC = "lfl/observer_progress"
+TRIGGER_SERVICE = "lfl/observer/trigger_inference"
+STATUS_SERVICE = "lfl/observer/status"
+
+# KEEP_LAST drops chunks on bursts even when RELIABLE (measured: 918 of 2000 at depth 100).
+TRAJECTORY_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE, depth=1)
+# A late subscriber still gets the latest reward model.
+LATCHED_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.TRANSIENT_LOCAL,
+)
+PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def declare_config(node: Node, config_cls, overrides: dict | None = None):
+    """Declare one ROS parameter per dataclass field (same name, same default) and return the
+    dataclass filled from the parameters, so ``-p key:=value`` and ``--params-file`` map 1:1."""
+    values = {}
+    for f in dataclasses.fields(config_cls):
+        default = (overrides or {}).get(f.name, _default_of(f))
+        value = node.declare_parameter(f.name, default).value
+        if isinstance(default, float) and isinstance(value, int):
+            value = float(value)
+        values[f.name] = value
+    return config_cls(**values)
+
+
+def _default_of(f: dataclasses.Field):
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    raise TypeError(f"config field {f.name} has no default")
+
+
+def spin_node(node_factory, args=None) -> int:
+    """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up."""
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy.init(args=args if args is not None else sys.argv)
+    node = None
+    code = 0
+    try:
+        node = node_factory()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while rclpy.ok() and not getattr(node, "done", False):
+            executor.spin_once(timeout_sec=0.1)
+        code = getattr(node, "exit_code", 0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                close()
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return code

@@ -1,0 +1,30 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "lfl_nodes"
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", glob("config/*.yaml")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="lfl",
+    maintainer_email="lfl@example.com",
+    description="Learning from a Learner: core and ROS 2 nodes",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "learner = lfl_nodes.nodes.learner:main",
+            "observer = lfl_nodes.nodes.observer:main",
+            "observer_policy = lfl_nodes.nodes.observer_policy:main",
+            "observer_status = lfl_nodes.nodes.observer_status:main",
+        ],
+    },
+)

@@ -1,0 +1,16 @@
+# Source me: `source scripts/env.sh`. Activates the venv and the colcon workspace.
+# shellcheck shell=bash
+LFL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+export LFL_ROOT
+# Default DDS discovery multicasts out of the network interface; keep all discovery on this host.
+export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+# shellcheck disable=SC1091
+source "$LFL_ROOT/.venv/bin/activate"
+export AMENT_PREFIX_PATH="$LFL_ROOT/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
+# colcon's setup scripts reference unset variables; relax nounset while sourcing them.
+case $- in *u*) _lfl_u=1; set +u ;; *) _lfl_u=0 ;; esac
+# shellcheck disable=SC1091
+source "$LFL_ROOT/ros_ws/install/setup.bash"
+[ "$_lfl_u" = 1 ] && set -u
+unset _lfl_u

@@ -1,0 +1,78 @@
+"""The observer's buffer: complete trajectories assembled; bad chunks counted and dropped."""
+
+import numpy as np
+import pytest
+
+from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
+from lfl_nodes.core.trajectory import Trajectory
+
+
+def traj(t=10, policy=0, env=0, d=3, a=2, seed=0):
+    rng = np.random.default_rng(seed)
+    return Trajectory(
+        rng.standard_normal((t, d)).astype(np.float32), rng.standard_normal((t, d)).astype(np.float32),
+        rng.standard_normal((t, a)).astype(np.float32), np.zeros(t, bool), np.zeros(t, bool),
+        policy_index=policy, env_index=env,
+    )  # fmt: skip
+
+
+def feed(buf, run, t: Trajectory, size=4):
+    out = None
+    parts = t.split(size)
+    for i, p in enumerate(parts):
+        out = buf.add(run, i, i == len(parts) - 1, p)
+    return out
+
+
+def test_assembles_chunks_in_order():
+    buf = TrajectoryBuffer()
+    t = traj(10)
+    whole = feed(buf, "r", t)
+    assert np.array_equal(whole.observations, t.observations)
+    assert buf.complete_policies() == [0] and buf.accepted_chunks == 3 and buf.run_id == "r"
+
+
+@pytest.mark.parametrize(
+    "bad, reason",
+    [
+        (lambda b: b.add("other", 0, True, traj(policy=5)), "foreign_run"),
+        (lambda b: b.add("r", 0, True, traj(policy=0)), "duplicate"),
+        (lambda b: b.add("r", 2, True, traj(policy=6)), "out_of_order"),
+        (lambda b: b.add("r", 0, True, traj(policy=7, d=4)), "inconsistent_dims"),
+    ],
+)
+def test_rejects_are_counted_and_change_nothing(bad, reason):
+    buf = TrajectoryBuffer()
+    feed(buf, "r", traj(policy=0))
+    before = (buf.complete_policies(), buf.partial_policies(), buf.buffered_steps(), buf.accepted_chunks)
+    with pytest.raises(ChunkRejected) as e:
+        bad(buf)
+    assert e.value.reason == reason
+    assert buf.rejected[reason] == 1
+    assert (
+        buf.complete_policies(),
+        buf.partial_policies(),
+        buf.buffered_steps(),
+        buf.accepted_chunks,
+    ) == before
+    feed(buf, "r", traj(policy=1))  # keeps serving
+    assert buf.complete_policies() == [0, 1]
+
+
+def test_duplicate_chunk_mid_trajectory():
+    buf = TrajectoryBuffer()
+    parts = traj(10, policy=2).split(4)
+    buf.add("r", 0, False, parts[0])
+    with pytest.raises(ChunkRejected, match="duplicate"):
+        buf.add("r", 0, False, parts[0])
+    buf.add("r", 1, False, parts[1])
+    assert buf.add("r", 2, True, parts[2]).num_steps == 10
+
+
+def test_window_and_env_filter():
+    buf = TrajectoryBuffer(env_index=1)
+    for k in range(5):
+        feed(buf, "r", traj(policy=k, env=1, seed=k))
+    with pytest.raises(ChunkRejected, match="wrong_env"):
+        buf.add("r", 0, True, traj(policy=9, env=0))
+    assert [t.policy_index for t in buf.trajectories(window=3)] == [2, 3, 4]

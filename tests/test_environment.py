@@ -1,0 +1,72 @@
+"""The project keeps DDS discovery on this host, everywhere it starts processes."""
+
+import os
+import re
+import subprocess
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_env_script_sets_localhost_discovery():
+    env = {k: v for k, v in os.environ.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
+    out = subprocess.run(
+        [
+            "bash",
+            "-c",
+            "source scripts/env.sh && echo $ROS_AUTOMATIC_DISCOVERY_RANGE && "
+            "python -c 'import lfl_msgs.msg, rclpy; print(\"imports-ok\")'",
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert out.stdout.split() == ["LOCALHOST", "imports-ok"]
+
+
+def test_every_entry_script_sets_localhost_discovery():
+    for script in [
+        "scripts/setup",
+        "scripts/test",
+        ".ci/run",
+        "scripts/env.sh",
+        *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "scripts").glob("bench_*")),
+        "scripts/demo",
+    ]:
+        text = (ROOT / script).read_text()
+        assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in text or "source" in text and "env.sh" in text, script
+
+
+def test_tests_run_with_localhost_discovery():
+    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+
+
+def test_ros2_shim_lists_and_runs_executables():
+    out = subprocess.run(
+        [str(ROOT / "scripts/ros2"), "pkg", "executables", "lfl_nodes"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    exes = {line.split()[1] for line in out.stdout.splitlines()}
+    assert {"learner", "observer", "observer_policy"} <= exes
+    bad = subprocess.run(
+        [str(ROOT / "scripts/ros2"), "run", "lfl_nodes", "no_such_exe"], capture_output=True, text=True
+    )
+    assert bad.returncode != 0 and "No executable found" in bad.stderr
+
+
+def test_core_never_imports_rclpy():
+    core = ROOT / "lfl_nodes" / "lfl_nodes" / "core"
+    imports = re.compile(r"^\s*(import|from)\s+(rclpy|lfl_msgs|lfl_nodes\.nodes)\b", re.M)
+    files = list(core.rglob("*.py"))
+    assert files
+    for f in files:
+        assert not imports.search(f.read_text()), f
+
+
+def test_ruff_clean():
+    out = subprocess.run(["ruff", "check", "."], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
