@@ -19,7 +19,10 @@ Given D_1 .. D_{K+1}, one trajectory per successive learner policy (no rewards):
    pairs per policy it lifts the SPI observer from 3.4 to 5.0 (10 seeds).
    The ridge towards alpha_m ln pi_{K+1} is the paper's reward initialisation r = ln pi_phi
    (fitted on the last trajectory) turned into a prior: it decides the reward of unseen pairs.
-``reward_form="state"`` fits r(s) instead of r(s, a) (sec. 4.3's state-only reward).
+``reward_form="state"`` fits r(s) instead of r(s, a) (sec. 4.3's state-only reward). It is
+exact with exact policies, but fragile from trajectories: a state the consecutive policies do not
+both visit (the -12 corner, once the learner avoids it) gets its reward from the prior alone,
+while the state-action form still learns from the avoiding actions next to it.
 """
 
 from __future__ import annotations

@@ -1,0 +1,159 @@
+"""Grid-world Tables 1 and 2 (paper sec. 6.1) -> docs/results/gridworld.{md,json,png}."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from lfl_nodes.bench.results import markdown_table, repo_root, write_results
+from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+from lfl_nodes.core.evaluation import grid_ceiling
+from lfl_nodes.core.gridworld import make_gridworld
+from lfl_nodes.core.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
+from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig
+
+
+def _plot(table2: dict, ceiling: float, optimal: float, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = np.arange(len(table2))
+    fig, ax = plt.subplots(figsize=(7, 4))
+    lm = [v["learner_mean"] for v in table2.values()]
+    ls = [v["learner_std"] for v in table2.values()]
+    om = [v["observer_mean"] for v in table2.values()]
+    os_ = [v["observer_std"] for v in table2.values()]
+    ax.bar(x - 0.2, lm, 0.4, yerr=ls, capsize=3, label="learner (last observed policy)")
+    ax.bar(x + 0.2, om, 0.4, yerr=os_, capsize=3, label="observer (LfL)")
+    ax.axhline(optimal, color="k", ls="--", lw=1, label=f"optimal soft policy ({optimal:.2f})")
+    ax.axhline(ceiling, color="gray", ls=":", lw=1, label=f"perfect inversion at alpha_m=0.7 ({ceiling:.2f})")
+    ax.set_xticks(x, [f"{k} (K={v['k']})" for k, v in table2.items()])
+    ax.set_ylabel("soft score J (true reward)")
+    ax.set_title("Grid world, Table 2: learner vs observer")
+    ax.legend(fontsize=8, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--trajectory-length", type=int, default=1000)
+    ap.add_argument("--results-dir", default="")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    world = make_gridworld()
+    t1 = table1(world)
+    obs_cfg = TabularAlgorithm1Config()
+    ceiling = grid_ceiling(world, obs_cfg.alpha_m)
+
+    table2, runs = {}, []
+    for name in LEARNERS:
+        rows = []
+        for seed in tqdm(range(args.seeds), desc=f"table 2: {name}", leave=False):
+            lcfg = GridLearnerConfig(learner=name, seed=seed, trajectory_length=args.trajectory_length)
+            rows.append(table2_run(lcfg, obs_cfg, world))
+        runs += [dataclasses.asdict(r) for r in rows]
+        L = np.array([r.learner_last for r in rows])
+        O = np.array([r.observer for r in rows])
+        table2[name] = {
+            "k": rows[0].k,
+            "learner_mean": float(L.mean()),
+            "learner_std": float(L.std()),
+            "observer_mean": float(O.mean()),
+            "observer_std": float(O.std()),
+            "observer_beats_learner_in": int((O >= L).sum()),
+            "runs": len(rows),
+        }
+    wall = time.perf_counter() - t0
+
+    rows1 = [[k, t1[k], PAPER_TABLE1[k]] for k in PAPER_TABLE1]
+    rows2 = []
+    for name, v in table2.items():
+        p = PAPER_TABLE2[name]
+        verdict = "yes" if v["observer_mean"] >= v["learner_mean"] else "no"
+        rows2.append([name, v["k"], f"{v['learner_mean']:.2f} +- {v['learner_std']:.2f}",
+                      f"{v['observer_mean']:.2f} +- {v['observer_std']:.2f}", verdict,
+                      f"{v['observer_beats_learner_in']}/{v['runs']}", p["learner"], p["observer"]])  # fmt: skip
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _plot(table2, ceiling, t1["optimal"], out_dir / "gridworld.png")
+    body = f"""# Grid world (paper sec. 6.1): Tables 1 and 2
+
+5x5 grid, gamma = 0.96, learner alpha = 0.3, observer alpha_m = 0.7. Score J = soft value of the
+start state under the true reward. Produced by `scripts/bench_gridworld` in {wall:.1f} s.
+
+## Table 1: exact inversion (pi_1 uniform, pi_2 = SPI(pi_1))
+
+{markdown_table(["row", "ours", "paper"], rows1)}
+
+State-only reward vs true reward, after removing the mean: max deviation
+{t1["state_only_max_deviation"]:.2e}. Regret of the r_bar observer: {t1["optimal"] - t1["observer_r_bar"]:.1e};
+of the state-only observer: {t1["optimal"] - t1["observer_state_only"]:.1e}.
+
+## Table 2: Algorithm 1 from one trajectory of {args.trajectory_length} pairs per policy, {args.seeds} seeds
+
+{
+        markdown_table(
+            [
+                "learner",
+                "K",
+                "learner score",
+                "observer score",
+                "observer >= learner (mean)",
+                "seeds observer >= learner",
+                "paper learner",
+                "paper observer",
+            ],
+            rows2,
+        )
+    }
+
+![Table 2](gridworld.png)
+
+Perfect-inversion score: inverting with alpha_m = 0.7 recovers (0.7 / 0.3) r up to shaping, and
+acting soft-optimally on that at alpha = 0.3 is acting at temperature 0.13 on r: it scores
+**{ceiling:.3f}** (optimal: {t1["optimal"]:.3f}). A learner above this line can be matched only
+through estimation errors that happen to shrink the reward's scale, never by a better inversion.
+
+## Settings (the paper gives none for svi, qlearning, random)
+- K = observed improvements; K + 1 policies are observed (pi_1 uniform). SPI's last policy
+  scores 4.179 with K = 3, the paper's 4.18, which fixes this convention.
+- svi: soft value iteration on the true model from Q = 0, one backup per improvement.
+- qlearning: soft Q-learning from sampled transitions only (step 0.5, 3 sweeps over each
+  1000-pair trajectory the current softmax(Q/alpha) policy produced).
+- random: 15 sorted uniform draws t_k; policy k = (1 - t_k) uniform + t_k optimal; the uniform
+  policy and the first 10 mixtures are observed.
+- Observer: tabular Algorithm 1 (`lfl_nodes/core/algorithm1_tabular.py`): count-based dynamics,
+  Dirichlet-MAP policies (c = {obs_cfg.policy_prior}), exact tabular KL targets in expectation under
+  the estimated model, weighted least squares for r(s, a) and one potential per improvement.
+
+## Reading the table
+- spi and random: the observer beats the learner in every seed.
+- svi: the learner's K = 20 policy scores above the perfect-inversion score, so no observer with
+  the paper's alpha_m can beat it by inverting better; ours ends within 0.35 of it. (The paper's SVI learner
+  scored 3.59, well below it: its SVI setting must have learned more slowly than plain SVI.)
+- qlearning: the learner converges within about 10 of its 51 policies and then stands still.
+  The 40 stationary policies tell the observer "this policy is soft-optimal", so the recovered
+  reward is essentially alpha_m ln pi_last: the observer reproduces the learner's own (partly
+  suboptimal, partly unexplored) solution at a colder temperature and lands just below it.
+"""
+    data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": table2, "ceiling": ceiling,
+            "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": wall,
+            "settings": {"seeds": args.seeds, "trajectory_length": args.trajectory_length,
+                         "observer": dataclasses.asdict(obs_cfg)}, "runs": runs}  # fmt: skip
+    md = write_results("gridworld", data, body, out_dir)
+    print(md.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
