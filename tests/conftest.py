@@ -46,6 +46,7 @@ class InProcessGraph:
         self.nodes = []
         self._thread = threading.Thread(target=self._spin, daemon=True)
         self._started = False
+        self.closed = False
 
     def _spin(self):
         from rclpy.executors import ExternalShutdownException
@@ -73,6 +74,7 @@ class InProcessGraph:
 
     def close(self):
         # The order that never crashed here: shutdown executor, join, destroy nodes, shutdown.
+        self.closed = True
         self.executor.shutdown()
         if self._started:
             self._thread.join(timeout=10)
@@ -89,6 +91,21 @@ def graph(domain_id):
     g = InProcessGraph(domain_id)
     yield g
     g.close()
+
+
+@pytest.fixture
+def make_graph(domain_id):
+    """Factory of in-process graphs on this test's domain (e.g. to restart a node cleanly)."""
+    graphs = []
+
+    def make() -> InProcessGraph:
+        graphs.append(InProcessGraph(domain_id))
+        return graphs[-1]
+
+    yield make
+    for g in graphs:
+        if not g.closed:
+            g.close()
 
 
 class ProcessGraph:

@@ -7,3 +7,4 @@ uint64 env_steps
 float64 return_mean          # mean true episodic return (grid world: soft score J)
 float64 return_std
 uint32 num_episodes
+float64 bc_return_mean       # baseline: true return of the cloned last observed policy (NaN: none)

@@ -147,3 +147,18 @@ def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> 
         loss=loss,
         policy_indices=[int(t.policy_index) for t in trajectories],
     )
+
+
+def model_tensors(model: TabularRewardModel, cfg: TabularAlgorithm1Config):
+    """(reward tensors, architecture, cloned-last-policy tensors, its architecture, losses) for a checkpoint."""
+    S, A = model.reward.shape
+    arch = {"kind": "tabular", "num_states": S, "num_actions": A, "alpha_m": cfg.alpha_m, "gamma": cfg.gamma,
+            "reward_form": cfg.reward_form, "improvements": int(model.potentials.shape[0])}  # fmt: skip
+    policy_arch = {"kind": "tabular_policy", "num_states": S, "num_actions": A}
+    return (
+        {"reward": model.reward, "potentials": model.potentials},
+        arch,
+        {"policy": model.policies[-1]},
+        policy_arch,
+        {"consistency": model.loss},
+    )

@@ -10,6 +10,7 @@ import sys
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 TRAJECTORY_TOPIC = "lfl/trajectory"
@@ -29,6 +30,11 @@ LATCHED_QOS = QoSProfile(
     durability=DurabilityPolicy.TRANSIENT_LOCAL,
 )
 PROGRESS_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE)
+
+
+def overrides(**values) -> list[Parameter]:
+    """Parameter overrides for constructing a node in-process (tests, the demo)."""
+    return [Parameter(k, value=v) for k, v in values.items()]
 
 
 def declare_config(node: Node, config_cls, overrides: dict | None = None):

@@ -9,10 +9,12 @@ receive is a zero-copy view. Every received chunk is validated here: a bad one r
 from __future__ import annotations
 
 import array
+import json
 
 import numpy as np
 
-from lfl_msgs.msg import TrajectoryChunk
+from lfl_msgs.msg import RewardModel, TrajectoryChunk
+from lfl_nodes.core.checkpoint import CheckpointError, RewardHeader, decode_tensors, sha256
 from lfl_nodes.core.trajectory import Trajectory, TrajectoryError
 
 
@@ -120,3 +122,46 @@ def chunk_to_trajectory(msg: TrajectoryChunk) -> Trajectory:
     if not np.isfinite(traj.obs_count) or traj.obs_count < 0:
         raise TrajectoryError("obs_count", f"must be finite and >= 0, got {traj.obs_count}")
     return traj.validate()
+
+
+def reward_model_to_msg(header: RewardHeader, weights: bytes, policy: bytes = b"") -> RewardModel:
+    m = RewardModel()
+    m.run_id, m.env_id, m.version = header.run_id, header.env_id, int(header.version)
+    m.policy_indices = [int(i) for i in header.policy_indices]
+    m.architecture_json = json.dumps(header.architecture)
+    m.obs_mean, m.obs_var, m.obs_count = (
+        f64(np.asarray(header.obs_mean)),
+        f64(np.asarray(header.obs_var)),
+        float(header.obs_count),
+    )
+    m.weights = weights
+    m.weights_sha256 = header.sha256 or sha256(weights)
+    m.loss_names = list(header.losses)
+    m.loss_values = [float(v) for v in header.losses.values()]
+    m.policy_architecture_json = json.dumps(header.policy_architecture) if policy else ""
+    m.policy_weights = policy
+    m.policy_sha256 = (header.policy_sha256 or sha256(policy)) if policy else ""
+    return m
+
+
+def msg_to_reward_model(msg: RewardModel) -> tuple[RewardHeader, dict, dict]:
+    """Verify checksums and decode. Raises CheckpointError naming the problem."""
+    what = f"RewardModel v{msg.version} of run {msg.run_id!r}"
+    try:
+        arch = json.loads(msg.architecture_json)
+        policy_arch = json.loads(msg.policy_architecture_json) if msg.policy_architecture_json else {}
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{what}: architecture_json is not JSON ({e})") from e
+    if len(msg.loss_names) != len(msg.loss_values):
+        raise CheckpointError(f"{what}: {len(msg.loss_names)} loss names but {len(msg.loss_values)} values")
+    tensors = decode_tensors(bytes(msg.weights), msg.weights_sha256, what)
+    policy = (
+        decode_tensors(bytes(msg.policy_weights), msg.policy_sha256, what + " policy") if msg.policy_weights else {}
+    )
+    header = RewardHeader(
+        run_id=msg.run_id, env_id=msg.env_id, version=int(msg.version), policy_indices=list(msg.policy_indices),
+        architecture=arch, losses=dict(zip(msg.loss_names, msg.loss_values, strict=True)),
+        obs_mean=list(msg.obs_mean), obs_var=list(msg.obs_var), obs_count=float(msg.obs_count),
+        sha256=msg.weights_sha256, policy_architecture=policy_arch, policy_sha256=msg.policy_sha256,
+    )  # fmt: skip
+    return header, tensors, policy

@@ -1,16 +1,26 @@
-"""learner node (placeholder until the core learners land): publishes synthetic trajectories,
-one per policy index, as TrajectoryChunks, then LearnerProgress."""
+"""learner node: a learner that improves its policy and publishes, per policy update, the steps
+that policy produced (TrajectoryChunk, no rewards) and its true score (LearnerProgress).
+
+``env_id:=gridworld`` runs one of the four grid-world learners (``learner:=spi|svi|qlearning|random``).
+The learner runs in a worker thread; the executor only publishes what it hands over.
+"""
 
 from __future__ import annotations
 
+import queue
+import threading
+import time
 import uuid
 from dataclasses import dataclass
 
-import numpy as np
+from rclpy.duration import Duration
 from rclpy.node import Node
+from std_msgs.msg import Header
 
 from lfl_msgs.msg import LearnerProgress, TrajectoryChunk
-from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.evaluation import grid_score
+from lfl_nodes.core.gridworld import make_gridworld
+from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
@@ -21,52 +31,111 @@ from lfl_nodes.nodes.common import (
 )
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
 
+_DONE = object()
+
 
 @dataclass
-class SyntheticLearnerConfig:
-    env_id: str = "synthetic"
-    num_policies: int = 5
-    steps_per_policy: int = 2048
-    obs_dim: int = 17
-    act_dim: int = 6
-    chunk_steps: int = 2048
-    seed: int = 0
-    wait_for_subscribers: int = 1
+class LearnerNodeConfig:
+    env_id: str = "gridworld"  # gridworld (MuJoCo ids need the PPO learner, issue 4)
+    chunk_steps: int = 2048  # steps per TrajectoryChunk message
+    period_s: float = 0.0  # pause between published policies (0 = as fast as the learner goes)
+    wait_for_subscribers: int = 1  # start once this many trajectory subscribers matched
+    exit_when_done: bool = True
 
 
 class LearnerNode(Node):
-    def __init__(self):
-        super().__init__("learner")
-        self.cfg = declare_config(self, SyntheticLearnerConfig)
-        self.run_id = uuid.uuid4().hex[:12]
+    def __init__(self, **node_kwargs):
+        super().__init__("learner", **node_kwargs)
+        self.cfg = declare_config(self, LearnerNodeConfig)
+        if self.cfg.env_id != "gridworld":
+            raise ValueError(f"env_id {self.cfg.env_id!r}: only 'gridworld' is available until the PPO learner lands")
+        self.learner_cfg = declare_config(self, GridLearnerConfig)
+        self.learner_cfg.k()  # validates the learner name
+        self.world = make_gridworld()
+        self.run_id = f"{self.cfg.env_id}-{self.learner_cfg.learner}-{uuid.uuid4().hex[:8]}"
         self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
         self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
-        self.rng = np.random.default_rng(self.cfg.seed)
-        self.k = 0
+        self.steps: queue.Queue = queue.Queue(maxsize=4)
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._learn, name="learner", daemon=True)
+        self.started = False
         self.done = False
-        self.timer = self.create_timer(0.05, self.step)
-        self.get_logger().info(f"run {self.run_id}: {self.cfg}")
+        self.exit_code = 0
+        self.published = 0
+        self.env_steps = 0
+        self.t0 = time.monotonic()
+        self.last_publish = 0.0
+        self.timer = self.create_timer(0.01, self._tick)
+        self.get_logger().info(f"run {self.run_id}: {self.learner_cfg}")
 
-    def step(self):
-        if self.pub.get_subscription_count() < self.cfg.wait_for_subscribers:
+    def _learn(self) -> None:
+        try:
+            for step in run_learner(self.world, self.learner_cfg):
+                while not self.stop.is_set():
+                    try:
+                        self.steps.put(step, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if self.stop.is_set():
+                    return
+        except Exception as e:  # reported on the executor thread
+            self.steps.put(e)
+        self.steps.put(_DONE)
+
+    def _tick(self) -> None:
+        if not self.started:
+            if self.pub.get_subscription_count() < self.cfg.wait_for_subscribers:
+                return
+            self.started = True
+            self.t0 = time.monotonic()
+            self.thread.start()
+        if time.monotonic() - self.last_publish < self.cfg.period_s:
             return
-        c = self.cfg
-        t = c.steps_per_policy
-        traj = Trajectory(
-            self.rng.standard_normal((t, c.obs_dim)).astype(np.float32),
-            self.rng.standard_normal((t, c.obs_dim)).astype(np.float32),
-            self.rng.uniform(-1, 1, (t, c.act_dim)).astype(np.float32),
-            np.zeros(t, bool), np.zeros(t, bool), policy_index=self.k,
-        )  # fmt: skip
-        for m in trajectory_to_chunks(traj, self.run_id, c.chunk_steps):
+        try:
+            item = self.steps.get_nowait()
+        except queue.Empty:
+            return
+        if item is _DONE or isinstance(item, Exception):
+            if isinstance(item, Exception):
+                self.get_logger().error(f"learner failed: {item}")
+                self.exit_code = 1
+            self._finish()
+            return
+        self._publish(item)
+
+    def _publish(self, step) -> None:
+        stamp = self.get_clock().now().to_msg()
+        for m in trajectory_to_chunks(step.trajectory, self.run_id, self.cfg.chunk_steps, stamp):
             self.pub.publish(m)
-        p = LearnerProgress(run_id=self.run_id, env_id=c.env_id, policy_index=self.k, env_steps=(self.k + 1) * t)
-        self.progress.publish(p)
-        self.get_logger().info(f"published policy {self.k} ({t} steps)")
-        self.k += 1
-        if self.k >= c.num_policies:
-            self.timer.cancel()
+        self.env_steps += step.trajectory.num_steps
+        score = grid_score(self.world, step.policy)
+        rate = self.env_steps / max(time.monotonic() - self.t0, 1e-9)
+        self.progress.publish(LearnerProgress(
+            header=Header(stamp=stamp), run_id=self.run_id, env_id=self.cfg.env_id, policy_index=step.policy_index,
+            env_steps=self.env_steps, return_mean=score, return_std=0.0, num_episodes=0, steps_per_second=rate,
+        ))  # fmt: skip
+        self.published += 1
+        self.last_publish = time.monotonic()
+        total = self.learner_cfg.k() + 1
+        eta = (total - self.published) * (time.monotonic() - self.t0) / self.published
+        self.get_logger().info(
+            f"policy {step.policy_index}/{total - 1}: J = {score:.3f}, {step.trajectory.num_steps} steps published "
+            f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
+        )
+
+    def _finish(self) -> None:
+        self.timer.cancel()
+        if not self.pub.wait_for_all_acked(Duration(seconds=30)):
+            self.get_logger().warning("not every trajectory chunk was acknowledged before exit")
+        self.get_logger().info(f"done: {self.published} policies published")
+        if self.cfg.exit_when_done:
             self.done = True
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=5)
 
 
 def main(args=None):

@@ -1,17 +1,37 @@
-"""observer node (placeholder until Algorithm 1 lands): validates and buffers every chunk,
-counts rejects by reason, and answers the status service."""
+"""observer node: buffers the learner's per-policy trajectories and runs Algorithm 1 on them.
+
+Every chunk is validated; a bad one is counted by reason and dropped with a log line. Accepted
+chunks are stored in ``output_dir`` before anything else happens to them, so a restarted observer
+reloads them (and its checkpoints) and loses none. Fits run in a worker thread; the executor only
+polls for the result, so callbacks keep flowing while Algorithm 1 runs.
+"""
 
 from __future__ import annotations
 
+import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 from rclpy.node import Node
 
-from lfl_msgs.msg import TrajectoryChunk
+from lfl_msgs.msg import RewardModel, TrajectoryChunk
 from lfl_msgs.srv import ObserverStatus, TriggerInference
+from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, fit_reward, model_tensors
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
+from lfl_nodes.core.checkpoint import (
+    CheckpointError,
+    RewardHeader,
+    encode_tensors,
+    latest_checkpoint,
+    load_checkpoint,
+    save_checkpoint,
+)
 from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.nodes.common import (
+    LATCHED_QOS,
+    REWARD_MODEL_TOPIC,
     STATUS_SERVICE,
     TRAJECTORY_QOS,
     TRAJECTORY_TOPIC,
@@ -19,38 +39,164 @@ from lfl_nodes.nodes.common import (
     declare_config,
     spin_node,
 )
-from lfl_nodes.nodes.conversions import chunk_to_trajectory
+from lfl_nodes.nodes.conversions import chunk_to_trajectory, reward_model_to_msg
 
 
 @dataclass
 class ObserverNodeConfig:
-    run_id: str = ""
-    env_index: int = -1
+    """Observer node settings (Algorithm 1's own settings come from its config dataclass)."""
+
+    env_id: str = "gridworld"  # recorded in the RewardModel
+    run_id: str = ""  # follow this learner run; "" = the first run seen (or the stored one)
+    env_index: int = -1  # observe only this env index; -1 = every env
+    output_dir: str = "out/observer"  # chunks/ and checkpoints/ live here
+    fit_every: int = 1  # fit after this many newly completed policies (0 = never by count)
+    fit_period_s: float = 0.0  # also fit on this timer when new data arrived (0 = off)
+    window: int = 0  # fit on the last W complete policies (0 = all)
+    min_policies: int = 2  # a fit needs at least this many complete policies
 
 
 class ObserverNode(Node):
-    def __init__(self):
-        super().__init__("observer")
+    def __init__(self, **node_kwargs):
+        """``node_kwargs`` go to rclpy's Node (context, parameter_overrides, ...)."""
+        super().__init__("observer", **node_kwargs)
         self.cfg = declare_config(self, ObserverNodeConfig)
+        self.alg_cfg = declare_config(self, TabularAlgorithm1Config)
+        out = Path(self.cfg.output_dir)
+        self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index)
+        self.version = 0
+        self.latest_msg: RewardModel | None = None
+        self.fitted_on: tuple[int, ...] = ()
+        self.new_complete = 0
+        self.pending_window: int | None = None
+        self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="algorithm1")
+        self.future: Future | None = None
+        self.fit_started = 0.0
+
+        self.model_pub = self.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+        self._restore()
         self.create_subscription(TrajectoryChunk, TRAJECTORY_TOPIC, self.on_chunk, TRAJECTORY_QOS)
         self.create_service(ObserverStatus, STATUS_SERVICE, self.on_status)
         self.create_service(TriggerInference, TRIGGER_SERVICE, self.on_trigger)
+        self.create_timer(0.02, self._poll_worker)
+        if self.cfg.fit_period_s > 0:
+            self.create_timer(self.cfg.fit_period_s, self._on_fit_timer)
+        self.get_logger().info(
+            f"observing {TRAJECTORY_TOPIC} (run {self.buffer.run_id or 'any'}), output {out}, "
+            f"fit every {self.cfg.fit_every} policies, window {self.cfg.window or 'all'}"
+        )
 
-    def on_chunk(self, msg: TrajectoryChunk):
+    # ---- restart ---------------------------------------------------------------------------
+    def _restore(self) -> None:
+        ckpt = latest_checkpoint(self.ckpt_dir)
+        if ckpt is not None:
+            try:
+                header, weights, policy = load_checkpoint(ckpt)
+            except CheckpointError as e:
+                self.get_logger().error(f"ignoring checkpoint: {e}")
+            else:
+                self.version = header.version
+                self.fitted_on = tuple(header.policy_indices)
+                self.latest_msg = reward_model_to_msg(header, weights, policy)
+                self.model_pub.publish(self.latest_msg)
+                self.buffer.run_id = self.buffer.run_id or header.run_id
+                self.get_logger().info(f"restored reward model v{self.version} from {ckpt}")
+        runs = [self.buffer.run_id] if self.buffer.run_id else stored_runs(self.chunk_dir)[-1:]
+        restored = 0
+        for run in runs:
+            if not (self.chunk_dir / run).is_dir():
+                continue
+            for path in stored_chunks(self.chunk_dir, run):
+                try:
+                    run_id, index, last, piece = load_chunk(path)
+                    self.buffer.add(run_id, index, last, piece)
+                    restored += 1
+                except (CheckpointError, ChunkRejected) as e:
+                    self.get_logger().error(f"not restoring {path}: {e}")
+        if restored:
+            self.get_logger().info(
+                f"restored {restored} chunks of run {self.buffer.run_id}: policies {self.buffer.complete_policies()}"
+            )
+            if tuple(self.buffer.complete_policies()) != self.fitted_on:
+                self.request_fit()
+
+    # ---- input -----------------------------------------------------------------------------
+    def on_chunk(self, msg: TrajectoryChunk) -> None:
         try:
             piece = chunk_to_trajectory(msg)
             done = self.buffer.add(msg.run_id, msg.chunk_index, msg.last_chunk, piece)
         except TrajectoryError as e:
-            err = self.buffer.reject_malformed(e)
-            self.get_logger().warning(f"dropped chunk: {err}")
+            self.get_logger().warning(f"dropped chunk (policy {msg.policy_index}): {self.buffer.reject_malformed(e)}")
             return
         except ChunkRejected as e:
-            self.get_logger().warning(f"dropped chunk: {e}")
+            self.get_logger().warning(f"dropped chunk (policy {msg.policy_index}): {e}")
             return
-        if done is not None:
-            self.get_logger().info(f"policy {done.policy_index}: {done.num_steps} steps buffered")
+        save_chunk(self.chunk_dir, msg.run_id, msg.chunk_index, msg.last_chunk, piece)
+        if done is None:
+            return
+        self.new_complete += 1
+        self.get_logger().info(
+            f"policy {done.policy_index} complete ({done.num_steps} steps); "
+            f"{len(self.buffer.complete_policies())} policies buffered"
+        )
+        if self.cfg.fit_every > 0 and self.new_complete >= self.cfg.fit_every:
+            self.request_fit()
 
+    def _on_fit_timer(self) -> None:
+        if tuple(self.buffer.complete_policies()) != self.fitted_on:
+            self.request_fit()
+
+    # ---- Algorithm 1 in a worker ------------------------------------------------------------
+    def request_fit(self, window: int | None = None) -> bool:
+        """Start a fit now, or after the running one. False when there is too little data."""
+        window = self.cfg.window if window is None else window
+        if len(self.buffer.complete_policies()) < max(2, self.cfg.min_policies):
+            return False
+        if self.future is not None:
+            self.pending_window = window
+            return True
+        trajectories = self.buffer.trajectories(window)
+        self.new_complete = 0
+        self.fit_started = time.monotonic()
+        self.future = self.worker.submit(self._fit, trajectories, self.alg_cfg, self.buffer.run_id)
+        return True
+
+    def _fit(self, trajectories, cfg, run_id):
+        if trajectories[0].num_states <= 0:
+            raise NotImplementedError("continuous (MuJoCo) observations need the neural Algorithm 1 (issue 4)")
+        model = fit_reward(trajectories, cfg)
+        reward, arch, policy, policy_arch, losses = model_tensors(model, cfg)
+        header = RewardHeader(run_id=run_id, env_id=self.cfg.env_id, version=0, policy_indices=model.policy_indices,
+                              architecture=arch, losses=losses, policy_architecture=policy_arch)  # fmt: skip
+        return header, encode_tensors(reward), encode_tensors(policy)
+
+    def _poll_worker(self) -> None:
+        if self.future is None or not self.future.done():
+            return
+        future, self.future = self.future, None
+        try:
+            header, weights, policy = future.result()
+        except Exception as e:  # a failed fit must not take the node down
+            self.get_logger().error(f"Algorithm 1 failed: {type(e).__name__}: {e}")
+        else:
+            self.version += 1
+            header.version = self.version
+            path = save_checkpoint(self.ckpt_dir, header, weights, policy)
+            self.latest_msg = reward_model_to_msg(header, weights, policy)
+            self.latest_msg.header.stamp = self.get_clock().now().to_msg()
+            self.model_pub.publish(self.latest_msg)
+            self.fitted_on = tuple(header.policy_indices)
+            self.get_logger().info(
+                f"reward model v{self.version} on policies {header.policy_indices[0]}..{header.policy_indices[-1]} "
+                f"({len(header.policy_indices)}) in {time.monotonic() - self.fit_started:.2f} s, "
+                f"loss {header.losses}, saved {path.name}"
+            )
+        if self.pending_window is not None:
+            window, self.pending_window = self.pending_window, None
+            self.request_fit(window)
+
+    # ---- services --------------------------------------------------------------------------
     def on_status(self, request, response):
         b = self.buffer
         response.run_id = b.run_id
@@ -60,14 +206,24 @@ class ObserverNode(Node):
         response.rejected_reasons = list(REJECT_REASONS)
         response.rejected_counts = [b.rejected[r] for r in REJECT_REASONS]
         response.accepted_chunks = b.accepted_chunks
-        response.latest_version = 0
-        response.inference_running = False
+        response.latest_version = self.version
+        response.inference_running = self.future is not None
         return response
 
     def on_trigger(self, request, response):
-        response.accepted = False
-        response.message = "Algorithm 1 is not wired into this placeholder observer yet"
+        busy = self.future is not None
+        response.accepted = self.request_fit(request.window or None)
+        response.next_version = self.version + (2 if busy else 1) if response.accepted else 0
+        n = len(self.buffer.complete_policies())
+        response.message = (
+            ("queued after the running fit" if busy else "fit started")
+            if response.accepted
+            else f"need at least {max(2, self.cfg.min_policies)} complete policies, have {n}"
+        )
         return response
+
+    def close(self) -> None:
+        self.worker.shutdown(wait=True, cancel_futures=True)
 
 
 def main(args=None):

@@ -1,0 +1,123 @@
+"""Reward-model checkpoints: safetensors bytes (no pickle, ever) plus a JSON header and a sha256.
+
+The same bytes travel in RewardModel.weights and sit on disk as ``reward_vNNNN.safetensors``,
+beside ``reward_vNNNN.json`` (the header, including the sha256). Files are written atomically
+(temp file + rename), so a reader never sees half a checkpoint.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from safetensors import SafetensorError
+from safetensors.numpy import load as st_load
+from safetensors.numpy import save as st_save
+
+
+class CheckpointError(ValueError):
+    """A checkpoint (file or message) is corrupt or inconsistent; the message names it."""
+
+
+@dataclass
+class RewardHeader:
+    """Everything about a reward model except its tensors (= RewardModel minus the bytes)."""
+
+    run_id: str
+    env_id: str
+    version: int
+    policy_indices: list[int]
+    architecture: dict  # kind, dims, alpha_m, gamma, ...
+    losses: dict[str, float] = field(default_factory=dict)
+    obs_mean: list[float] = field(default_factory=list)
+    obs_var: list[float] = field(default_factory=list)
+    obs_count: float = 0.0
+    sha256: str = ""
+    policy_architecture: dict = field(default_factory=dict)
+    policy_sha256: str = ""
+
+
+def sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def encode_tensors(tensors: dict[str, np.ndarray], metadata: dict[str, str] | None = None) -> bytes:
+    return st_save({k: np.ascontiguousarray(v) for k, v in tensors.items()}, metadata=metadata)
+
+
+def decode_tensors(data: bytes, expected_sha256: str, what: str) -> dict[str, np.ndarray]:
+    """Verify the checksum, then parse. Raises CheckpointError naming ``what``."""
+    if not data:
+        raise CheckpointError(f"{what}: no weights")
+    digest = sha256(data)
+    if digest != expected_sha256:
+        raise CheckpointError(f"{what}: sha256 mismatch (got {digest[:12]}..., header says {expected_sha256[:12]}...)")
+    try:
+        return st_load(bytes(data))
+    except (SafetensorError, ValueError) as e:
+        raise CheckpointError(f"{what}: not a valid safetensors payload ({e})") from e
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, policy: bytes = b"") -> Path:
+    """Write reward_vNNNN.safetensors (+ _policy) then the JSON header last: a header on disk
+    means its payloads are complete."""
+    directory = Path(directory)
+    stem = f"reward_v{header.version:04d}"
+    header.sha256 = sha256(weights)
+    atomic_write(directory / f"{stem}.safetensors", weights)
+    if policy:
+        header.policy_sha256 = sha256(policy)
+        atomic_write(directory / f"{stem}_policy.safetensors", policy)
+    path = directory / f"{stem}.json"
+    atomic_write(path, json.dumps(asdict(header), indent=1).encode())
+    return path
+
+
+def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
+    """Read and verify one checkpoint. Raises CheckpointError naming the file and the problem."""
+    header_path = Path(header_path)
+    try:
+        header = RewardHeader(**json.loads(header_path.read_text()))
+    except FileNotFoundError:
+        raise CheckpointError(f"{header_path}: missing") from None
+    except (json.JSONDecodeError, TypeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{header_path}: unreadable header ({e})") from e
+    weights_path = header_path.with_suffix(".safetensors")
+    try:
+        weights = weights_path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{weights_path}: missing (header {header_path.name} names it)") from None
+    decode_tensors(weights, header.sha256, str(weights_path))
+    policy = b""
+    if header.policy_sha256:
+        policy_path = header_path.with_name(header_path.stem + "_policy.safetensors")
+        try:
+            policy = policy_path.read_bytes()
+        except FileNotFoundError:
+            raise CheckpointError(f"{policy_path}: missing (header {header_path.name} names it)") from None
+        decode_tensors(policy, header.policy_sha256, str(policy_path))
+    return header, weights, policy
+
+
+def latest_checkpoint(directory: Path) -> Path | None:
+    headers = sorted(Path(directory).glob("reward_v[0-9][0-9][0-9][0-9].json"))
+    return headers[-1] if headers else None

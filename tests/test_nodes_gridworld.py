@@ -1,0 +1,162 @@
+"""The three nodes in one process on one executor: the grid-world LfL pipeline end to end."""
+
+import numpy as np
+import pytest
+
+from lfl_msgs.msg import LearnerProgress, RewardModel, TrajectoryChunk
+from lfl_msgs.srv import ObserverStatus, TriggerInference
+from lfl_nodes.core.checkpoint import latest_checkpoint, load_checkpoint
+from lfl_nodes.nodes.common import (
+    LATCHED_QOS,
+    LEARNER_PROGRESS_TOPIC,
+    PROGRESS_QOS,
+    REWARD_MODEL_TOPIC,
+    STATUS_SERVICE,
+    TRAJECTORY_QOS,
+    TRAJECTORY_TOPIC,
+    TRIGGER_SERVICE,
+    overrides,
+)
+from lfl_nodes.nodes.conversions import trajectory_to_chunks
+from lfl_nodes.nodes.learner import LearnerNode
+from lfl_nodes.nodes.observer import ObserverNode
+from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+
+
+def recorder(graph, msg_type, topic, qos):
+    import rclpy
+
+    node = graph.add(rclpy.create_node(f"rec_{abs(hash(topic)) % 10**6}", context=graph.context))
+    got = []
+    node.create_subscription(msg_type, topic, got.append, qos)
+    return node, got
+
+
+def call(graph, node, srv_type, name, request, timeout=10.0):
+    client = node.create_client(srv_type, name)
+    assert client.wait_for_service(timeout_sec=timeout)
+    future = client.call_async(request)
+    graph.wait_for(future.done, timeout, f"{name} answer")
+    return future.result()
+
+
+def test_pipeline_observer_beats_learner(graph, tmp_path):
+    out = str(tmp_path / "obs")
+    _, learner_progress = recorder(graph, LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
+    observer = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=out)))
+    policy = graph.add(ObserverPolicyNode(context=graph.context))
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(learner="spi", seed=0)))
+    graph.wait_for(lambda: learner.done, 60, "learner to finish")
+    graph.wait_for(lambda: len(learner_progress) == 4, 10, "learner progress")
+    # Fits coalesce while one runs, so the version count varies; the last one covers everything.
+    graph.wait_for(lambda: observer.fitted_on == (0, 1, 2, 3), 30, "the fit on all policies")
+    graph.wait_for(lambda: policy.history and policy.history[-1].reward_model_version == observer.version, 10,
+                   "observer_policy to switch")  # fmt: skip
+    assert observer.buffer.complete_policies() == [0, 1, 2, 3]
+    last = policy.history[-1]
+    learner_last = learner_progress[-1].return_mean
+    assert learner_progress[-1].policy_index == 3 and learner_last == pytest.approx(4.179, abs=1e-3)
+    assert last.return_mean > learner_last
+    assert np.isfinite(last.bc_return_mean)
+    # Checkpoints on disk: one per version, verified on load.
+    header, weights, policy_bytes = load_checkpoint(latest_checkpoint(tmp_path / "obs" / "checkpoints"))
+    assert header.version == observer.version and header.policy_indices == [0, 1, 2, 3] and policy_bytes
+    status = call(graph, observer, ObserverStatus, STATUS_SERVICE, ObserverStatus.Request())
+    assert list(status.complete_policies) == [0, 1, 2, 3] and status.latest_version == observer.version
+    assert sum(status.rejected_counts) == 0 and status.buffered_steps == 4000
+
+
+def _gridworld_chunks(seed=0, policies=3, run="run-a"):
+    from lfl_nodes.core.gridworld import make_gridworld
+    from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
+
+    steps = list(run_learner(make_gridworld(), GridLearnerConfig(learner="spi", seed=seed)))[:policies]
+    return [trajectory_to_chunks(s.trajectory, run, max_steps=400) for s in steps]
+
+
+def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_path):
+    import rclpy
+
+    params = overrides(output_dir=str(tmp_path), fit_every=0)
+    observer = graph.add(ObserverNode(context=graph.context, parameter_overrides=params))
+    pub_node = graph.add(rclpy.create_node("faulty_pub", context=graph.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    p0, p1, p2 = _gridworld_chunks()
+    for m in p0:
+        pub.publish(m)
+    malformed = _gridworld_chunks()[1][0]
+    malformed.num_steps += 1
+    nan = _gridworld_chunks()[1][1]
+    nan.observations[0] = float("nan")
+    foreign = _gridworld_chunks(run="run-b")[1][0]
+    for bad in (malformed, nan, p0[1], p1[1], foreign):  # malformed, NaN, duplicate, out of order, foreign
+        pub.publish(bad)
+    for m in p1:
+        pub.publish(m)
+    graph.wait_for(lambda: observer.buffer.complete_policies() == [0, 1], 10, "two complete policies")
+    rejected = dict(observer.buffer.rejected)
+    assert rejected == {"malformed": 2, "duplicate": 1, "out_of_order": 1, "foreign_run": 1}
+    reply = call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request())
+    assert reply.accepted and reply.next_version == 1
+    graph.wait_for(lambda: observer.version == 1, 20, "triggered fit")
+    status = call(graph, pub_node, ObserverStatus, STATUS_SERVICE, ObserverStatus.Request())
+    counts = dict(zip(status.rejected_reasons, status.rejected_counts, strict=True))
+    assert counts["malformed"] == 2 and counts["foreign_run"] == 1 and status.latest_version == 1
+
+
+def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
+    import rclpy
+
+    params = overrides(output_dir=str(tmp_path))
+    p0, p1, p2 = _gridworld_chunks()
+    g1 = make_graph()
+    first = g1.add(ObserverNode(context=g1.context, parameter_overrides=params))
+    pub_node = g1.add(rclpy.create_node("restart_pub", context=g1.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    g1.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    for m in p0 + p1 + p2[:2]:  # policy 2 is cut after two of its three chunks
+        pub.publish(m)
+    g1.wait_for(lambda: first.buffer.accepted_chunks == 8 and first.version >= 1 and first.future is None, 20,
+                "chunks and a fit")  # fmt: skip
+    version = first.version
+    g1.close()  # the observer goes down mid-run
+
+    g2 = make_graph()
+    second = g2.add(ObserverNode(context=g2.context, parameter_overrides=params))
+    assert second.version == version and second.buffer.accepted_chunks == 8
+    assert second.buffer.complete_policies() == [0, 1] and second.buffer.partial_policies() == [2]
+    pub_node = g2.add(rclpy.create_node("restart_pub2", context=g2.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    g2.wait_for(lambda: pub.get_subscription_count() > 0, 10, "rediscovery")
+    pub.publish(p2[2])  # the rest of policy 2 completes the trajectory: nothing was lost
+    g2.wait_for(lambda: second.buffer.complete_policies() == [0, 1, 2], 10, "policy 2 complete")
+    g2.wait_for(lambda: second.fitted_on == (0, 1, 2), 20, "a fit on all three")
+    assert second.version > version
+    _, models = recorder(g2, RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    g2.wait_for(lambda: models and models[-1].version == second.version, 10, "latched latest model")
+
+
+def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
+    import rclpy
+
+    observer = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path))))
+    pub_node = graph.add(rclpy.create_node("traj_pub", context=graph.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    for chunks in _gridworld_chunks():
+        for m in chunks:
+            pub.publish(m)
+    graph.wait_for(lambda: observer.fitted_on == (0, 1, 2) and observer.future is None, 20, "the final model")
+    good = observer.latest_msg
+    policy = graph.add(ObserverPolicyNode(context=graph.context))
+    model_pub = pub_node.create_publisher(RewardModel, "lfl/reward_model", LATCHED_QOS)
+    bad = RewardModel()
+    for f in good.get_fields_and_field_types():
+        setattr(bad, f, getattr(good, f))
+    bad.version = 99
+    bad.weights = bytes([bad.weights[0] ^ 1]) + bytes(bad.weights[1:])
+    graph.wait_for(lambda: policy.version == good.version, 10, "the good model")
+    model_pub.publish(bad)
+    graph.wait_for(lambda: policy.refused == 1, 10, "refusal")
+    assert policy.version == good.version < 99
