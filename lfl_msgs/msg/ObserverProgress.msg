@@ -2,6 +2,7 @@
 std_msgs/Header header
 string run_id
 uint32 reward_model_version  # the reward model the policy is being trained on
+uint32 reward_model_num_policies  # how many learner policies that model was fitted on
 uint32 update_index          # the observer's own policy updates so far
 uint64 env_steps
 float64 return_mean          # mean true episodic return (grid world: soft score J)

@@ -1,12 +1,15 @@
-"""scripts/demo: start the lfl nodes as separate OS processes and report what flowed.
+"""scripts/demo: learner, observer and observer_policy as three OS processes, end to end.
 
-Until the learners and Algorithm 1 are wired into the nodes, this runs the smallest end-to-end
-thing: the (synthetic) learner publishes trajectories, the observer validates and buffers them.
+The demo process only watches (LearnerProgress, RewardModel, ObserverProgress) and, when the
+observer policy has acted on a model fitted on every learner policy, stops the nodes and writes
+DIR/results.json and DIR/curves.png. Ctrl-C stops all three cleanly.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import signal
 import subprocess
@@ -15,11 +18,20 @@ import time
 from pathlib import Path
 
 import rclpy
+from rclpy.executors import SingleThreadedExecutor
 
-from lfl_nodes.nodes.observer_status import format_status, query_status
+from lfl_msgs.msg import LearnerProgress, ObserverProgress, RewardModel
+from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.nodes.common import (
+    LATCHED_QOS,
+    LEARNER_PROGRESS_TOPIC,
+    OBSERVER_PROGRESS_TOPIC,
+    PROGRESS_QOS,
+    REWARD_MODEL_TOPIC,
+)
 
 
-def _exe(name: str) -> str:
+def executable(name: str) -> str:
     for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(":"):
         p = Path(prefix) / "lib" / "lfl_nodes" / name
         if p.exists():
@@ -27,43 +39,200 @@ def _exe(name: str) -> str:
     raise FileNotFoundError(f"executable {name} not found: source scripts/env.sh first")
 
 
+def ros_params(**kv) -> list[str]:
+    out = []
+    for k, v in kv.items():
+        out += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
+    return out
+
+
+class Watcher:
+    """Collects the progress topics in the demo process."""
+
+    def __init__(self):
+        self.node = rclpy.create_node("lfl_demo")
+        self.learner: dict[int, LearnerProgress] = {}
+        self.models: dict[int, RewardModel] = {}
+        self.observer: list[ObserverProgress] = []
+        self.node.create_subscription(LearnerProgress, LEARNER_PROGRESS_TOPIC, self._on_learner, PROGRESS_QOS)
+        self.node.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self._on_model, LATCHED_QOS)
+        self.node.create_subscription(ObserverProgress, OBSERVER_PROGRESS_TOPIC, self.observer.append, PROGRESS_QOS)
+        self.executor = SingleThreadedExecutor()
+        self.executor.add_node(self.node)
+
+    def _on_learner(self, m: LearnerProgress):
+        self.learner[m.policy_index] = m
+
+    def _on_model(self, m: RewardModel):
+        # Keep only what the summary needs; the weights stay with the observer's checkpoints.
+        self.models[m.version] = RewardModel(version=m.version, policy_indices=m.policy_indices, run_id=m.run_id)
+
+    def spin(self, seconds: float):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+
+    def final_progress(self) -> ObserverProgress | None:
+        """The observer's progress on a model fitted on every observed learner policy."""
+        if not self.learner:
+            return None
+        last_policy = max(self.learner)
+        for p in reversed(self.observer):
+            model = self.models.get(p.reward_model_version)
+            if model is not None and last_policy in model.policy_indices:
+                return p
+        return None
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def plot_curves(w: Watcher, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
+    ks = sorted(w.learner)
+    a.plot(ks, [w.learner[k].return_mean for k in ks], "o-", label="learner")
+    a.set_xlabel("learner policy index (observed updates)")
+    a.set_ylabel("true score")
+    a.set_title("learner")
+    xs = [p.reward_model_num_policies for p in w.observer]
+    ys = [p.return_mean for p in w.observer]
+    bc = [p.bc_return_mean for p in w.observer]
+    b.plot(xs, ys, "s-", color="C1", label="observer (LfL)")
+    b.plot(xs, bc, "^--", color="C2", label="behaviour cloning of last policy")
+    if ks:
+        for ax in (a, b):
+            ax.axhline(w.learner[ks[-1]].return_mean, color="C0", ls=":", label="learner, last observed")
+    b.set_xlabel("learner policies the reward model was fitted on")
+    b.set_title("observer")
+    for ax in (a, b):
+        ax.legend(fontsize=8, loc="best")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--out", default="out/demo")
-    ap.add_argument("--policies", type=int, default=5)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default="gridworld", help="environment (gridworld; MuJoCo ids need issue 4)")
+    ap.add_argument("--learner", default="spi", help="grid-world learner: spi | svi | qlearning | random")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
+    ap.add_argument("--timeout", type=float, default=1200.0, help="give up after this many seconds")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    if args.env != "gridworld":
+        print(f"error: --env {args.env}: only gridworld is available until the MuJoCo learner lands", file=sys.stderr)
+        return 2
     out = Path(args.out)
+    if (out / "observer").exists():
+        print(f"error: {out / 'observer'} exists; choose a new --out (the observer would resume it)", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    procs = []
+    rclpy.init()
+    watcher = Watcher()
+    procs: dict[str, subprocess.Popen] = {}
+    specs = {
+        "observer": ros_params(env_id=args.env, output_dir=str(out / "observer")),
+        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=1),
+        "learner": ros_params(env_id=args.env, learner=args.learner, seed=args.seed, wait_for_progress_subscribers=1),
+    }
+    code = 0
     try:
-        for name, params in (("observer", []), ("learner", ["-p", f"num_policies:={args.policies}"])):
+        for name, params in specs.items():
             log = open(out / f"{name}.log", "w")
-            procs.append(subprocess.Popen([_exe(name), "--ros-args", *params], stdout=log, stderr=log))
-            print(f"started {name} (pid {procs[-1].pid}), log {out / (name + '.log')}")
-        if procs[1].wait(timeout=120) != 0:
-            print("learner failed, see its log", file=sys.stderr)
-            return 1
-        rclpy.init()
-        node = rclpy.create_node("demo")
-        status = query_status(node)
-        node.destroy_node()
-        rclpy.shutdown()
-        print(format_status(status))
-        print(f"total time {time.monotonic() - t0:.1f} s")
-        return 0 if len(status.complete_policies) == args.policies else 1
+            procs[name] = subprocess.Popen(
+                [executable(name), "--ros-args", *params], stdout=log, stderr=subprocess.STDOUT
+            )
+            print(f"started {name:16s} pid {procs[name].pid:6d}  log {out / (name + '.log')}", flush=True)
+        shown = set()
+        while True:
+            watcher.spin(0.2)
+            for k in sorted(set(watcher.learner) - shown):
+                p = watcher.learner[k]
+                print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
+                shown.add(k)
+            done = watcher.final_progress()
+            learner_exited = procs["learner"].poll() is not None
+            if learner_exited and procs["learner"].returncode != 0:
+                print(f"error: learner exited with {procs['learner'].returncode}, see its log", file=sys.stderr)
+                code = 1
+                break
+            if learner_exited and done is not None:
+                break
+            for name in ("observer", "observer_policy"):
+                if procs[name].poll() is not None:
+                    print(f"error: {name} exited with {procs[name].returncode}, see its log", file=sys.stderr)
+                    code = 1
+            if code:
+                break
+            if time.monotonic() - t0 > args.timeout:
+                print(f"error: no final result after {args.timeout:.0f} s (seen: learner policies "
+                      f"{sorted(watcher.learner)}, model versions {sorted(watcher.models)}, observer progress on "
+                      f"{[p.reward_model_version for p in watcher.observer]}; publishers: "
+                      f"{watcher.node.count_publishers(OBSERVER_PROGRESS_TOPIC)} observer progress, "
+                      f"{watcher.node.count_publishers(REWARD_MODEL_TOPIC)} reward model)",
+                      file=sys.stderr)  # fmt: skip
+                code = 1
+                break
     except KeyboardInterrupt:
-        return 130
+        print("\ninterrupted: stopping the nodes", file=sys.stderr)
+        code = 130
     finally:
-        for p in procs:
+        # Leave the graph first: the nodes then never wait on a subscriber that no longer spins.
+        watcher.close()
+        for p in procs.values():
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
-        for p in procs:
+        for name, p in procs.items():
             try:
-                p.wait(timeout=10)
+                p.wait(timeout=15)
             except subprocess.TimeoutExpired:
                 p.kill()
+                p.wait()
+            if code == 0 and p.returncode not in (0, -signal.SIGINT):
+                tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
+                print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
+                code = 1
+    if code:
+        rclpy.shutdown()
+        return code
+
+    final = watcher.final_progress()
+    ks = sorted(watcher.learner)
+    first, last = watcher.learner[ks[0]].return_mean, watcher.learner[ks[-1]].return_mean
+    wall = time.monotonic() - t0
+    results = {
+        "env": args.env,
+        "learner": args.learner,
+        "learner_first": first,
+        "learner_last": last,
+        "observer": final.return_mean,
+        "bc": final.bc_return_mean,
+        "normalized": normalized_score(final.return_mean, first, last),
+        "bc_normalized": normalized_score(final.bc_return_mean, first, last) if math.isfinite(final.bc_return_mean)
+        else None,
+        "reward_model_version": final.reward_model_version,
+        "observed_policies": len(ks),
+        "wall_seconds": wall,
+    }  # fmt: skip
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner} learner)")
+    rclpy.shutdown()
+    rows = [("learner, first observed policy", first), ("learner, last observed policy", last),
+            ("observer (LfL)", final.return_mean), ("behaviour cloning", final.bc_return_mean)]  # fmt: skip
+    print(f"\n{'':34s}{'true score':>12s}{'normalised':>12s}")
+    for name, v in rows:
+        print(f"{name:34s}{v:12.3f}{normalized_score(v, first, last):12.2f}")
+    print(f"\nresults: {out / 'results.json'}, plot: {out / 'curves.png'}; total time {wall:.1f} s")
+    return 0
 
 
 if __name__ == "__main__":

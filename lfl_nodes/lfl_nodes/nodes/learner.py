@@ -40,6 +40,7 @@ class LearnerNodeConfig:
     chunk_steps: int = 2048  # steps per TrajectoryChunk message
     period_s: float = 0.0  # pause between published policies (0 = as fast as the learner goes)
     wait_for_subscribers: int = 1  # start once this many trajectory subscribers matched
+    wait_for_progress_subscribers: int = 0  # ... and this many LearnerProgress subscribers
     exit_when_done: bool = True
 
 
@@ -85,8 +86,11 @@ class LearnerNode(Node):
 
     def _tick(self) -> None:
         if not self.started:
-            if self.pub.get_subscription_count() < self.cfg.wait_for_subscribers:
-                return
+            if (
+                self.pub.get_subscription_count() < self.cfg.wait_for_subscribers
+                or self.progress.get_subscription_count() < self.cfg.wait_for_progress_subscribers
+            ):
+                return  # discovery, no fixed sleep
             self.started = True
             self.t0 = time.monotonic()
             self.thread.start()
@@ -126,8 +130,9 @@ class LearnerNode(Node):
 
     def _finish(self) -> None:
         self.timer.cancel()
-        if not self.pub.wait_for_all_acked(Duration(seconds=30)):
-            self.get_logger().warning("not every trajectory chunk was acknowledged before exit")
+        for pub, what in ((self.pub, "trajectory chunk"), (self.progress, "progress message")):
+            if not pub.wait_for_all_acked(Duration(seconds=30)):
+                self.get_logger().warning(f"not every {what} was acknowledged before exit")
         self.get_logger().info(f"done: {self.published} policies published")
         if self.cfg.exit_when_done:
             self.done = True

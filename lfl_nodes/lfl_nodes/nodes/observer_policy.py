@@ -36,6 +36,7 @@ from lfl_nodes.nodes.conversions import msg_to_reward_model
 class ObserverPolicyConfig:
     env_id: str = "gridworld"  # the environment the observer acts in
     run_id: str = ""  # only use models fitted on this learner run ("" = any)
+    wait_for_progress_subscribers: int = 0  # act once this many ObserverProgress subscribers matched
 
 
 class ObserverPolicyNode(Node):
@@ -50,12 +51,22 @@ class ObserverPolicyNode(Node):
         self.history: list[ObserverProgress] = []
         self.refused = 0
         self.progress = self.create_publisher(ObserverProgress, OBSERVER_PROGRESS_TOPIC, PROGRESS_QOS)
-        self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.on_model, LATCHED_QOS)
+        self.pending: list[RewardModel] = []
+        self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.pending.append, LATCHED_QOS)
+        self.create_timer(0.02, self._drain)
         self.get_logger().info(f"waiting for reward models on {REWARD_MODEL_TOPIC}")
 
     def _refuse(self, msg: RewardModel, why: str) -> None:
         self.refused += 1
         self.get_logger().error(f"refused reward model v{msg.version} of run {msg.run_id!r}: {why}")
+
+    def _drain(self) -> None:
+        # Transient-local progress did not always reach a subscriber that matched after it was
+        # published (Fast DDS 2.14 here), so a demo can ask the node to wait for its watcher.
+        if self.progress.get_subscription_count() < self.cfg.wait_for_progress_subscribers:
+            return
+        while self.pending:
+            self.on_model(self.pending.pop(0))
 
     def on_model(self, msg: RewardModel) -> None:
         if self.cfg.run_id and msg.run_id != self.cfg.run_id:
@@ -80,7 +91,8 @@ class ObserverPolicyNode(Node):
         bc_score = grid_score(self.world, bc) if bc_ok else math.nan
         p = ObserverProgress(
             header=Header(stamp=self.get_clock().now().to_msg()), run_id=header.run_id,
-            reward_model_version=header.version, update_index=len(self.history) + 1, env_steps=0,
+            reward_model_version=header.version,
+            reward_model_num_policies=len(header.policy_indices), update_index=len(self.history) + 1, env_steps=0,
             return_mean=score, return_std=0.0, num_episodes=0, bc_return_mean=bc_score,
         )  # fmt: skip
         self.history.append(p)

@@ -1,0 +1,33 @@
+"""scripts/demo's pipeline as separate OS processes (grid world): the output contract holds."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+KEYS = {"env", "learner_first", "learner_last", "observer", "bc", "normalized", "wall_seconds"}
+
+
+@pytest.mark.parametrize("learner", ["spi", "random"])
+def test_demo_gridworld_processes(processes, tmp_path, learner):
+    out = tmp_path / "demo"
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "gridworld", "--learner", learner,
+                         "--out", str(out), "--timeout", "120"], "demo")  # fmt: skip
+    assert processes.wait(p, timeout=180) == 0, processes.log(p)
+    results = json.loads((out / "results.json").read_text())
+    assert KEYS <= set(results) and results["env"] == "gridworld"
+    assert results["observer"] > results["learner_last"] and results["normalized"] > 1.0
+    assert (out / "curves.png").stat().st_size > 10_000
+    log = processes.log(p)
+    assert "observer (LfL)" in log and "total time" in log
+    for name in ("learner", "observer", "observer_policy"):
+        assert (out / f"{name}.log").exists()
+    assert list((out / "observer" / "checkpoints").glob("reward_v*.safetensors"))
+
+
+def test_demo_refuses_to_resume_an_existing_output(tmp_path):
+    (tmp_path / "observer").mkdir()
+    r = subprocess.run([sys.executable, "-m", "lfl_nodes.nodes.demo", "--out", str(tmp_path)], capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 2 and "exists" in r.stderr
