@@ -1,0 +1,321 @@
+"""Algorithm 1 with neural networks (spec sec. 3): trajectories of K + 1 consecutive policies in,
+a reward model and the cloned last policy out.
+
+1. policies: pi_k fitted to D_k by maximum likelihood + lambda * entropy, one Gaussian 64-64 tanh
+   network per k (the learner's own policy class, on observations normalised with the statistics
+   that policy ran with). All K + 1 are trained at once as one batched network: each member has
+   its own weights (no aliasing: the authors' code saved K references to one tensor set).
+2. divergences rho_k(s') = KL(pi_k(.|s') || pi_{k+1}(.|s')): closed form between the fitted
+   Gaussians by default; ``kl_target="one_sample"`` regresses a 128-tanh network on
+   ln pi_k(a|s) - ln pi_{k+1}(a|s) over D_k, as the paper does where densities are unknown.
+3. reward initialisation: r_phi(s, a) = ln pi_phi(a|s), pi_phi fitted by likelihood on D_K.
+4. consistency: minimise over phi and one shaping network f_psi_k per improvement
+     sum_k mean_{(s,a,s') in D_k} (alpha_m [ln pi_{k+1}(a|s) + gamma rho_k(s')] - r_phi(s,a)
+                                    - f_k(s) + gamma f_k(s'))^2,
+   with rho_k(s') and f_k(s') taken as 0 where s' is terminal (absorbing).
+Shapes are asserted at each step (the authors' code broadcast (B,) against (B, 1)).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.trajectory import Trajectory
+
+
+@dataclass
+class Algorithm1Config:
+    """Neural Algorithm 1 settings; defaults are the paper's (sec. 6.2)."""
+
+    alpha_m: float = 0.7  # the observer's model temperature
+    gamma: float = 0.99
+    learning_rate: float = 1e-3  # Adam, full batches
+    entropy_coef: float = 0.01  # lambda of the policy fits
+    policy_steps: int = 1000  # the paper's text (its code: 3000)
+    kl_target: str = "closed_form"  # closed_form | one_sample
+    kl_steps: int = 100  # one_sample regression steps
+    reward_init_steps: int = 3000
+    consistency_steps: int = 1000
+    policy_hidden: int = 64  # like the PPO actor
+    shaping_hidden: int = 128  # one tanh layer, for psi and rho
+    clip_obs: float = 10.0
+    seed: int = 0
+
+
+class BatchedMLP(nn.Module):
+    """n independent tanh MLPs evaluated with one batched matmul per layer. x: (n, B, in)."""
+
+    def __init__(self, n: int, sizes: list[int], out_std: float = 1.0):
+        super().__init__()
+        self.W, self.b = nn.ParameterList(), nn.ParameterList()
+        for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            w = torch.empty(n, fan_out, fan_in)
+            for j in range(n):
+                nn.init.orthogonal_(w[j], out_std if i == len(sizes) - 2 else math.sqrt(2))
+            self.W.append(nn.Parameter(w.transpose(1, 2).contiguous()))
+            self.b.append(nn.Parameter(torch.zeros(n, 1, fan_out)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, (w, b) in enumerate(zip(self.W, self.b, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < len(self.W) - 1:
+                x = torch.tanh(x)
+        return x
+
+
+class BatchedGaussian(nn.Module):
+    """n Gaussian policies (tanh MLP mean, state-independent log std), as the PPO actor."""
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.mean = BatchedMLP(n, [obs_dim, hidden, hidden, act_dim], out_std=0.01)
+        self.log_std = nn.Parameter(torch.zeros(n, 1, act_dim))
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, self.mean(obs), self.log_std)
+
+    def entropy(self) -> torch.Tensor:
+        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).squeeze(-1)  # (n,)
+
+    def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu = self.mean(obs)
+        return mu, self.log_std.exp().expand_as(mu)
+
+    def member_state(self, j: int) -> dict[str, torch.Tensor]:
+        """Member j as a ``ppo.GaussianActor`` state dict (nn.Linear stores weights (out, in))."""
+        out = {}
+        for i, (w, b) in enumerate(zip(self.mean.W, self.mean.b, strict=True)):
+            out[f"mean.{2 * i}.weight"] = w[j].detach().T.contiguous().clone()
+            out[f"mean.{2 * i}.bias"] = b[j, 0].detach().clone()
+        out["log_std"] = self.log_std[j, 0].detach().clone()
+        return out
+
+
+@dataclass
+class RewardModelResult:
+    reward_state: dict[str, torch.Tensor]  # a BatchedGaussian(1, ...) state dict: r = its log-density
+    architecture: dict
+    cloned_policy: dict[str, torch.Tensor]  # ppo.GaussianActor state dict of the fitted pi_{K+1}
+    obs_mean: np.ndarray  # normalisation of the reward model and the cloned policy (pi_{K+1}'s)
+    obs_var: np.ndarray
+    obs_count: float
+    policy_indices: list[int]
+    losses: dict[str, float]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _stats(t: Trajectory) -> RunningMeanStd:
+    n = RunningMeanStd(t.obs_dim)
+    if t.obs_mean.size:
+        n.mean, n.var, n.count = t.obs_mean.astype(np.float64), t.obs_var.astype(np.float64), t.obs_count
+    else:  # the learner had no normalisation: identity
+        n.mean, n.var = np.zeros(t.obs_dim), np.ones(t.obs_dim) - 1e-8
+    return n
+
+
+def _stack(arrays: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pad (B_k, d) arrays to (n, B_max, d) and return the (n, B_max) validity mask."""
+    B = max(a.shape[0] for a in arrays)
+    out = np.zeros((len(arrays), B, arrays[0].shape[1]), np.float32)
+    mask = np.zeros((len(arrays), B), np.float32)
+    for i, a in enumerate(arrays):
+        out[i, : a.shape[0]] = a
+        mask[i, : a.shape[0]] = 1.0
+    return torch.as_tensor(out), torch.as_tensor(mask)
+
+
+def _fit(params, loss_fn, steps: int, lr: float) -> float:
+    opt = torch.optim.Adam(params, lr=lr)
+    loss = torch.zeros(())
+    for _ in range(steps):
+        loss = loss_fn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
+def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config) -> BatchedGaussian:
+    """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a)."""
+    n, _, d = obs.shape
+    pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
+    denom = mask.sum(1)
+
+    def loss():
+        lp = pol.log_prob(obs, act)
+        assert lp.shape == mask.shape
+        return -((lp * mask).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+
+    _fit(pol.parameters(), loss, cfg.policy_steps, cfg.learning_rate)
+    return pol
+
+
+_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
+
+
+def gaussian_log_prob(act: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
+    """Diagonal Gaussian log-density summed over the last axis (torch.distributions is ~2x
+    slower here, and this runs thousands of times per fit)."""
+    z = (act - mu) * torch.exp(-log_std)
+    return (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(-1)
+
+
+def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
+    """KL(N_p || N_q) for diagonal Gaussians, summed over the last axis."""
+    return (torch.log(std_q / std_p) + (std_p**2 + (mu_p - mu_q) ** 2) / (2 * std_q**2) - 0.5).sum(-1)
+
+
+def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardModelResult:
+    """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions)."""
+    if len(trajectories) < 2:
+        raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
+    trajectories = sorted(trajectories, key=lambda t: t.policy_index)
+    d, a_dim = trajectories[0].obs_dim, trajectories[0].act_dim
+    if any((t.obs_dim, t.act_dim) != (d, a_dim) for t in trajectories):
+        raise ValueError("all trajectories need the same obs_dim and act_dim")
+    if any(t.num_states or t.num_actions for t in trajectories):
+        raise ValueError("discrete trajectories: use algorithm1_tabular")
+    torch.manual_seed(cfg.seed)
+    K = len(trajectories) - 1
+    seconds = {}
+    norms = [_stats(t) for t in trajectories]
+    last = norms[-1]
+    clip = cfg.clip_obs
+
+    # 1. per-k policies, each on its own normalisation.
+    t0 = time.perf_counter()
+    own_obs, mask = _stack([nm.normalize(t.observations, clip) for nm, t in zip(norms, trajectories, strict=True)])
+    acts, _ = _stack([t.actions for t in trajectories])
+    pols = fit_policies(own_obs, acts, mask, cfg)
+    seconds["policies"] = time.perf_counter() - t0
+
+    # Targets for improvement k live on D_k: s, a, s' of trajectory k.
+    mk = mask[:K]
+    term = _stack([t.terminated[:, None].astype(np.float32) for t in trajectories[:K]])[0][..., 0]  # (K, B)
+    live = 1.0 - term
+    with torch.no_grad():
+        # ln pi_{k+1}(a|s) on D_k, with pi_{k+1}'s normalisation.
+        obs_next_norm, _ = _stack([norms[k + 1].normalize(trajectories[k].observations, clip) for k in range(K)])
+        lp_next = _member_slice_log_prob(pols, obs_next_norm, acts[:K], offset=1)  # (K, B)
+    t0 = time.perf_counter()
+    if cfg.kl_target == "closed_form":
+        with torch.no_grad():
+            s2_k, _ = _stack([norms[k].normalize(trajectories[k].next_observations, clip) for k in range(K)])
+            s2_k1, _ = _stack([norms[k + 1].normalize(trajectories[k].next_observations, clip) for k in range(K)])
+            mu_p, sd_p = _member_slice_mean_std(pols, s2_k, offset=0)
+            mu_q, sd_q = _member_slice_mean_std(pols, s2_k1, offset=1)
+            rho_next = gaussian_kl(mu_p, sd_p, mu_q, sd_q)  # (K, B)
+    elif cfg.kl_target == "one_sample":
+        rho_next = _one_sample_rho(pols, trajectories, norms, acts, mk, cfg)
+    else:
+        raise ValueError(f"kl_target must be closed_form or one_sample, got {cfg.kl_target!r}")
+    seconds["divergences"] = time.perf_counter() - t0
+    target = cfg.alpha_m * (lp_next + cfg.gamma * live * rho_next)
+    assert target.shape == (K, mask.shape[1]), target.shape
+
+    # 3. reward initialisation: ln pi_phi fitted on D_K (last normalisation for everything now).
+    t0 = time.perf_counter()
+    s_last, _ = _stack([last.normalize(t.observations, clip) for t in trajectories[:K]])
+    s2_last, _ = _stack([last.normalize(t.next_observations, clip) for t in trajectories[:K]])
+    obs_K = torch.as_tensor(last.normalize(trajectories[-1].observations, clip))[None]
+    act_K = torch.as_tensor(trajectories[-1].actions)[None]
+    init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
+    reward = fit_policies(obs_K, act_K, torch.ones(obs_K.shape[:2]), init_cfg)
+    cloned = reward.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
+    seconds["reward_init"] = time.perf_counter() - t0
+
+    # 4. consistency with one shaping network per improvement.
+    t0 = time.perf_counter()
+    shaping = BatchedMLP(K, [d, cfg.shaping_hidden, 1])
+    acts_K = acts[:K]
+    denom = mk.sum(1)
+    B = s_last.shape[1]
+    s_both = torch.cat([s_last, s2_last], dim=1)
+
+    def consistency():
+        r = reward.log_prob(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
+        f = shaping(s_both)[..., 0]  # one batched pass over s and s'
+        f_s, f_s2 = f[:, :B], f[:, B:]
+        resid = target - r - f_s + cfg.gamma * live * f_s2
+        assert resid.shape == mk.shape, resid.shape
+        return ((resid**2 * mk).sum(1) / denom).sum()
+
+    final = _fit(list(reward.parameters()) + list(shaping.parameters()), consistency, cfg.consistency_steps,
+                 cfg.learning_rate)  # fmt: skip
+    seconds["consistency"] = time.perf_counter() - t0
+    arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": cfg.policy_hidden,
+            "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K,
+            "kl_target": cfg.kl_target}  # fmt: skip
+    return RewardModelResult(
+        reward_state={k: v.detach().clone() for k, v in reward.state_dict().items()},
+        architecture=arch,
+        cloned_policy=cloned,
+        obs_mean=last.mean.copy(),
+        obs_var=last.var.copy(),
+        obs_count=float(last.count),
+        policy_indices=[int(t.policy_index) for t in trajectories],
+        losses={"consistency": final / K},
+        seconds=seconds,
+    )
+
+
+def _member_slice_mean_std(pols: BatchedGaussian, obs: torch.Tensor, offset: int):
+    """Mean and std of members offset .. offset + n - 1 on blocks 0 .. n - 1 of obs (n, B, d):
+    block k is evaluated by pi_{k + offset}."""
+    n = obs.shape[0]
+    x = obs
+    for i, (w, b) in enumerate(zip(pols.mean.W, pols.mean.b, strict=True)):
+        x = torch.baddbmm(b[offset : offset + n], x, w[offset : offset + n])
+        if i < len(pols.mean.W) - 1:
+            x = torch.tanh(x)
+    return x, pols.log_std[offset : offset + n].exp().expand_as(x)
+
+
+def _member_slice_log_prob(pols: BatchedGaussian, obs, act, offset: int) -> torch.Tensor:
+    mu, std = _member_slice_mean_std(pols, obs, offset)
+    return gaussian_log_prob(act, mu, std.log())
+
+
+def _one_sample_rho(pols, trajectories, norms, acts, mk, cfg) -> torch.Tensor:
+    """Regress rho_k(s) on ln pi_k(a|s) - ln pi_{k+1}(a|s) over D_k; return rho_k at s'."""
+    K = len(trajectories) - 1
+    clip = cfg.clip_obs
+    with torch.no_grad():
+        own, _ = _stack([norms[k].normalize(trajectories[k].observations, clip) for k in range(K)])
+        nxt, _ = _stack([norms[k + 1].normalize(trajectories[k].observations, clip) for k in range(K)])
+        y = _member_slice_log_prob(pols, own, acts[:K], 0) - _member_slice_log_prob(pols, nxt, acts[:K], 1)
+    last = norms[-1]
+    s, _ = _stack([last.normalize(t.observations, clip) for t in trajectories[:K]])
+    s2, _ = _stack([last.normalize(t.next_observations, clip) for t in trajectories[:K]])
+    rho = BatchedMLP(K, [s.shape[-1], cfg.shaping_hidden, 1])
+    denom = mk.sum(1)
+    _fit(rho.parameters(), lambda: ((((rho(s)[..., 0] - y) ** 2) * mk).sum(1) / denom).sum(), cfg.kl_steps,
+         cfg.learning_rate)  # fmt: skip
+    with torch.no_grad():
+        return rho(s2)[..., 0]
+
+
+class RewardFunction:
+    """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out."""
+
+    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, obs_mean, obs_var, obs_count=1.0):
+        a = architecture
+        if a.get("kind") != "gaussian_log_density":
+            raise ValueError(f"unsupported reward architecture {a.get('kind')!r}")
+        self.net = BatchedGaussian(1, a["obs_dim"], a["act_dim"], a["hidden"])
+        self.net.load_state_dict(reward_state)
+        self.norm = RunningMeanStd(a["obs_dim"])
+        self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
+        self.clip = a["clip_obs"]
+
+    def __call__(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray | None = None) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.as_tensor(self.norm.normalize(obs, self.clip))[None]
+            return self.net.log_prob(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
