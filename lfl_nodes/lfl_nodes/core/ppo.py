@@ -110,6 +110,7 @@ class UpdateResult:
     steps_per_second: float
     rollout_seconds: float
     update_seconds: float
+    after: PolicySnapshot | None = None  # policy k + 1: the weights and statistics this update produced
     losses: dict[str, float] = field(default_factory=dict)
 
 
@@ -247,10 +248,12 @@ def train(
         if cfg.norm_obs and not frozen:
             norm.update(flat(S))
         update_s = time.perf_counter() - t1
+        after = PolicySnapshot(copy.deepcopy(agent.actor.state_dict()), norm.mean.copy(), norm.var.copy(),
+                               float(norm.count))  # fmt: skip
         yield UpdateResult(
             policy_index=k, trajectory=traj, policy=snapshot, env_steps=env_steps, episode_returns=finished,
             steps_per_second=T * N / (rollout_s + update_s), rollout_seconds=rollout_s, update_seconds=update_s,
-            losses=stats,
+            after=after, losses=stats,
         )  # fmt: skip
     envs.close()
 

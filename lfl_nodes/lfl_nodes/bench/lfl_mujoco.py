@@ -1,0 +1,97 @@
+"""Table 3 (paper sec. 6.2) on MuJoCo -> docs/results/mujoco_<env>.{md,json}.
+
+--size paper: the paper's PPO (32 envs x 2048 steps, 10 epochs, 32 minibatches), observed
+updates per env as in the paper, observer PPO for 30 updates. --size small: 8 envs (minibatch
+size kept at 2048), observer for 15 updates: the same pipeline in a fraction of the time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+
+from lfl_nodes.bench.results import markdown_table, write_results
+from lfl_nodes.core.lfl_experiment import OBSERVED, PAPER_TABLE3, ExperimentConfig, run_experiment
+from lfl_nodes.core.ppo import PPOConfig
+
+SIZES = {
+    "paper": {"ppo": {}, "observer_updates": 30},
+    "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "observer_updates": 15},
+}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default="HalfCheetah-v5", choices=sorted(OBSERVED))
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--size", choices=sorted(SIZES), default="paper")
+    ap.add_argument("--results-dir", default="")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    size = SIZES[args.size]
+    rows, results = [], []
+    t_all = time.perf_counter()
+    for seed in range(args.seeds):
+        cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
+                               observed=OBSERVED[args.env], observer_updates=size["observer_updates"])  # fmt: skip
+        t0 = time.perf_counter()
+        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
+        r["wall_seconds"] = time.perf_counter() - t0
+        results.append(r)
+        rows.append([seed, r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
+                     r["bc_normalized"], r["alg1_seconds"], r["phase_seconds"]["learner"],
+                     r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
+        logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
+    norm = np.array([r["normalized"] for r in results])
+    bc = np.array([r["bc_normalized"] for r in results])
+    data = {
+        "env": args.env,
+        "size": args.size,
+        "seeds": [
+            {
+                k: r[k]
+                for k in ("seed", "learner_first", "learner_last", "observer", "bc", "normalized", "bc_normalized")
+            }
+            for r in results
+        ],  # fmt: skip
+        "normalized_mean": float(norm.mean()),
+        "normalized_std": float(norm.std()),
+        "bc_normalized_mean": float(bc.mean()),
+        "alg1_seconds": float(np.mean([r["alg1_seconds"] for r in results])),
+        "phase_seconds": {
+            k: float(np.mean([r["phase_seconds"][k] for r in results])) for k in results[0]["phase_seconds"]
+        },  # fmt: skip
+        "alg1_phase_seconds": results[0]["alg1_phase_seconds"],
+        "observer_curves": [r["observer_curve"] for r in results],
+        "config": asdict(cfg),
+        "wall_seconds": time.perf_counter() - t_all,
+    }
+    table = markdown_table(
+        ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "Alg. 1 s",
+         "learner s", "observer s", "total s"], rows)  # fmt: skip
+    body = f"""# LfL on {args.env} ({args.size} size), {args.seeds} seeds
+
+True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {cfg.eval_seed}..), the same
+for every policy. Normalised: 0 = the learner's first observed policy (update {min(cfg.observed)}),
+1 = its last (update {max(cfg.observed)}). Observer: PPO for {cfg.observer_updates} updates on the recovered
+reward from the cloned last policy. BC: the cloned last policy itself.
+
+{table}
+
+Observer normalised score: **{norm.mean():.2f} +- {norm.std():.2f}** (paper: {PAPER_TABLE3[args.env]}); behaviour
+cloning: {bc.mean():.2f} +- {bc.std():.2f}.
+
+Algorithm 1 phases (seed 0, seconds): {", ".join(f"{k} {v:.1f}" for k, v in results[0]["alg1_phase_seconds"].items())}.
+"""
+    md = write_results(f"mujoco_{args.env}", data, body, Path(args.results_dir) if args.results_dir else None)
+    print(md.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

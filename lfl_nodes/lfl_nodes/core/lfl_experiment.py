@@ -1,0 +1,92 @@
+"""Table 3 harness (spec sec. 5): learner PPO -> recorded trajectories -> Algorithm 1 ->
+observer PPO on the recovered reward, with behaviour cloning of the last policy as baseline,
+all scored by true episodic return on one fixed set of evaluation seeds."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field, replace
+
+from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
+from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.core.observer import train_observer
+from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+
+log = logging.getLogger("lfl.experiment")
+
+# Observed learner updates per environment (paper sec. 6.2).
+OBSERVED = {
+    "Reacher-v5": list(range(10, 21)),
+    "HalfCheetah-v5": list(range(30, 41)),
+    "Hopper-v5": list(range(10, 31, 5)),
+    "Ant-v5": list(range(10, 31, 5)),
+}
+PAPER_TABLE3 = {"Reacher-v5": "1.54 +- 0.11", "Hopper-v5": "-0.99 +- 0.78", "HalfCheetah-v5": "1.40 +- 0.25",
+                "Ant-v5": "1.53 +- 0.60"}  # fmt: skip
+
+
+@dataclass
+class ExperimentConfig:
+    learner: PPOConfig = field(default_factory=PPOConfig)
+    observed: list[int] = field(default_factory=lambda: OBSERVED["HalfCheetah-v5"])
+    algorithm1: Algorithm1Config = field(default_factory=Algorithm1Config)
+    observer_updates: int = 30  # the observer's PPO updates on the recovered reward
+    eval_episodes: int = 10
+    eval_seed: int = 10_000
+
+
+def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
+    """One seed. Returns true returns of the learner's first/last observed policy, the observer and
+    behaviour cloning, their normalised scores, and wall time per phase."""
+    lc = replace(cfg.learner, num_updates=max(cfg.observed) + 1)
+    env = lc.env_id
+    phases, observed, snaps = {}, [], {}
+    t0 = time.perf_counter()
+    for u in train(lc):
+        if u.policy_index in cfg.observed:
+            observed.append(u.trajectory)
+            snaps[u.policy_index] = u.policy
+        ret = sum(u.episode_returns) / max(len(u.episode_returns), 1)
+        progress(f"learner update {u.policy_index + 1}/{lc.num_updates}: train return {ret:.1f}, "
+                 f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
+    phases["learner"] = time.perf_counter() - t0
+
+    def score(actor, mean, var, count):
+        return evaluate(actor, (mean, var, count), env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)[0]
+
+    t0 = time.perf_counter()
+    first, last = snaps[min(snaps)], snaps[max(snaps)]
+    j_first = score(first.actor, first.obs_mean, first.obs_var, first.obs_count)
+    j_last = score(last.actor, last.obs_mean, last.obs_var, last.obs_count)
+    phases["evaluation"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    model = fit_reward(observed, cfg.algorithm1)
+    phases["algorithm1"] = time.perf_counter() - t0
+    j_bc = score(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
+    progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
+             f"BC {j_bc:.1f}")  # fmt: skip
+
+    t0 = time.perf_counter()
+    oc = replace(cfg.learner, num_updates=cfg.observer_updates, seed=cfg.learner.seed + 1)
+    curve = []
+    for u in train_observer(model, oc):
+        if u.policy_index % 10 == 9:
+            curve.append((u.policy_index + 1, score(u.after.actor, model.obs_mean, model.obs_var, model.obs_count)))
+        progress(f"observer update {u.policy_index + 1}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+    phases["observer"] = time.perf_counter() - t0
+    j_obs = score(u.after.actor, model.obs_mean, model.obs_var, model.obs_count)
+    return {
+        "seed": cfg.learner.seed,
+        "learner_first": j_first,
+        "learner_last": j_last,
+        "observer": j_obs,
+        "bc": j_bc,
+        "normalized": normalized_score(j_obs, j_first, j_last),
+        "bc_normalized": normalized_score(j_bc, j_first, j_last),
+        "alg1_seconds": phases["algorithm1"],
+        "alg1_phase_seconds": model.seconds,
+        "phase_seconds": phases,
+        "observer_curve": curve,
+    }

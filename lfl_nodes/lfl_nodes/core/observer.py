@@ -1,0 +1,46 @@
+"""The observer's own policy (spec sec. 5): PPO on the recovered reward, never the true one,
+initialised from the cloned last observed policy, with the learner's normalisation statistics.
+
+``SwappableReward`` lets a newer reward model replace the current one between steps (the
+observer_policy node receives versions online).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+
+from lfl_nodes.core.algorithm1 import RewardFunction, RewardModelResult
+from lfl_nodes.core.ppo import PPOConfig, UpdateResult, train
+
+
+class SwappableReward:
+    """A reward function whose model can be replaced from another thread."""
+
+    def __init__(self, fn: RewardFunction, version: int = 1):
+        self._fn, self.version = fn, version
+        self._lock = threading.Lock()
+
+    def swap(self, fn: RewardFunction, version: int) -> None:
+        with self._lock:
+            self._fn, self.version = fn, version
+
+    def __call__(self, obs, act, next_obs=None) -> np.ndarray:
+        with self._lock:
+            fn = self._fn
+        return fn(obs, act, next_obs)
+
+
+def reward_function(model: RewardModelResult) -> RewardFunction:
+    return RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var, model.obs_count)
+
+
+def train_observer(model: RewardModelResult, cfg: PPOConfig, reward: SwappableReward | None = None
+                   ) -> Iterator[UpdateResult]:  # fmt: skip
+    """PPO on the recovered reward from the cloned policy; yields after each update."""
+    reward = reward or SwappableReward(reward_function(model))
+    stats = (model.obs_mean, model.obs_var, model.obs_count)
+    yield from train(replace(cfg, record_env=-1), reward_fn=reward, init_actor=model.cloned_policy, obs_stats=stats)

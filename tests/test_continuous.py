@@ -1,0 +1,119 @@
+"""Continuous-control core on small configs: PPO, recording, neural Algorithm 1, reward model I/O."""
+
+import numpy as np
+import pytest
+import torch
+
+from lfl_nodes.core.algorithm1 import Algorithm1Config, RewardFunction, fit_policies, fit_reward
+from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
+from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+from lfl_nodes.core.trajectory import Trajectory
+
+SMALL = dict(num_envs=4, num_steps=512, num_minibatches=8, update_epochs=10)
+
+
+def test_ppo_improves_on_a_cheap_task():
+    cfg = PPOConfig(env_id="InvertedPendulum-v5", num_updates=8, seed=0, **SMALL)
+    updates = list(train(cfg))
+    first, last = updates[0].policy, updates[-1].after
+    j0 = evaluate(first.actor, (first.obs_mean, first.obs_var, first.obs_count), cfg.env_id, episodes=5)[0]
+    j1 = evaluate(last.actor, (last.obs_mean, last.obs_var, last.obs_count), cfg.env_id, episodes=5)[0]
+    assert j1 > j0 + 15, (j0, j1)
+
+
+def test_ppo_is_deterministic_for_a_seed():
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=2, seed=3, **SMALL)
+    a, b = list(train(cfg)), list(train(cfg))
+    for x, y in zip(a, b, strict=True):
+        assert np.array_equal(x.trajectory.actions, y.trajectory.actions)
+        assert all(torch.equal(x.after.actor[k], y.after.actor[k]) for k in x.after.actor)
+
+
+def test_recording_keeps_true_next_state_and_splits_termination_from_truncation():
+    # Pendulum never terminates and is truncated at 200 steps.
+    u = next(train(PPOConfig(env_id="Pendulum-v1", num_updates=1, seed=0, **SMALL)))
+    t = u.trajectory.validate()
+    assert t.num_steps == 512 and t.policy_index == 0 and not t.terminated.any()
+    assert np.flatnonzero(t.truncated).tolist() == [199, 399]
+    cont = ~t.truncated[:-1]
+    assert np.array_equal(t.next_observations[:-1][cont], t.observations[1:][cont])  # s'_t = s_{t+1} inside
+    for i in np.flatnonzero(t.truncated):  # across an episode end s' is the true last state, not the reset
+        assert not np.allclose(t.next_observations[i], t.observations[i + 1])
+        assert np.allclose(np.linalg.norm(t.next_observations[i][:2]), 1.0, atol=1e-5)  # (cos, sin) of a real state
+    # InvertedPendulum terminates when it falls.
+    u = next(train(PPOConfig(env_id="InvertedPendulum-v5", num_updates=1, seed=0, **SMALL)))
+    t = u.trajectory
+    assert t.terminated.any() and not (t.terminated & t.truncated).any()
+    ends = np.flatnonzero(t.terminated[:-1])
+    assert all(not np.allclose(t.next_observations[i], t.observations[i + 1]) for i in ends)
+    assert t.obs_mean.shape == (4,) and t.obs_count > 0
+
+
+def quadratic_bandit(seed, n=2048, alpha=0.7):
+    """r(s, a) = -c/2 (a - m(s))^2, gamma = 0: pi_2 = SPI(pi_1) = N(m(s), alpha / c) exactly."""
+    rng = np.random.default_rng(seed)
+    c = 4.0
+    m = lambda s: np.sin(2 * s[:, :1]) * 0.8  # noqa: E731
+    s1 = rng.uniform(-1.5, 1.5, (n, 2)).astype(np.float32)
+    s2 = rng.uniform(-1.5, 1.5, (n, 2)).astype(np.float32)
+    a1 = rng.normal(0.0, 1.0, (n, 1)).astype(np.float32)  # pi_1: N(0, 1), whatever it is
+    a2 = (m(s2) + rng.normal(0, np.sqrt(alpha / c), (n, 1))).astype(np.float32)
+    z = np.zeros(n, bool)
+    stats = dict(obs_mean=np.zeros(2), obs_var=np.ones(2), obs_count=1.0)
+    d1 = Trajectory(s1, s1, a1, z, z, policy_index=0, **stats)
+    d2 = Trajectory(s2, s2, a2, z, z, policy_index=1, **stats)
+    return [d1, d2], m, c
+
+
+def test_algorithm1_recovers_a_soft_improvements_reward_up_to_shaping():
+    trajs, m, c = quadratic_bandit(0)
+    cfg = Algorithm1Config(gamma=0.0, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, seed=0)
+    model = fit_reward(trajs, cfg)
+    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    s = np.repeat(np.linspace(-1.2, 1.2, 9)[:, None], 2, axis=1).astype(np.float32)
+    grid = np.linspace(-1.5, 1.5, 61).astype(np.float32)
+    errors = []
+    for si in s:
+        rec = r(np.repeat(si[None], 61, 0), grid[:, None])
+        true = -c / 2 * (grid - m(si[None])[0, 0]) ** 2
+        # Equal up to a function of s (gamma = 0: the shaping is a per-state offset) and the scale alpha_m/alpha.
+        assert np.corrcoef(rec, true)[0, 1] > 0.98
+        errors.append(abs(grid[np.argmax(rec)] - m(si[None])[0, 0]))
+    assert np.mean(errors) < 0.1 and np.max(errors) < 0.3, errors
+
+
+def test_per_k_policies_are_distinct_fits():
+    rng = np.random.default_rng(0)
+    obs = torch.as_tensor(rng.standard_normal((3, 512, 4)), dtype=torch.float32)
+    act = torch.stack([torch.full((512, 2), float(k)) for k in range(3)]) + 0.1 * torch.randn(3, 512, 2)
+    pols = fit_policies(obs, act, torch.ones(3, 512), Algorithm1Config(policy_steps=300))
+    states = [pols.member_state(k) for k in range(3)]
+    assert not torch.allclose(states[0]["mean.4.bias"], states[1]["mean.4.bias"])
+    states[0]["log_std"] += 1.0  # member states are copies: no aliasing between k
+    assert not torch.equal(states[0]["log_std"], pols.member_state(0)["log_std"])
+    means = [pols.mean_std(obs)[0][k].mean().item() for k in range(3)]
+    assert means == sorted(means) and means[2] - means[0] > 1.5
+
+
+def test_reward_model_safetensors_round_trip_is_bit_identical():
+    trajs, _, _ = quadratic_bandit(1, n=256)
+    model = fit_reward(trajs, Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20))
+    tensors = {k: v.numpy() for k, v in model.reward_state.items()}
+    data = encode_tensors(tensors)
+    back = decode_tensors(data, sha256(data), "model")
+    assert encode_tensors(back) == data
+    for k, v in tensors.items():
+        assert back[k].tobytes() == v.tobytes()
+    r1 = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    r2 = RewardFunction({k: torch.as_tensor(v) for k, v in back.items()}, model.architecture, model.obs_mean,
+                        model.obs_var)  # fmt: skip
+    s, a = trajs[0].observations[:50], trajs[0].actions[:50]
+    assert np.array_equal(r1(s, a), r2(s, a))
+
+
+def test_algorithm1_refuses_bad_input():
+    trajs, _, _ = quadratic_bandit(2, n=64)
+    with pytest.raises(ValueError, match="at least 2"):
+        fit_reward(trajs[:1], Algorithm1Config())
+    with pytest.raises(ValueError, match="kl_target"):
+        fit_reward(trajs, Algorithm1Config(kl_target="bogus", policy_steps=1))
