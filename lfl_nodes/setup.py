@@ -25,6 +25,10 @@ setup(
             "observer = lfl_nodes.nodes.observer:main",
             "observer_policy = lfl_nodes.nodes.observer_policy:main",
             "observer_status = lfl_nodes.nodes.observer_status:main",
+            "bag_record = lfl_nodes.nodes.bag_tools:record_main",
+            "bag_replay = lfl_nodes.nodes.bag_tools:replay_main",
+            "bag_info = lfl_nodes.nodes.bag_tools:info_main",
+            "bag_observer = lfl_nodes.nodes.bag_tools:observer_main",
         ],
     },
 )

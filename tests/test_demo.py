@@ -31,3 +31,16 @@ def test_demo_refuses_to_resume_an_existing_output(tmp_path):
     r = subprocess.run([sys.executable, "-m", "lfl_nodes.nodes.demo", "--out", str(tmp_path)], capture_output=True,
                        text=True)  # fmt: skip
     assert r.returncode == 2 and "exists" in r.stderr
+
+
+def test_demo_gridworld_record(processes, tmp_path):
+    from lfl_nodes.nodes.bag_io import LFL_TOPICS
+    from lfl_nodes.nodes.bag_tools import bag_summary
+
+    bag = tmp_path / "bag"
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--out", str(tmp_path / "demo"), "--record",
+                         str(bag), "--timeout", "120"], "demo")  # fmt: skip
+    assert processes.wait(p, timeout=180) == 0, processes.log(p)
+    assert (bag / "metadata.yaml").exists() and len(list(bag.glob("*.mcap"))) == 1
+    topics = bag_summary(str(bag))["topics"]
+    assert set(topics) == set(LFL_TOPICS) and topics["lfl/trajectory"] == 4

@@ -125,6 +125,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
     ap.add_argument("--timeout", type=float, default=1200.0, help="give up after this many seconds")
+    ap.add_argument("--record", default="", help="also record every lfl topic to this rosbag2 (MCAP) directory")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     if args.env != "gridworld":
@@ -134,6 +135,9 @@ def main(argv=None) -> int:
     if (out / "observer").exists():
         print(f"error: {out / 'observer'} exists; choose a new --out (the observer would resume it)", file=sys.stderr)
         return 2
+    if args.record and Path(args.record).exists():
+        print(f"error: --record {args.record} exists (a bag is never overwritten)", file=sys.stderr)
+        return 2
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     rclpy.init()
@@ -142,8 +146,16 @@ def main(argv=None) -> int:
     specs = {
         "observer": ros_params(env_id=args.env, output_dir=str(out / "observer")),
         "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=1),
-        "learner": ros_params(env_id=args.env, learner=args.learner, seed=args.seed, wait_for_progress_subscribers=1),
+        "learner": ros_params(
+            env_id=args.env,
+            learner=args.learner,
+            seed=args.seed,
+            wait_for_progress_subscribers=1,
+            wait_for_subscribers=2 if args.record else 1,
+        ),
     }
+    if args.record:
+        specs = {"bag_record": ros_params(output=args.record), **specs}
     code = 0
     try:
         for name, params in specs.items():

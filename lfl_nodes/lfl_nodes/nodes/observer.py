@@ -17,16 +17,15 @@ from rclpy.node import Node
 
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
 from lfl_msgs.srv import ObserverStatus, TriggerInference
-from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, fit_reward, model_tensors
+from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
-    RewardHeader,
-    encode_tensors,
     latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.nodes.common import (
@@ -164,12 +163,9 @@ class ObserverNode(Node):
 
     def _fit(self, trajectories, cfg, run_id):
         if trajectories[0].num_states <= 0:
-            raise NotImplementedError("continuous (MuJoCo) observations need the neural Algorithm 1 (issue 4)")
-        model = fit_reward(trajectories, cfg)
-        reward, arch, policy, policy_arch, losses = model_tensors(model, cfg)
-        header = RewardHeader(run_id=run_id, env_id=self.cfg.env_id, version=0, policy_indices=model.policy_indices,
-                              architecture=arch, losses=losses, policy_architecture=policy_arch)  # fmt: skip
-        return header, encode_tensors(reward), encode_tensors(policy)
+            raise NotImplementedError("continuous (MuJoCo) trajectories: the node does not wire the neural "
+                                      "Algorithm 1 yet (the core and the bag observer do)")  # fmt: skip
+        return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg)
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():

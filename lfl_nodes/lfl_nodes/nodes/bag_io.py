@@ -1,0 +1,130 @@
+"""rosbag2 bags of lfl topics, written and read with the ``rosbags`` library (no rosbag2 wheel).
+
+The lfl_msgs types are registered in a rosbags typestore from the package's own installed .msg
+files (one source of truth); their definitions are embedded in every bag. Any problem with a bag
+raises ``BagError`` naming the bag and the problem.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from ament_index_python.packages import get_package_share_directory
+from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from lfl_nodes.nodes.common import (
+    LEARNER_PROGRESS_TOPIC,
+    OBSERVER_PROGRESS_TOPIC,
+    REWARD_MODEL_TOPIC,
+    TRAJECTORY_TOPIC,
+)
+
+LFL_TOPICS = {
+    TRAJECTORY_TOPIC: "lfl_msgs/msg/TrajectoryChunk",
+    LEARNER_PROGRESS_TOPIC: "lfl_msgs/msg/LearnerProgress",
+    REWARD_MODEL_TOPIC: "lfl_msgs/msg/RewardModel",
+    OBSERVER_PROGRESS_TOPIC: "lfl_msgs/msg/ObserverProgress",
+}
+STORAGE = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+
+
+class BagError(RuntimeError):
+    def __init__(self, path: Path | str, problem: str):
+        super().__init__(f"{path}: {problem}")
+        self.path, self.problem = str(path), problem
+
+
+_TYPESTORE = None
+
+
+def lfl_typestore():
+    """The Jazzy typestore plus lfl_msgs, from the installed .msg files."""
+    global _TYPESTORE  # built once per process: parsing the .msg files is the slow part
+    if _TYPESTORE is None:
+        store = get_typestore(Stores.ROS2_JAZZY)
+        share = Path(get_package_share_directory("lfl_msgs")) / "msg"
+        types = {}
+        for f in sorted(share.glob("*.msg")):
+            types.update(get_types_from_msg(f.read_text(), f"lfl_msgs/msg/{f.stem}"))
+        store.register(types)
+        _TYPESTORE = store
+    return _TYPESTORE
+
+
+class BagWriter:
+    """Writes raw CDR messages of the lfl topics; close() (or the context manager) finalises it."""
+
+    def __init__(self, path: Path | str, storage: str = "mcap", topics: dict[str, str] | None = None):
+        if storage not in STORAGE:
+            raise BagError(path, f"unknown storage {storage!r} (mcap or sqlite3)")
+        self.path = Path(path)
+        store = lfl_typestore()
+        try:
+            self.writer = Writer(self.path, version=9, storage_plugin=STORAGE[storage])
+            self.writer.open()
+        except WriterError as e:
+            raise BagError(path, f"cannot create bag ({e})") from e
+        self.connections = {
+            topic: self.writer.add_connection(topic, msgtype, typestore=store)
+            for topic, msgtype in (topics or LFL_TOPICS).items()
+        }
+        self.count = 0
+
+    def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
+        self.writer.write(self.connections[topic], timestamp_ns, data)
+        self.count += 1
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@dataclass
+class BagMessage:
+    topic: str
+    msgtype: str
+    timestamp: int
+    raw: bytes
+
+    def decode(self, path):
+        """Deserialise with the lfl typestore; BagError on bytes that do not decode."""
+        try:
+            return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
+        except Exception as e:  # rosbags raises assorted errors on bad CDR
+            raise BagError(path, f"a {self.msgtype} message on {self.topic} at t={self.timestamp} "
+                                 f"does not decode ({type(e).__name__}: {e})") from e  # fmt: skip
+
+
+def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagMessage]:
+    """Messages in time order. Refuses a bag without metadata.yaml, an unreadable or truncated
+    storage file, and message types that are not lfl's or Jazzy's."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(path, "no such bag")
+    if not (path / "metadata.yaml").exists():
+        raise BagError(path, "missing metadata.yaml (not a rosbag2 bag, or the recording never closed)")
+    store = lfl_typestore()
+    try:
+        with Reader(path) as reader:
+            unknown = sorted({c.msgtype for c in reader.connections if c.msgtype not in store.fielddefs})
+            if unknown:
+                raise BagError(path, f"unknown message type(s) {unknown}")
+            conns = [c for c in reader.connections if topics is None or c.topic in topics]
+            for conn, timestamp, raw in reader.messages(connections=conns):
+                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw))
+    except ReaderError as e:
+        raise BagError(path, f"unreadable ({e})") from e
+    except BagError:
+        raise
+    except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
+        raise BagError(path, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e

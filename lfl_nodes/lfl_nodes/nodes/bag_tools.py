@@ -1,0 +1,250 @@
+"""Bag command-line tools and nodes: record, replay, info, and the offline observer.
+
+bag_record   node: writes every lfl topic to a rosbag2 bag (MCAP by default)
+bag_replay   node: publishes a bag's messages into the graph (ROS remapping with -r works)
+bag_info     prints topics, counts, run ids, and steps per policy
+bag_observer runs the observer's Algorithm 1 on a bag directly (no DDS) and writes the checkpoint
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import shutil
+import sys
+import tempfile
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.serialization import deserialize_message
+
+import lfl_msgs.msg
+from lfl_msgs.msg import TrajectoryChunk
+from lfl_nodes.core.algorithm1 import Algorithm1Config
+from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
+from lfl_nodes.core.checkpoint import save_checkpoint
+from lfl_nodes.core.reward_fitting import fit_reward_model
+from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag
+from lfl_nodes.nodes.common import (
+    LATCHED_QOS,
+    PROGRESS_QOS,
+    REWARD_MODEL_TOPIC,
+    TRAJECTORY_QOS,
+    TRAJECTORY_TOPIC,
+    declare_config,
+    spin_node,
+)
+from lfl_nodes.nodes.conversions import chunk_to_trajectory
+
+
+def _qos(topic: str):
+    return {TRAJECTORY_TOPIC: TRAJECTORY_QOS, REWARD_MODEL_TOPIC: LATCHED_QOS}.get(topic, PROGRESS_QOS)
+
+
+def _msg_class(msgtype: str):
+    return getattr(lfl_msgs.msg, msgtype.rsplit("/", 1)[-1])
+
+
+# ---- recorder -------------------------------------------------------------------------------
+@dataclass
+class RecorderConfig:
+    output: str = "out/bag"  # the bag directory (must not exist)
+    storage: str = "mcap"  # mcap | sqlite3
+
+
+class BagRecorder(Node):
+    """Raw subscriptions (the CDR bytes go into the bag untouched) on every lfl topic."""
+
+    def __init__(self, **node_kwargs):
+        super().__init__("bag_record", **node_kwargs)
+        self.cfg = declare_config(self, RecorderConfig)
+        self.writer = BagWriter(self.cfg.output, self.cfg.storage)
+        self.counts: Counter[str] = Counter()
+        for topic, msgtype in LFL_TOPICS.items():
+            self.create_subscription(_msg_class(msgtype), topic, lambda raw, t=topic: self._write(t, raw), _qos(topic),
+                                     raw=True)  # fmt: skip
+        self.create_timer(5.0, self._report)
+        self.get_logger().info(f"recording {sorted(LFL_TOPICS)} to {self.cfg.output} ({self.cfg.storage})")
+
+    def _write(self, topic: str, raw: bytes) -> None:
+        self.writer.write(topic, self.get_clock().now().nanoseconds, raw)
+        self.counts[topic] += 1
+
+    def _report(self) -> None:
+        self.get_logger().info(f"recorded {dict(self.counts)}")
+
+    def close(self) -> None:
+        self.writer.close()
+        self.get_logger().info(f"closed {self.cfg.output}: {dict(self.counts)}")
+
+
+def record_main(args=None):
+    raise SystemExit(spin_node(BagRecorder, args))
+
+
+# ---- replay ---------------------------------------------------------------------------------
+@dataclass
+class ReplayConfig:
+    bag: str = ""
+    rate: float = 0.0  # 0 = as fast as the subscribers take it; 1.0 = recorded timing
+    start_policy: int = 0  # replay TrajectoryChunks from this policy index ...
+    stop_policy: int = -1  # ... up to and including this one (-1 = to the end)
+    wait_for_subscribers: int = 1  # trajectory subscribers to wait for before starting
+    exit_when_done: bool = True
+
+
+class BagReplay(Node):
+    def __init__(self, **node_kwargs):
+        super().__init__("bag_replay", **node_kwargs)
+        self.cfg = declare_config(self, ReplayConfig)
+        if not self.cfg.bag:
+            raise ValueError("parameter 'bag' is required")
+        self.messages = list(read_bag(self.cfg.bag))  # raises BagError with the file and problem
+        self.pubs = {t: self.create_publisher(_msg_class(m), t, _qos(t)) for t, m in LFL_TOPICS.items()}
+        self.i = 0
+        self.sent = 0
+        self.t0 = None
+        self.done = False
+        self.timer = self.create_timer(0.001, self._tick)
+        self.get_logger().info(f"replaying {len(self.messages)} messages from {self.cfg.bag}")
+
+    def _keep(self, m) -> bool:
+        if m.topic != TRAJECTORY_TOPIC:
+            return True
+        k = deserialize_message(m.raw, TrajectoryChunk).policy_index
+        return k >= self.cfg.start_policy and (self.cfg.stop_policy < 0 or k <= self.cfg.stop_policy)
+
+    def _tick(self) -> None:
+        if self.t0 is None:
+            if self.pubs[TRAJECTORY_TOPIC].get_subscription_count() < self.cfg.wait_for_subscribers:
+                return
+            self.t0 = time.monotonic()
+        while self.i < len(self.messages):
+            m = self.messages[self.i]
+            if self.cfg.rate > 0:
+                due = (m.timestamp - self.messages[0].timestamp) / 1e9 / self.cfg.rate
+                if time.monotonic() - self.t0 < due:
+                    return
+            self.i += 1
+            if self._keep(m):
+                self.pubs[m.topic].publish(m.raw)  # bag bytes arrive typed on the other side
+                self.sent += 1
+            if self.cfg.rate > 0:
+                return
+        self.timer.cancel()
+        for pub in self.pubs.values():
+            pub.wait_for_all_acked(Duration(seconds=30))
+        self.get_logger().info(f"replay done: {self.sent} messages")
+        if self.cfg.exit_when_done:
+            self.done = True
+
+
+def replay_main(args=None):
+    raise SystemExit(spin_node(BagReplay, args))
+
+
+# ---- offline tools ---------------------------------------------------------------------------
+def bag_summary(path: str) -> dict:
+    counts: Counter[str] = Counter()
+    runs: Counter[str] = Counter()
+    steps: dict[tuple[str, int], int] = defaultdict(int)
+    for m in read_bag(path):
+        counts[m.topic] += 1
+        if m.topic == TRAJECTORY_TOPIC:
+            c = m.decode(path)
+            runs[c.run_id] += 1
+            steps[(c.run_id, int(c.policy_index))] += int(c.num_steps)
+    return {"topics": dict(counts), "runs": dict(runs), "steps_per_policy": dict(steps)}
+
+
+def info_main(args=None):
+    ap = argparse.ArgumentParser(prog="bag_info", description="Summarise an lfl bag.")
+    ap.add_argument("bag")
+    ns = ap.parse_args(args if args is not None else sys.argv[1:])
+    try:
+        s = bag_summary(ns.bag)
+    except BagError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(f"bag: {ns.bag}")
+    for topic, n in sorted(s["topics"].items()):
+        print(f"  {topic:28s} {n:8d} messages  ({LFL_TOPICS.get(topic, '?')})")
+    for run, n in s["runs"].items():
+        pols = sorted(k for r, k in s["steps_per_policy"] if r == run)
+        total = sum(v for (r, _), v in s["steps_per_policy"].items() if r == run)
+        print(f"  run {run}: {n} chunks, policies {pols[0]}..{pols[-1]} ({len(pols)}), {total} steps")
+        for k in pols:
+            print(f"    policy {k:4d}: {s['steps_per_policy'][(run, k)]} steps")
+
+
+def offline_observer(
+    bag: str,
+    out: str,
+    run_id: str = "",
+    env_index: int = -1,
+    window: int = 0,
+    env_id: str = "",
+    tabular: TabularAlgorithm1Config | None = None,
+    neural: Algorithm1Config | None = None,
+) -> Path:
+    """Algorithm 1 on a bag's trajectory chunks, validated exactly as the live observer does.
+    Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error."""
+    out_dir = Path(out)
+    if out_dir.exists():
+        raise BagError(out, "output directory exists")
+    buffer = TrajectoryBuffer(run_id, env_index)
+    rejected = 0
+    for m in read_bag(bag, [TRAJECTORY_TOPIC]):
+        msg = m.decode(bag)
+        try:
+            buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
+        except (TrajectoryError, ChunkRejected) as e:
+            rejected += 1
+            print(f"dropped chunk: {e}", file=sys.stderr)
+    trajectories = buffer.trajectories(window)
+    if len(trajectories) < 2:
+        raise BagError(bag, f"needs complete trajectories of at least 2 policies, found {len(trajectories)}")
+    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural)
+    header.version = 1
+    tmp = Path(tempfile.mkdtemp(prefix=".bag_observer.", dir=out_dir.parent if out_dir.parent.exists() else None))
+    try:
+        save_checkpoint(tmp / "checkpoints", header, weights, policy)
+        shutil.move(str(tmp), str(out_dir))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out_dir / "checkpoints" / "reward_v0001.json"
+
+
+def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> None:
+    for f in dataclasses.fields(cls):
+        default = f.default
+        kind = type(default) if not isinstance(default, bool) else (lambda s: s.lower() in ("1", "true", "yes"))
+        ap.add_argument(f"--{prefix}{f.name.replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind, default=default)
+
+
+def observer_main(args=None):
+    ap = argparse.ArgumentParser(prog="bag_observer", description="Run the observer's Algorithm 1 on a bag.")
+    ap.add_argument("bag")
+    ap.add_argument("--out", required=True, help="output directory (must not exist)")
+    ap.add_argument("--run-id", default="")
+    ap.add_argument("--env-index", type=int, default=-1)
+    ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
+    ap.add_argument("--env-id", default="gridworld")
+    _add_dataclass_args(ap, TabularAlgorithm1Config)
+    _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
+    ns = vars(ap.parse_args(args if args is not None else sys.argv[1:]))
+    tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
+    neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
+    try:
+        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
+                                neu)  # fmt: skip
+    except BagError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(f"reward model written: {path}")

@@ -1,0 +1,147 @@
+"""rosbag2 bags: record a live grid-world run, replay it, run the observer offline on it; an
+independent MCAP reader decodes it; bad bags are refused by name with nothing left behind."""
+
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from lfl_nodes.core.checkpoint import latest_checkpoint, load_checkpoint
+from lfl_nodes.nodes.bag_io import BagError, lfl_typestore, read_bag
+from lfl_nodes.nodes.bag_tools import BagRecorder, BagReplay, bag_summary, offline_observer
+from lfl_nodes.nodes.common import TRAJECTORY_TOPIC, overrides
+from lfl_nodes.nodes.learner import LearnerNode
+from lfl_nodes.nodes.observer import ObserverNode
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, request):
+    """A live grid-world run (SPI learner) recorded to MCAP, with the live observer's outputs."""
+    from conftest import InProcessGraph, _next_domain_id
+
+    tmp = tmp_path_factory.mktemp("recorded")
+    g = InProcessGraph(_next_domain_id())
+    try:
+        rec = g.add(BagRecorder(context=g.context, parameter_overrides=overrides(output=str(tmp / "bag"))))
+        obs = g.add(ObserverNode(context=g.context, parameter_overrides=overrides(output_dir=str(tmp / "live"))))
+        learner = g.add(LearnerNode(context=g.context, parameter_overrides=overrides(
+            learner="spi", seed=0, chunk_steps=300, wait_for_subscribers=2)))  # fmt: skip
+        g.wait_for(lambda: learner.done, 60, "learner")
+        g.wait_for(lambda: obs.fitted_on == (0, 1, 2, 3) and obs.future is None, 30, "live fit on all policies")
+        g.wait_for(lambda: rec.counts[TRAJECTORY_TOPIC] == 16, 10, "recorder")  # 4 policies x 4 chunks
+    finally:
+        g.close()
+    return tmp
+
+
+def test_bag_layout_and_summary(recorded):
+    bag = recorded / "bag"
+    assert (bag / "metadata.yaml").exists() and list(bag.glob("*.mcap"))
+    s = bag_summary(str(bag))
+    assert s["topics"][TRAJECTORY_TOPIC] == 16 and s["topics"]["lfl/learner_progress"] == 4
+    assert s["topics"]["lfl/reward_model"] >= 1
+    (run,) = s["runs"]
+    assert {k: v for (r, k), v in s["steps_per_policy"].items()} == {0: 1000, 1: 1000, 2: 1000, 3: 1000}
+    out = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import info_main; info_main()",
+                          str(bag)], capture_output=True, text=True, check=True)  # fmt: skip
+    assert f"run {run}: 16 chunks, policies 0..3 (4), 4000 steps" in out.stdout
+
+
+def test_offline_observer_is_bit_identical_to_live(recorded, tmp_path):
+    header_path = offline_observer(str(recorded / "bag"), str(tmp_path / "offline"), env_id="gridworld")
+    offline, weights, _ = load_checkpoint(header_path)
+    live, live_weights, _ = load_checkpoint(latest_checkpoint(recorded / "live" / "checkpoints"))
+    assert live.policy_indices == offline.policy_indices == [0, 1, 2, 3]
+    assert weights == live_weights and offline.sha256 == live.sha256
+
+
+def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):
+    header_path = offline_observer(str(recorded / "bag"), str(tmp_path / "offline"), env_id="gridworld")
+    offline, _, _ = load_checkpoint(header_path)
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path / "o"))))
+    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(bag=str(recorded / "bag"))))
+    graph.wait_for(lambda: replay.done, 30, "replay")
+    graph.wait_for(lambda: obs.fitted_on == (0, 1, 2, 3) and obs.future is None, 30, "fit on replayed data")
+    replayed, _, _ = load_checkpoint(latest_checkpoint(tmp_path / "o" / "checkpoints"))
+    assert replayed.sha256 == offline.sha256
+
+
+def test_replay_window_by_policy_index(recorded, graph, tmp_path):
+    params = overrides(output_dir=str(tmp_path / "o"), fit_every=0)
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=params))
+    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(
+        bag=str(recorded / "bag"), start_policy=1, stop_policy=2)))  # fmt: skip
+    graph.wait_for(lambda: replay.done, 30, "replay")
+    graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 2], 10, "policies 1 and 2 only")
+
+
+def test_independent_mcap_reader_decodes_everything(recorded):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    bag = recorded / "bag"
+    ours = list(read_bag(bag))
+    (mcap_file,) = bag.glob("*.mcap")
+    with open(mcap_file, "rb") as f:
+        theirs = list(make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+    assert len(theirs) == len(ours)
+    for m, (schema, channel, message, decoded) in zip(ours, theirs, strict=True):
+        assert channel.topic == m.topic and schema.name == m.msgtype and message.log_time == m.timestamp
+        mine = m.decode(bag)
+        if m.topic == TRAJECTORY_TOPIC:
+            assert decoded.run_id == mine.run_id and decoded.policy_index == mine.policy_index
+            for f in ("observations", "next_observations", "actions"):
+                assert np.array_equal(np.asarray(getattr(decoded, f), np.float32), getattr(mine, f))
+            assert bytes(decoded.terminated) == mine.terminated.tobytes()
+        else:
+            assert decoded.run_id == mine.run_id
+
+
+def _expect_refusal(bag, tmp_path, problem):
+    out = tmp_path / "out"
+    with pytest.raises(BagError, match=problem) as e:
+        offline_observer(str(bag), str(out))
+    assert str(bag) in str(e.value)
+    assert not out.exists() and not list(tmp_path.glob(".bag_observer*"))  # no partial output
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
+                        str(bag), "--out", str(out)], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode != 0 and str(bag) in r.stderr and not out.exists()
+
+
+def test_truncated_bag_is_refused(recorded, tmp_path):
+    bag = tmp_path / "bag"
+    shutil.copytree(recorded / "bag", bag)
+    (mcap_file,) = bag.glob("*.mcap")
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[: len(data) // 2])
+    _expect_refusal(bag, tmp_path, "truncated|unreadable")
+
+
+def test_bag_without_metadata_is_refused(recorded, tmp_path):
+    bag = tmp_path / "bag"
+    shutil.copytree(recorded / "bag", bag)
+    (bag / "metadata.yaml").unlink()
+    _expect_refusal(bag, tmp_path, "missing metadata.yaml")
+
+
+def test_unknown_message_type_is_refused(tmp_path):
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg("int32 x", "foreign_msgs/msg/Thing"))
+    bag = tmp_path / "bag"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("/thing", "foreign_msgs/msg/Thing", typestore=store)
+        Thing = store.types["foreign_msgs/msg/Thing"]
+        w.write(c, 1, store.serialize_cdr(Thing(x=3), "foreign_msgs/msg/Thing"))
+    _expect_refusal(bag, tmp_path, "unknown message type")
+
+
+def test_message_that_does_not_decode_is_refused(tmp_path):
+    bag = tmp_path / "bag"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection(TRAJECTORY_TOPIC, "lfl_msgs/msg/TrajectoryChunk", typestore=lfl_typestore())
+        w.write(c, 1, b"\x00\x01\x00\x00garbage")
+    _expect_refusal(bag, tmp_path, "does not decode")
