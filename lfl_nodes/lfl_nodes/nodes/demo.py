@@ -145,12 +145,14 @@ def main(argv=None) -> int:
     procs: dict[str, subprocess.Popen] = {}
     specs = {
         "observer": ros_params(env_id=args.env, output_dir=str(out / "observer")),
-        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=1),
+        # Watchers (this process, and the recorder) must match before progress is published:
+        # transient-local history did not always reach late joiners here.
+        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=2 if args.record else 1),
         "learner": ros_params(
             env_id=args.env,
             learner=args.learner,
             seed=args.seed,
-            wait_for_progress_subscribers=1,
+            wait_for_progress_subscribers=2 if args.record else 1,
             wait_for_subscribers=2 if args.record else 1,
         ),
     }
