@@ -39,6 +39,8 @@ class Algorithm1Config:
     learning_rate: float = 1e-3  # Adam, full batches
     entropy_coef: float = 0.01  # lambda of the policy fits
     policy_steps: int = 1000  # the paper's text (its code: 3000)
+    holdout: float = 0.1  # fraction of each D_k held out to stop the policy fits early (0 = off)
+    eval_every: int = 25  # steps between held-out checks
     kl_target: str = "closed_form"  # closed_form | one_sample
     kl_steps: int = 100  # one_sample regression steps
     reward_init_steps: int = 3000
@@ -143,17 +145,41 @@ def _fit(params, loss_fn, steps: int, lr: float) -> float:
 
 
 def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config) -> BatchedGaussian:
-    """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a)."""
-    n, _, d = obs.shape
-    pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
-    denom = mask.sum(1)
+    """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
-    def loss():
+    A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
+    std then collapses far below the learner's), so ``holdout`` of each batch is kept aside and
+    every member keeps the parameters of its best held-out likelihood.
+    """
+    n, B, d = obs.shape
+    pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
+    g = torch.Generator().manual_seed(cfg.seed)
+    held = (torch.rand(n, B, generator=g) < cfg.holdout).float() * mask
+    train_m = mask - held
+    denom, held_denom = train_m.sum(1).clamp(min=1), held.sum(1)
+    best = [p.detach().clone() for p in pol.parameters()]
+    best_nll = torch.full((n,), float("inf"))
+    opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
+    for step in range(cfg.policy_steps + 1):
         lp = pol.log_prob(obs, act)
         assert lp.shape == mask.shape
-        return -((lp * mask).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
-
-    _fit(pol.parameters(), loss, cfg.policy_steps, cfg.learning_rate)
+        if cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == cfg.policy_steps):
+            with torch.no_grad():
+                nll = -(lp * held).sum(1) / held_denom.clamp(min=1)
+                better = (nll < best_nll) & (held_denom > 0)
+                best_nll = torch.where(better, nll, best_nll)
+                for keep, p in zip(best, pol.parameters(), strict=True):
+                    keep[better] = p.detach()[better]
+        if step == cfg.policy_steps:
+            break
+        loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    if cfg.holdout > 0:
+        with torch.no_grad():
+            for keep, p in zip(best, pol.parameters(), strict=True):
+                p.copy_(torch.where(torch.isfinite(best_nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
     return pol
 
 
