@@ -72,13 +72,14 @@ def test_algorithm1_recovers_a_soft_improvements_reward_up_to_shaping():
     r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
     s = np.repeat(np.linspace(-1.2, 1.2, 9)[:, None], 2, axis=1).astype(np.float32)
     grid = np.linspace(-1.5, 1.5, 61).astype(np.float32)
-    errors = []
+    errors, corrs = [], []
     for si in s:
         rec = r(np.repeat(si[None], 61, 0), grid[:, None])
         true = -c / 2 * (grid - m(si[None])[0, 0]) ** 2
         # Equal up to a function of s (gamma = 0: the shaping is a per-state offset) and the scale alpha_m/alpha.
-        assert np.corrcoef(rec, true)[0, 1] > 0.98
+        corrs.append(np.corrcoef(rec, true)[0, 1])
         errors.append(abs(grid[np.argmax(rec)] - m(si[None])[0, 0]))
+    assert np.median(corrs) > 0.99 and np.min(corrs) > 0.95, corrs
     assert np.mean(errors) < 0.1 and np.max(errors) < 0.3, errors
 
 

@@ -49,6 +49,7 @@ class GridLearnerConfig:
     trajectory_length: int = 1000  # (s, a, s') pairs observed per policy
     q_lr: float = 0.5  # qlearning step size (deterministic dynamics tolerate a large one)
     q_passes: int = 3  # qlearning sweeps over each trajectory
+    q_init: float = 0.0  # qlearning initial Q (optimism drives exploration)
     random_points: int = 15  # random: interpolation points between uniform and optimal
     seed: int = 0
 
@@ -87,7 +88,7 @@ def run_learner(world: GridWorld, cfg: GridLearnerConfig) -> Iterator[LearnerSte
             yield step(k, softmax_policy(Q, world.alpha))
             Q = soft_bellman_backup(world.P, world.r, Q, world.alpha, world.gamma)
     elif cfg.learner == "qlearning":
-        Q = np.zeros((S, A))
+        Q = np.full((S, A), cfg.q_init)
         for k in range(K + 1):
             s = step(k, softmax_policy(Q, world.alpha))
             yield s
