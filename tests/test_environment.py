@@ -70,3 +70,15 @@ def test_core_never_imports_rclpy():
 def test_ruff_clean():
     out = subprocess.run(["ruff", "check", "."], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_ros2_run_with_params_file_and_overrides(processes, tmp_path):
+    params = tmp_path / "p.yaml"
+    params.write_text("learner:\n  ros__parameters:\n    learner: svi\n    improvements: 2\n    seed: 1\n"
+                      "    wait_for_subscribers: 0\n")  # fmt: skip
+    p = processes.start([str(ROOT / "scripts/ros2"), "run", "lfl_nodes", "learner", "--ros-args", "--params-file",
+                         str(params), "-p", "seed:=7", "-p", "trajectory_length:=50"], "learner")  # fmt: skip
+    assert processes.wait(p, timeout=60) == 0, processes.log(p)
+    log = processes.log(p)
+    assert "learner='svi'" in log and "improvements=2" in log and "seed=7" in log and "trajectory_length=50" in log
+    assert "policy 2/2" in log and "done: 3 policies published" in log
