@@ -37,13 +37,19 @@ def overrides(**values) -> list[Parameter]:
     return [Parameter(k, value=v) for k, v in values.items()]
 
 
-def declare_config(node: Node, config_cls, overrides: dict | None = None):
+def declare_config(node: Node, config_cls, overrides: dict | None = None, prefix: str = ""):
     """Declare one ROS parameter per dataclass field (same name, same default) and return the
-    dataclass filled from the parameters, so ``-p key:=value`` and ``--params-file`` map 1:1."""
+    dataclass filled from the parameters, so ``-p key:=value`` and ``--params-file`` map 1:1.
+    A field already declared by another config of the node (env_id, seed) shares its parameter;
+    ``prefix`` keeps two configs with clashing meanings apart (neural_gamma vs gamma)."""
     values = {}
     for f in dataclasses.fields(config_cls):
         default = (overrides or {}).get(f.name, _default_of(f))
-        value = node.declare_parameter(f.name, default).value
+        name = prefix + f.name
+        if node.has_parameter(name):
+            value = node.get_parameter(name).value
+        else:
+            value = node.declare_parameter(name, default).value
         if isinstance(default, float) and isinstance(value, int):
             value = float(value)
         values[f.name] = value

@@ -1,18 +1,22 @@
 """learner node: a learner that improves its policy and publishes, per policy update, the steps
 that policy produced (TrajectoryChunk, no rewards) and its true score (LearnerProgress).
 
-``env_id:=gridworld`` runs one of the four grid-world learners (``learner:=spi|svi|qlearning|random``).
-The learner runs in a worker thread; the executor only publishes what it hands over.
+``env_id:=gridworld`` runs one of the four grid-world learners (``learner:=spi|svi|qlearning|random``);
+a Gymnasium MuJoCo id (``HalfCheetah-v5`` ...) runs the core PPO (all PPOConfig fields are
+parameters) and publishes the recorded env's steps of each policy. The learner runs in a worker
+thread; the executor only publishes what it hands over.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
 import uuid
 from dataclasses import dataclass
 
+import numpy as np
 from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import Header
@@ -21,6 +25,7 @@ from lfl_msgs.msg import LearnerProgress, TrajectoryChunk
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
+from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
@@ -36,7 +41,7 @@ _DONE = object()
 
 @dataclass
 class LearnerNodeConfig:
-    env_id: str = "gridworld"  # gridworld (MuJoCo ids need the PPO learner, issue 4)
+    env_id: str = "gridworld"  # gridworld, or a Gymnasium id for the PPO learner (HalfCheetah-v5, ...)
     chunk_steps: int = 2048  # steps per TrajectoryChunk message
     period_s: float = 0.0  # pause between published policies (0 = as fast as the learner goes)
     wait_for_subscribers: int = 1  # start once this many trajectory subscribers matched
@@ -48,12 +53,18 @@ class LearnerNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("learner", **node_kwargs)
         self.cfg = declare_config(self, LearnerNodeConfig)
-        if self.cfg.env_id != "gridworld":
-            raise ValueError(f"env_id {self.cfg.env_id!r}: only 'gridworld' is available until the PPO learner lands")
-        self.learner_cfg = declare_config(self, GridLearnerConfig)
-        self.learner_cfg.k()  # validates the learner name
-        self.world = make_gridworld()
-        self.run_id = f"{self.cfg.env_id}-{self.learner_cfg.learner}-{uuid.uuid4().hex[:8]}"
+        self.grid = self.cfg.env_id == "gridworld"
+        if self.grid:
+            self.learner_cfg = declare_config(self, GridLearnerConfig)
+            self.learner_cfg.k()  # validates the learner name
+            self.world = make_gridworld()
+            self.total = self.learner_cfg.k() + 1
+            name = self.learner_cfg.learner
+        else:
+            self.learner_cfg = declare_config(self, PPOConfig)
+            self.total = self.learner_cfg.num_updates
+            name = "ppo"
+        self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
         self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
         self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
         self.steps: queue.Queue = queue.Queue(maxsize=4)
@@ -71,7 +82,8 @@ class LearnerNode(Node):
 
     def _learn(self) -> None:
         try:
-            for step in run_learner(self.world, self.learner_cfg):
+            steps = run_learner(self.world, self.learner_cfg) if self.grid else train(self.learner_cfg)
+            for step in steps:
                 while not self.stop.is_set():
                     try:
                         self.steps.put(step, timeout=0.1)
@@ -112,19 +124,24 @@ class LearnerNode(Node):
         stamp = self.get_clock().now().to_msg()
         for m in trajectory_to_chunks(step.trajectory, self.run_id, self.cfg.chunk_steps, stamp):
             self.pub.publish(m)
-        self.env_steps += step.trajectory.num_steps
-        score = grid_score(self.world, step.policy)
+        if self.grid:
+            self.env_steps += step.trajectory.num_steps
+            score, std, episodes = grid_score(self.world, step.policy), 0.0, 0
+        else:  # true returns of the training episodes this policy finished (evaluation only)
+            self.env_steps = step.env_steps
+            r = np.asarray(step.episode_returns)
+            score, std, episodes = (float(r.mean()), float(r.std()), len(r)) if len(r) else (math.nan, 0.0, 0)
         rate = self.env_steps / max(time.monotonic() - self.t0, 1e-9)
         self.progress.publish(LearnerProgress(
             header=Header(stamp=stamp), run_id=self.run_id, env_id=self.cfg.env_id, policy_index=step.policy_index,
-            env_steps=self.env_steps, return_mean=score, return_std=0.0, num_episodes=0, steps_per_second=rate,
+            env_steps=self.env_steps, return_mean=score, return_std=std, num_episodes=episodes, steps_per_second=rate,
         ))  # fmt: skip
         self.published += 1
         self.last_publish = time.monotonic()
-        total = self.learner_cfg.k() + 1
+        total = self.total
         eta = (total - self.published) * (time.monotonic() - self.t0) / self.published
         self.get_logger().info(
-            f"policy {step.policy_index}/{total - 1}: J = {score:.3f}, {step.trajectory.num_steps} steps published "
+            f"policy {step.policy_index}/{total - 1}: score {score:.3f}, {step.trajectory.num_steps} steps published "
             f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
         )
 

@@ -17,6 +17,7 @@ from rclpy.node import Node
 
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
 from lfl_msgs.srv import ObserverStatus, TriggerInference
+from lfl_nodes.core.algorithm1 import Algorithm1Config
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
@@ -61,6 +62,7 @@ class ObserverNode(Node):
         super().__init__("observer", **node_kwargs)
         self.cfg = declare_config(self, ObserverNodeConfig)
         self.alg_cfg = declare_config(self, TabularAlgorithm1Config)
+        self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index)
@@ -162,10 +164,7 @@ class ObserverNode(Node):
         return True
 
     def _fit(self, trajectories, cfg, run_id):
-        if trajectories[0].num_states <= 0:
-            raise NotImplementedError("continuous (MuJoCo) trajectories: the node does not wire the neural "
-                                      "Algorithm 1 yet (the core and the bag observer do)")  # fmt: skip
-        return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg)
+        return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg)
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():

@@ -6,21 +6,31 @@ baseline (the cloned last observed policy) beside it.
 
 Grid world: the observer's policy is the soft-optimal policy of the recovered reward under the
 true dynamics (alpha = 0.3), as in the paper; it takes milliseconds, so it runs in the callback.
+MuJoCo: PPO on the recovered reward (all PPOConfig fields are parameters; 30 updates by default)
+from the cloned last observed policy, in a worker thread; a newer model swaps the reward in place.
+ObserverProgress then carries true-return evaluations on fixed seeds every ``eval_every`` updates.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import queue
+import threading
+from dataclasses import dataclass, replace
 
+import gymnasium as gym
 import numpy as np
+import torch
 from rclpy.node import Node
 from std_msgs.msg import Header
 
 from lfl_msgs.msg import ObserverProgress, RewardModel
+from lfl_nodes.core.algorithm1 import RewardFunction
 from lfl_nodes.core.checkpoint import CheckpointError
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
+from lfl_nodes.core.observer import SwappableReward
+from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,
@@ -37,15 +47,29 @@ class ObserverPolicyConfig:
     env_id: str = "gridworld"  # the environment the observer acts in
     run_id: str = ""  # only use models fitted on this learner run ("" = any)
     wait_for_progress_subscribers: int = 0  # act once this many ObserverProgress subscribers matched
+    eval_every: int = 5  # MuJoCo: evaluate the true return every N updates (and after the last)
+    eval_episodes: int = 10
+    eval_seed: int = 10_000
+    exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
 
 class ObserverPolicyNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("observer_policy", **node_kwargs)
         self.cfg = declare_config(self, ObserverPolicyConfig)
-        if self.cfg.env_id != "gridworld":
-            raise ValueError(f"env_id {self.cfg.env_id!r}: only 'gridworld' is available until the observer PPO lands")
-        self.world = make_gridworld()
+        self.grid = self.cfg.env_id == "gridworld"
+        if self.grid:
+            self.world = make_gridworld()
+        else:
+            self.ppo_cfg = declare_config(self, PPOConfig, overrides={"num_updates": 30})
+            probe = gym.make(self.cfg.env_id)
+            self.dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+            probe.close()
+            self.reward: SwappableReward | None = None
+            self.updates: queue.Queue = queue.Queue()
+            self.stop = threading.Event()
+            self.thread: threading.Thread | None = None
+            self.done = False
         self.version = 0
         self.policy: np.ndarray | None = None
         self.history: list[ObserverProgress] = []
@@ -67,6 +91,8 @@ class ObserverPolicyNode(Node):
             return
         while self.pending:
             self.on_model(self.pending.pop(0))
+        if not self.grid:
+            self._drain_training()
 
     def on_model(self, msg: RewardModel) -> None:
         if self.cfg.run_id and msg.run_id != self.cfg.run_id:
@@ -77,6 +103,8 @@ class ObserverPolicyNode(Node):
             header, tensors, policy = msg_to_reward_model(msg)
         except CheckpointError as e:
             return self._refuse(msg, str(e))
+        if not self.grid:
+            return self._on_continuous_model(msg, header, tensors, policy)
         S, A = self.world.num_states, self.world.num_actions
         arch = header.architecture
         if arch.get("kind") != "tabular" or (arch.get("num_states"), arch.get("num_actions")) != (S, A):
@@ -102,6 +130,78 @@ class ObserverPolicyNode(Node):
             f"reward model v{header.version} (policies {header.policy_indices[0]}..{header.policy_indices[-1]}): "
             f"observer J = {score:.3f}, behaviour cloning J = {bc_score:.3f}"
         )
+
+    # ---- MuJoCo ----------------------------------------------------------------------------
+    def _on_continuous_model(self, msg, header, tensors, policy) -> None:
+        arch = header.architecture
+        if arch.get("kind") != "gaussian_log_density" or (arch.get("obs_dim"), arch.get("act_dim")) != self.dims:
+            return self._refuse(msg, f"architecture {arch} does not fit {self.cfg.env_id} (obs, act) = {self.dims}")
+        try:
+            fn = RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean,
+                                header.obs_var, header.obs_count)  # fmt: skip
+        except (RuntimeError, KeyError, ValueError) as e:
+            return self._refuse(msg, f"reward tensors do not load ({e})")
+        self.version = header.version
+        self.num_policies = len(header.policy_indices)
+        if self.reward is not None:
+            self.reward.swap(fn, header.version)
+            self.get_logger().info(f"switched to reward model v{header.version}")
+            return
+        if not policy:
+            return self._refuse(msg, "no cloned policy to start from")
+        self.reward = SwappableReward(fn, header.version)
+        self.run_id = header.run_id
+        actor = {k: torch.as_tensor(v) for k, v in policy.items()}
+        stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
+        self.thread = threading.Thread(target=self._train, args=(actor, stats), name="observer_ppo", daemon=True)
+        self.thread.start()
+        self.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
+
+    def _evaluate(self, actor, stats) -> tuple[float, float]:
+        c = self.ppo_cfg
+        return evaluate(actor, stats, c.env_id, self.cfg.eval_episodes, self.cfg.eval_seed, c.hidden, c.clip_obs)
+
+    def _train(self, actor, stats) -> None:
+        try:
+            bc = self._evaluate(actor, stats)[0]
+            cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1)
+            for u in train(cfg, reward_fn=self.reward, init_actor=actor, obs_stats=stats):
+                if self.stop.is_set():
+                    return
+                k = u.policy_index + 1
+                last = k == cfg.num_updates
+                if last or (self.cfg.eval_every > 0 and k % self.cfg.eval_every == 0):
+                    self.updates.put((k, u.env_steps, *self._evaluate(u.after.actor, stats), bc, self.reward.version))
+                else:
+                    self.get_logger().info(f"observer update {k}/{cfg.num_updates}: {u.steps_per_second:.0f} steps/s")
+        except Exception as e:  # reported on the executor thread
+            self.updates.put(e)
+        self.updates.put(None)
+
+    def _drain_training(self) -> None:
+        while not self.updates.empty():
+            item = self.updates.get()
+            if item is None:
+                self.get_logger().info("observer training done")
+                self.done = self.cfg.exit_when_done
+                continue
+            if isinstance(item, Exception):
+                self.get_logger().error(f"observer training failed: {item}")
+                continue
+            k, steps, mean, std, bc, version = item
+            p = ObserverProgress(
+                header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id, reward_model_version=version,
+                reward_model_num_policies=self.num_policies, update_index=k, env_steps=steps, return_mean=mean,
+                return_std=std, num_episodes=self.cfg.eval_episodes, bc_return_mean=bc,
+            )  # fmt: skip
+            self.history.append(p)
+            self.progress.publish(p)
+            self.get_logger().info(f"observer update {k}: true return {mean:.1f} +- {std:.1f} (BC {bc:.1f})")
+
+    def close(self) -> None:
+        if not self.grid and self.thread is not None:
+            self.stop.set()
+            self.thread.join(timeout=30)
 
 
 def main(args=None):

@@ -1,0 +1,35 @@
+"""MuJoCo pipeline across three OS processes on a tiny config: chunks flow, a RewardModel arrives,
+the observer policy trains PPO on it and publishes progress, and every process exits 0."""
+
+import signal
+
+from conftest import ROOT
+
+ENV = "InvertedPendulum-v5"
+
+
+def ros2_run(processes, exe, *params):
+    argv = [str(ROOT / "scripts/ros2"), "run", "lfl_nodes", exe, "--ros-args"]
+    for p in params:
+        argv += ["-p", p]
+    return processes.start(argv, exe)
+
+
+def test_mujoco_pipeline_cross_process(processes, tmp_path):
+    tiny_alg1 = ["neural_policy_steps:=30", "neural_reward_init_steps:=30", "neural_consistency_steps:=30"]
+    observer = ros2_run(processes, "observer", f"env_id:={ENV}", f"output_dir:={tmp_path / 'obs'}", *tiny_alg1)
+    policy = ros2_run(processes, "observer_policy", f"env_id:={ENV}", "num_envs:=2", "num_steps:=128",
+                      "num_minibatches:=2", "num_updates:=2", "eval_every:=1", "eval_episodes:=2",
+                      "exit_when_done:=true")  # fmt: skip
+    learner = ros2_run(processes, "learner", f"env_id:={ENV}", "num_envs:=2", "num_steps:=256", "num_minibatches:=2",
+                       "num_updates:=3")  # fmt: skip
+    assert processes.wait(learner, timeout=240) == 0, processes.log(learner)
+    assert processes.wait(policy, timeout=240) == 0, processes.log(policy) + processes.log(observer)
+    observer.send_signal(signal.SIGINT)
+    assert processes.wait(observer, timeout=60) == 0, processes.log(observer)
+    lg, ob, po = processes.log(learner), processes.log(observer), processes.log(policy)
+    assert "policy 2/2" in lg and "done: 3 policies published" in lg
+    assert "policy 2 complete (256 steps)" in ob and "reward model v1" in ob and "dropped" not in ob
+    assert "training PPO on reward model v" in po
+    assert "observer update 1: true return" in po and "observer update 2: true return" in po
+    assert list((tmp_path / "obs" / "checkpoints").glob("reward_v*_policy.safetensors"))
