@@ -44,3 +44,14 @@ def test_demo_gridworld_record(processes, tmp_path):
     assert (bag / "metadata.yaml").exists() and len(list(bag.glob("*.mcap"))) == 1
     topics = bag_summary(str(bag))["topics"]
     assert set(topics) == set(LFL_TOPICS) and topics["lfl/trajectory"] == 4
+
+
+def test_demo_mujoco_tiny_processes(processes, tmp_path):
+    out = tmp_path / "demo"
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "InvertedPendulum-v5", "--size", "tiny",
+                         "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
+    assert processes.wait(p, timeout=300) == 0, processes.log(p)
+    results = json.loads((out / "results.json").read_text())
+    assert KEYS <= set(results) and results["env"] == "InvertedPendulum-v5" and results["learner"] == "ppo"
+    assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
+    assert (out / "curves.png").exists() and list((out / "observer" / "checkpoints").glob("reward_v0001*"))

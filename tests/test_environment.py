@@ -81,4 +81,4 @@ def test_ros2_run_with_params_file_and_overrides(processes, tmp_path):
     assert processes.wait(p, timeout=60) == 0, processes.log(p)
     log = processes.log(p)
     assert "learner='svi'" in log and "improvements=2" in log and "seed=7" in log and "trajectory_length=50" in log
-    assert "policy 2/2" in log and "done: 3 policies published" in log
+    assert "policy 2 (3/3)" in log and "done: 3 policies published" in log

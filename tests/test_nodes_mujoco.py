@@ -28,7 +28,7 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     observer.send_signal(signal.SIGINT)
     assert processes.wait(observer, timeout=60) == 0, processes.log(observer)
     lg, ob, po = processes.log(learner), processes.log(observer), processes.log(policy)
-    assert "policy 2/2" in lg and "done: 3 policies published" in lg
+    assert "policy 2 (3/3)" in lg and "done: 3 policies published" in lg
     assert "policy 2 complete (256 steps)" in ob and "reward model v1" in ob and "dropped" not in ob
     assert "training PPO on reward model v" in po
     assert "observer update 1: true return" in po and "observer update 2: true return" in po

@@ -30,6 +30,16 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
 )
 
+# MuJoCo demo sizes. small: HalfCheetah-sized run in minutes here (8 envs, the paper's observed
+# updates 30..40, observer 15 updates); tiny: seconds, for tests.
+MUJOCO_SIZES = {
+    "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "learner_updates": 41, "publish_from": 30,
+              "observer_updates": 15, "eval_episodes": 10, "alg1": {}},
+    "tiny": {"ppo": {"num_envs": 2, "num_steps": 256, "num_minibatches": 2}, "learner_updates": 3, "publish_from": 1,
+             "observer_updates": 2, "eval_episodes": 2,
+             "alg1": {"neural_policy_steps": 30, "neural_reward_init_steps": 30, "neural_consistency_steps": 30}},
+}  # fmt: skip
+
 
 def executable(name: str) -> str:
     for prefix in os.environ.get("AMENT_PREFIX_PATH", "").split(":"):
@@ -72,14 +82,15 @@ class Watcher:
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
-    def final_progress(self) -> ObserverProgress | None:
-        """The observer's progress on a model fitted on every observed learner policy."""
+    def final_progress(self, min_update: int = 0) -> ObserverProgress | None:
+        """The observer's progress on a model fitted on every observed learner policy (and, for
+        MuJoCo, after at least ``min_update`` of its own PPO updates)."""
         if not self.learner:
             return None
         last_policy = max(self.learner)
         for p in reversed(self.observer):
             model = self.models.get(p.reward_model_version)
-            if model is not None and last_policy in model.policy_indices:
+            if model is not None and last_policy in model.policy_indices and p.update_index >= min_update:
                 return p
         return None
 
@@ -88,7 +99,7 @@ class Watcher:
         self.node.destroy_node()
 
 
-def plot_curves(w: Watcher, path: Path, title: str) -> None:
+def plot_curves(w: Watcher, path: Path, title: str, grid: bool = True) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -100,7 +111,7 @@ def plot_curves(w: Watcher, path: Path, title: str) -> None:
     a.set_xlabel("learner policy index (observed updates)")
     a.set_ylabel("true score")
     a.set_title("learner")
-    xs = [p.reward_model_num_policies for p in w.observer]
+    xs = [p.reward_model_num_policies if grid else p.update_index for p in w.observer]
     ys = [p.return_mean for p in w.observer]
     bc = [p.bc_return_mean for p in w.observer]
     b.plot(xs, ys, "s-", color="C1", label="observer (LfL)")
@@ -108,7 +119,7 @@ def plot_curves(w: Watcher, path: Path, title: str) -> None:
     if ks:
         for ax in (a, b):
             ax.axhline(w.learner[ks[-1]].return_mean, color="C0", ls=":", label="learner, last observed")
-    b.set_xlabel("learner policies the reward model was fitted on")
+    b.set_xlabel("learner policies the reward model was fitted on" if grid else "observer PPO updates")
     b.set_title("observer")
     for ax in (a, b):
         ax.legend(fontsize=8, loc="best")
@@ -120,7 +131,8 @@ def plot_curves(w: Watcher, path: Path, title: str) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="gridworld", help="environment (gridworld; MuJoCo ids need issue 4)")
+    ap.add_argument("--env", default="gridworld", help="gridworld, or a Gymnasium MuJoCo id (HalfCheetah-v5, ...)")
+    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="small", help="MuJoCo run size")
     ap.add_argument("--learner", default="spi", help="grid-world learner: spi | svi | qlearning | random")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
@@ -128,9 +140,6 @@ def main(argv=None) -> int:
     ap.add_argument("--record", default="", help="also record every lfl topic to this rosbag2 (MCAP) directory")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    if args.env != "gridworld":
-        print(f"error: --env {args.env}: only gridworld is available until the MuJoCo learner lands", file=sys.stderr)
-        return 2
     out = Path(args.out)
     if (out / "observer").exists():
         print(f"error: {out / 'observer'} exists; choose a new --out (the observer would resume it)", file=sys.stderr)
@@ -143,17 +152,42 @@ def main(argv=None) -> int:
     rclpy.init()
     watcher = Watcher()
     procs: dict[str, subprocess.Popen] = {}
+    grid = args.env == "gridworld"
+    m = MUJOCO_SIZES[args.size]
+    published = m["learner_updates"] - m["publish_from"]
     specs = {
-        "observer": ros_params(env_id=args.env, output_dir=str(out / "observer")),
+        "observer": ros_params(env_id=args.env, output_dir=str(out / "observer"))
+        + ([] if grid else ros_params(fit_every=published, window=published, **m["alg1"])),
         # Watchers (this process, and the recorder) must match before progress is published:
         # transient-local history did not always reach late joiners here.
-        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=2 if args.record else 1),
+        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=2 if args.record else 1)
+        + (
+            []
+            if grid
+            else ros_params(
+                num_updates=m["observer_updates"],
+                eval_every=5,
+                eval_episodes=m["eval_episodes"],
+                seed=args.seed + 1,
+                **m["ppo"],
+            )
+        ),
         "learner": ros_params(
             env_id=args.env,
             learner=args.learner,
             seed=args.seed,
             wait_for_progress_subscribers=2 if args.record else 1,
             wait_for_subscribers=2 if args.record else 1,
+        )
+        + (
+            []
+            if grid
+            else ros_params(
+                num_updates=m["learner_updates"],
+                publish_from=m["publish_from"],
+                eval_episodes=m["eval_episodes"],
+                **m["ppo"],
+            )
         ),
     }
     if args.record:
@@ -173,7 +207,7 @@ def main(argv=None) -> int:
                 p = watcher.learner[k]
                 print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
                 shown.add(k)
-            done = watcher.final_progress()
+            done = watcher.final_progress(0 if grid else m["observer_updates"])
             learner_exited = procs["learner"].poll() is not None
             if learner_exited and procs["learner"].returncode != 0:
                 print(f"error: learner exited with {procs['learner'].returncode}, see its log", file=sys.stderr)
@@ -219,13 +253,13 @@ def main(argv=None) -> int:
         rclpy.shutdown()
         return code
 
-    final = watcher.final_progress()
+    final = watcher.final_progress(0 if grid else m["observer_updates"])
     ks = sorted(watcher.learner)
     first, last = watcher.learner[ks[0]].return_mean, watcher.learner[ks[-1]].return_mean
     wall = time.monotonic() - t0
     results = {
         "env": args.env,
-        "learner": args.learner,
+        "learner": args.learner if grid else "ppo",
         "learner_first": first,
         "learner_last": last,
         "observer": final.return_mean,
@@ -238,7 +272,7 @@ def main(argv=None) -> int:
         "wall_seconds": wall,
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner} learner)")
+    plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner if grid else 'PPO'} learner)", grid)
     rclpy.shutdown()
     rows = [("learner, first observed policy", first), ("learner, last observed policy", last),
             ("observer (LfL)", final.return_mean), ("behaviour cloning", final.bc_return_mean)]  # fmt: skip

@@ -25,7 +25,7 @@ from lfl_msgs.msg import LearnerProgress, TrajectoryChunk
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
-from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
@@ -47,6 +47,9 @@ class LearnerNodeConfig:
     wait_for_subscribers: int = 1  # start once this many trajectory subscribers matched
     wait_for_progress_subscribers: int = 0  # ... and this many LearnerProgress subscribers
     exit_when_done: bool = True
+    publish_from: int = 0  # MuJoCo: publish policies from this index on (the paper observes 30..40)
+    eval_episodes: int = 0  # MuJoCo: score each published policy on this many fixed-seed episodes
+    eval_seed: int = 10_000  # (0 episodes: LearnerProgress carries the training episodes' returns)
 
 
 class LearnerNode(Node):
@@ -62,7 +65,7 @@ class LearnerNode(Node):
             name = self.learner_cfg.learner
         else:
             self.learner_cfg = declare_config(self, PPOConfig)
-            self.total = self.learner_cfg.num_updates
+            self.total = self.learner_cfg.num_updates - self.cfg.publish_from
             name = "ppo"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
         self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
@@ -84,6 +87,10 @@ class LearnerNode(Node):
         try:
             steps = run_learner(self.world, self.learner_cfg) if self.grid else train(self.learner_cfg)
             for step in steps:
+                if not self.grid:
+                    if step.policy_index < self.cfg.publish_from:
+                        continue
+                    step.evaluation = self._evaluate(step) if self.cfg.eval_episodes > 0 else None
                 while not self.stop.is_set():
                     try:
                         self.steps.put(step, timeout=0.1)
@@ -95,6 +102,11 @@ class LearnerNode(Node):
         except Exception as e:  # reported on the executor thread
             self.steps.put(e)
         self.steps.put(_DONE)
+
+    def _evaluate(self, step) -> tuple[float, float]:
+        p, c = step.policy, self.learner_cfg
+        return evaluate(p.actor, (p.obs_mean, p.obs_var, p.obs_count), c.env_id, self.cfg.eval_episodes,
+                        self.cfg.eval_seed, c.hidden, c.clip_obs)  # fmt: skip
 
     def _tick(self) -> None:
         if not self.started:
@@ -127,6 +139,9 @@ class LearnerNode(Node):
         if self.grid:
             self.env_steps += step.trajectory.num_steps
             score, std, episodes = grid_score(self.world, step.policy), 0.0, 0
+        elif step.evaluation is not None:  # fixed-seed evaluation episodes
+            self.env_steps = step.env_steps
+            (score, std), episodes = step.evaluation, self.cfg.eval_episodes
         else:  # true returns of the training episodes this policy finished (evaluation only)
             self.env_steps = step.env_steps
             r = np.asarray(step.episode_returns)
@@ -141,7 +156,8 @@ class LearnerNode(Node):
         total = self.total
         eta = (total - self.published) * (time.monotonic() - self.t0) / self.published
         self.get_logger().info(
-            f"policy {step.policy_index}/{total - 1}: score {score:.3f}, {step.trajectory.num_steps} steps published "
+            f"policy {step.policy_index} ({self.published}/{total}): score {score:.3f}, "
+            f"{step.trajectory.num_steps} steps published "
             f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
         )
 
