@@ -80,11 +80,17 @@ def spin_node(node_factory, args=None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        # Each step is logged so that a shutdown that hangs shows where (seen once under CI load).
+        # (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)
         if node is not None:
+            name = node.get_name()
+            print(f"[lfl] {name}: shutting down", flush=True)
             close = getattr(node, "close", None)
             if close is not None:
                 close()
+            print(f"[lfl] {name}: closed; destroying the node", flush=True)
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        print("[lfl] shutdown complete", flush=True)
     return code

@@ -241,10 +241,15 @@ def main(argv=None) -> int:
                 p.send_signal(signal.SIGINT)
         for name, p in procs.items():
             try:
-                p.wait(timeout=15)
+                p.wait(timeout=30)
             except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+                print(f"warning: {name} did not stop within 30 s of SIGINT; sending SIGTERM", file=sys.stderr)
+                p.terminate()
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
             if code == 0 and p.returncode not in (0, -signal.SIGINT):
                 tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
                 print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
