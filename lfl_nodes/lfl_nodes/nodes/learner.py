@@ -10,6 +10,7 @@ thread; the executor only publishes what it hands over.
 from __future__ import annotations
 
 import math
+import multiprocessing
 import queue
 import threading
 import time
@@ -71,6 +72,17 @@ class LearnerNode(Node):
         self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
         self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
         self.steps: queue.Queue = queue.Queue(maxsize=4)
+        if not self.grid:
+            # PPO runs in a spawned process: in a thread of this process it ran at half speed
+            # (docs/results/ros_overhead.md). The queue only links this node to its own child.
+            ctx = multiprocessing.get_context("spawn")
+            self.steps = ctx.Queue(maxsize=4)
+            self.proc = ctx.Process(
+                target=ppo_worker,
+                name="ppo_learner",
+                daemon=True,
+                args=(self.learner_cfg, self.cfg.publish_from, self.cfg.eval_episodes, self.cfg.eval_seed, self.steps),
+            )
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._learn, name="learner", daemon=True)
         self.started = False
@@ -80,17 +92,12 @@ class LearnerNode(Node):
         self.env_steps = 0
         self.t0 = time.monotonic()
         self.last_publish = 0.0
-        self.timer = self.create_timer(0.01, self._tick)
+        self.timer = self.create_timer(0.01 if self.grid else 0.05, self._tick)  # PPO: a policy every few seconds
         self.get_logger().info(f"run {self.run_id}: {self.learner_cfg}")
 
     def _learn(self) -> None:
         try:
-            steps = run_learner(self.world, self.learner_cfg) if self.grid else train(self.learner_cfg)
-            for step in steps:
-                if not self.grid:
-                    if step.policy_index < self.cfg.publish_from:
-                        continue
-                    step.evaluation = self._evaluate(step) if self.cfg.eval_episodes > 0 else None
+            for step in run_learner(self.world, self.learner_cfg):
                 while not self.stop.is_set():
                     try:
                         self.steps.put(step, timeout=0.1)
@@ -103,11 +110,6 @@ class LearnerNode(Node):
             self.steps.put(e)
         self.steps.put(_DONE)
 
-    def _evaluate(self, step) -> tuple[float, float]:
-        p, c = step.policy, self.learner_cfg
-        return evaluate(p.actor, (p.obs_mean, p.obs_var, p.obs_count), c.env_id, self.cfg.eval_episodes,
-                        self.cfg.eval_seed, c.hidden, c.clip_obs)  # fmt: skip
-
     def _tick(self) -> None:
         if not self.started:
             if (
@@ -117,14 +119,17 @@ class LearnerNode(Node):
                 return  # discovery, no fixed sleep
             self.started = True
             self.t0 = time.monotonic()
-            self.thread.start()
+            if self.grid:
+                self.thread.start()
+            else:
+                self.proc.start()
         if time.monotonic() - self.last_publish < self.cfg.period_s:
             return
         try:
             item = self.steps.get_nowait()
         except queue.Empty:
             return
-        if item is _DONE or isinstance(item, Exception):
+        if item is _DONE or item is None or isinstance(item, Exception):
             if isinstance(item, Exception):
                 self.get_logger().error(f"learner failed: {item}")
                 self.exit_code = 1
@@ -174,6 +179,29 @@ class LearnerNode(Node):
         self.stop.set()
         if self.thread.is_alive():
             self.thread.join(timeout=5)
+        proc = getattr(self, "proc", None)
+        if proc is not None and proc.is_alive():
+            proc.terminate()
+            proc.join(timeout=10)
+
+
+def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed: int, out) -> None:
+    """The PPO learner in a child process: each published update (with its evaluation) goes to
+    ``out``; None marks the end, an exception a failure."""
+    try:
+        for step in train(cfg):
+            if step.policy_index < publish_from:
+                continue
+            p = step.policy
+            step.evaluation = (
+                evaluate(p.actor, (p.obs_mean, p.obs_var, p.obs_count), cfg.env_id, eval_episodes, eval_seed,
+                         cfg.hidden, cfg.clip_obs) if eval_episodes > 0 else None
+            )  # fmt: skip
+            step.after = None  # not needed by the node
+            out.put(step)
+    except Exception as e:
+        out.put(RuntimeError(f"{type(e).__name__}: {e}"))
+    out.put(None)
 
 
 def main(args=None):
