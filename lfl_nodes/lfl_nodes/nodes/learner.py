@@ -197,7 +197,9 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
                 evaluate(p.actor, (p.obs_mean, p.obs_var, p.obs_count), cfg.env_id, eval_episodes, eval_seed,
                          cfg.hidden, cfg.clip_obs) if eval_episodes > 0 else None
             )  # fmt: skip
-            step.after = None  # not needed by the node
+            # Torch tensors would travel as shared-memory handles that die with this process
+            # (FileNotFoundError in the parent): send numpy and plain values only.
+            step.policy = step.after = None
             out.put(step)
     except Exception as e:
         out.put(RuntimeError(f"{type(e).__name__}: {e}"))
