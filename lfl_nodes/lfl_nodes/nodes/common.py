@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import sys
+import threading
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -89,7 +90,15 @@ def spin_node(node_factory, args=None) -> int:
             if close is not None:
                 close()
             print(f"[lfl] {name}: closed; destroying the node", flush=True)
-            node.destroy_node()
+            # In CI the observer once blocked forever in destroy_node (DDS teardown, deaf to SIGTERM).
+            # Everything it owns is already persisted (atomic files), so bound the wait and leave.
+            t = threading.Thread(target=node.destroy_node, daemon=True)
+            t.start()
+            t.join(timeout=10)
+            if t.is_alive():
+                print(f"[lfl] {name}: destroy_node did not return in 10 s; exiting without it", flush=True)
+                sys.stderr.flush()
+                os._exit(code)
         if rclpy.ok():
             rclpy.shutdown()
         print("[lfl] shutdown complete", flush=True)
