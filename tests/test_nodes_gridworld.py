@@ -160,3 +160,12 @@ def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     model_pub.publish(bad)
     graph.wait_for(lambda: policy.refused == 1, 10, "refusal")
     assert policy.version == good.version < 99
+
+
+def test_wrong_parameters_are_refused_with_a_clear_error(graph):
+    with pytest.raises(ValueError, match="learner must be one of"):
+        LearnerNode(context=graph.context, parameter_overrides=overrides(learner="bogus"))
+    with pytest.raises(ValueError, match="parameter 'bag' is required"):
+        from lfl_nodes.nodes.bag_tools import BagReplay
+
+        BagReplay(context=graph.context)
