@@ -145,3 +145,60 @@ def test_message_that_does_not_decode_is_refused(tmp_path):
         c = w.add_connection(TRAJECTORY_TOPIC, "lfl_msgs/msg/TrajectoryChunk", typestore=lfl_typestore())
         w.write(c, 1, b"\x00\x01\x00\x00garbage")
     _expect_refusal(bag, tmp_path, "does not decode")
+
+
+MUJOCO_ENV = "InvertedPendulum-v5"
+TINY_ALG1 = {"policy_steps": 30, "reward_init_steps": 30, "consistency_steps": 30}
+
+
+@pytest.fixture(scope="module")
+def recorded_mujoco(tmp_path_factory):
+    """A small live MuJoCo run (PPO learner node, 3 policies) recorded, with the live neural observer."""
+    from conftest import InProcessGraph, _next_domain_id
+
+    tmp = tmp_path_factory.mktemp("recorded_mujoco")
+    g = InProcessGraph(_next_domain_id())
+    try:
+        rec = g.add(BagRecorder(context=g.context, parameter_overrides=overrides(output=str(tmp / "bag"))))
+        obs = g.add(
+            ObserverNode(
+                context=g.context,
+                parameter_overrides=overrides(
+                    env_id=MUJOCO_ENV, output_dir=str(tmp / "live"), **{f"neural_{k}": v for k, v in TINY_ALG1.items()}
+                ),
+            )
+        )
+        learner = g.add(
+            LearnerNode(
+                context=g.context,
+                parameter_overrides=overrides(
+                    env_id=MUJOCO_ENV,
+                    num_envs=2,
+                    num_steps=256,
+                    num_minibatches=2,
+                    num_updates=3,
+                    wait_for_subscribers=2,
+                ),
+            )
+        )
+        g.wait_for(lambda: learner.done, 240, "learner")
+        g.wait_for(lambda: obs.fitted_on == (0, 1, 2) and obs.future is None, 120, "live fit on all policies")
+        g.wait_for(lambda: rec.counts[TRAJECTORY_TOPIC] == 3, 10, "recorder")
+    finally:
+        g.close()
+    return tmp
+
+
+def test_mujoco_bag_offline_observer_is_bit_identical_to_live(recorded_mujoco, tmp_path):
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+
+    bag = recorded_mujoco / "bag"
+    s = bag_summary(str(bag))
+    assert {k: v for (r, k), v in s["steps_per_policy"].items()} == {0: 256, 1: 256, 2: 256}
+    header_path = offline_observer(str(bag), str(tmp_path / "offline"), env_id=MUJOCO_ENV,
+                                   neural=Algorithm1Config(**TINY_ALG1))  # fmt: skip
+    offline, weights, policy = load_checkpoint(header_path)
+    live, live_weights, live_policy = load_checkpoint(latest_checkpoint(recorded_mujoco / "live" / "checkpoints"))
+    assert live.policy_indices == offline.policy_indices == [0, 1, 2]
+    assert offline.architecture["kind"] == "gaussian_log_density" and offline.architecture["obs_dim"] == 4
+    assert weights == live_weights and policy == live_policy and offline.sha256 == live.sha256

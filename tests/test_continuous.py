@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from lfl_nodes.core.algorithm1 import Algorithm1Config, RewardFunction, fit_policies, fit_reward
+from lfl_nodes.core.algorithm1 import (
+    Algorithm1Config,
+    RewardFunction,
+    _states_and_successors,
+    fit_policies,
+    fit_reward,
+)
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
 from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.core.trajectory import Trajectory
@@ -96,9 +102,27 @@ def test_per_k_policies_are_distinct_fits():
     assert means == sorted(means) and means[2] - means[0] > 1.5
 
 
-def test_reward_model_safetensors_round_trip_is_bit_identical():
+def test_successor_states_are_found_in_the_shared_state_batch():
+    rng = np.random.default_rng(0)
+    obs, nxt = [], []
+    for n, ends in ((50, [9, 30]), (40, [])):
+        o = rng.standard_normal((n + 1, 3)).astype(np.float32)
+        o2 = o[1:].copy()
+        o2[ends] = rng.standard_normal((len(ends), 3))  # episode ends: s' is not the next row's s
+        obs.append(o[:n])
+        nxt.append(o2)
+    states, index = _states_and_successors(obs, nxt)
+    assert states.shape == (2, 50 + 3, 3) and index.shape == (2, 50)  # 50 rows + (2 ends + the last row)
+    for k, o2 in enumerate(nxt):
+        assert torch.equal(states[k][index[k, : len(o2)]], torch.as_tensor(o2))
+
+
+@pytest.mark.parametrize("state_head", [0, 16])
+def test_reward_model_safetensors_round_trip_is_bit_identical(state_head):
     trajs, _, _ = quadratic_bandit(1, n=256)
-    model = fit_reward(trajs, Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20))
+    cfg = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20, state_head=state_head)
+    model = fit_reward(trajs, cfg)
+    assert any(k.startswith("state.") for k in model.reward_state) == bool(state_head)
     tensors = {k: v.numpy() for k, v in model.reward_state.items()}
     data = encode_tensors(tensors)
     back = decode_tensors(data, sha256(data), "model")

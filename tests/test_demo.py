@@ -38,8 +38,8 @@ def test_demo_gridworld_record(processes, tmp_path):
     from lfl_nodes.nodes.bag_tools import bag_summary
 
     bag = tmp_path / "bag"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--out", str(tmp_path / "demo"), "--record",
-                         str(bag), "--timeout", "120"], "demo")  # fmt: skip
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "gridworld", "--out",
+                         str(tmp_path / "demo"), "--record", str(bag), "--timeout", "120"], "demo")  # fmt: skip
     assert processes.wait(p, timeout=180) == 0, processes.log(p)
     assert (bag / "metadata.yaml").exists() and len(list(bag.glob("*.mcap"))) == 1
     topics = bag_summary(str(bag))["topics"]

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lfl_nodes.bench.results import markdown_table, write_results
+from lfl_nodes.core.algorithm1 import Algorithm1Config
 from lfl_nodes.core.lfl_experiment import OBSERVED, PAPER_TABLE3, ExperimentConfig, run_experiment
 from lfl_nodes.core.ppo import PPOConfig
 
@@ -30,6 +31,13 @@ def main(argv=None) -> int:
     ap.add_argument("--env", default="HalfCheetah-v5", choices=sorted(OBSERVED))
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--size", choices=sorted(SIZES), default="paper")
+    ap.add_argument(
+        "--clone-window",
+        type=int,
+        default=0,
+        help="trajectories pooled for the clone / reward init (0 = all; the paper's is 1)",
+    )
+    ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -38,7 +46,9 @@ def main(argv=None) -> int:
     t_all = time.perf_counter()
     for seed in range(args.seeds):
         cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
-                               observed=OBSERVED[args.env], observer_updates=size["observer_updates"])  # fmt: skip
+                               observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
+                               algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
+                                                           state_head=args.state_head))  # fmt: skip
         t0 = time.perf_counter()
         r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
         r["wall_seconds"] = time.perf_counter() - t0
@@ -79,7 +89,9 @@ def main(argv=None) -> int:
 True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {cfg.eval_seed}..), the same
 for every policy. Normalised: 0 = the learner's first observed policy (update {min(cfg.observed)}),
 1 = its last (update {max(cfg.observed)}). Observer: PPO for {cfg.observer_updates} updates on the recovered
-reward from the cloned last policy. BC: the cloned last policy itself.
+reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
+except: the clone / reward initialisation pools the last {args.clone_window or "K + 1 (all)"} observed trajectories
+(the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"}.
 
 {table}
 

@@ -41,12 +41,23 @@ class Algorithm1Config:
     policy_steps: int = 1000  # the paper's text (its code: 3000)
     holdout: float = 0.1  # fraction of each D_k held out to stop the policy fits early (0 = off)
     eval_every: int = 25  # steps between held-out checks
+    patience: int = 10  # stop a fit after this many checks without a better held-out likelihood (0 = never)
     kl_target: str = "closed_form"  # closed_form | one_sample
     kl_steps: int = 100  # one_sample regression steps
     reward_init_steps: int = 3000
+    # Trajectories pooled for pi_phi (the reward initialisation and the cloned policy): the last
+    # clone_window ones, 0 = all K + 1. The paper fits D_K alone (1); on HalfCheetah 2048 noisy pairs
+    # give a clone far below the learner (38 vs 386 true return at paper size), and pooling the 11
+    # consecutive policies' data gives 244: they differ by small PPO steps.
+    clone_window: int = 1
     consistency_steps: int = 1000
     policy_hidden: int = 64  # like the PPO actor
     shaping_hidden: int = 128  # one tanh layer, for psi and rho
+    # Hidden units of a state term c(s) added to r = ln pi_phi(a|s) (0 = the paper's pure
+    # log-density). With a state-independent std, max_a ln pi_phi(a|s) is the same in every
+    # state, so the paper's reward cannot say which states are better; Theorem 2's r_bar can
+    # (its KL term depends on s). c starts at 0, so the initialisation is still ln pi_phi.
+    state_head: int = 0
     clip_obs: float = 10.0
     seed: int = 0
 
@@ -100,9 +111,23 @@ class BatchedGaussian(nn.Module):
         return out
 
 
+class RewardNet(nn.Module):
+    """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members."""
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, state_head: int = 0,
+                 density: BatchedGaussian | None = None):  # fmt: skip
+        super().__init__()
+        self.density = density if density is not None else BatchedGaussian(n, obs_dim, act_dim, hidden)
+        self.state = BatchedMLP(n, [obs_dim, state_head, 1], out_std=0.0) if state_head else None
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        r = self.density.log_prob(obs, act)
+        return r if self.state is None else r + self.state(obs)[..., 0]
+
+
 @dataclass
 class RewardModelResult:
-    reward_state: dict[str, torch.Tensor]  # a BatchedGaussian(1, ...) state dict: r = its log-density
+    reward_state: dict[str, torch.Tensor]  # a RewardNet(1, ...) state dict
     architecture: dict
     cloned_policy: dict[str, torch.Tensor]  # ppo.GaussianActor state dict of the fitted pi_{K+1}
     obs_mean: np.ndarray  # normalisation of the reward model and the cloned policy (pi_{K+1}'s)
@@ -144,7 +169,8 @@ def _fit(params, loss_fn, steps: int, lr: float) -> float:
     return float(loss.detach())
 
 
-def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config) -> BatchedGaussian:
+def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
+                 init: BatchedGaussian | None = None, steps: int | None = None) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
@@ -153,24 +179,33 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     """
     n, B, d = obs.shape
     pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
+    if init is not None:  # every member starts from member 0 of init
+        with torch.no_grad():
+            for p, q in zip(pol.parameters(), init.parameters(), strict=True):
+                p.copy_(q[:1].expand_as(p))
+    steps = cfg.policy_steps if steps is None else steps
     g = torch.Generator().manual_seed(cfg.seed)
     held = (torch.rand(n, B, generator=g) < cfg.holdout).float() * mask
     train_m = mask - held
     denom, held_denom = train_m.sum(1).clamp(min=1), held.sum(1)
     best = [p.detach().clone() for p in pol.parameters()]
     best_nll = torch.full((n,), float("inf"))
+    stale = 0
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
-    for step in range(cfg.policy_steps + 1):
+    for step in range(steps + 1):
         lp = pol.log_prob(obs, act)
         assert lp.shape == mask.shape
-        if cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == cfg.policy_steps):
+        if cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps):
             with torch.no_grad():
                 nll = -(lp * held).sum(1) / held_denom.clamp(min=1)
                 better = (nll < best_nll) & (held_denom > 0)
                 best_nll = torch.where(better, nll, best_nll)
                 for keep, p in zip(best, pol.parameters(), strict=True):
                     keep[better] = p.detach()[better]
-        if step == cfg.policy_steps:
+                stale = 0 if better.any() else stale + 1
+                if cfg.patience and stale >= cfg.patience:
+                    break
+        if step == steps:
             break
         loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
         opt.zero_grad()
@@ -246,15 +281,21 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     target = cfg.alpha_m * (lp_next + cfg.gamma * live * rho_next)
     assert target.shape == (K, mask.shape[1]), target.shape
 
-    # 3. reward initialisation: ln pi_phi fitted on D_K (last normalisation for everything now).
+    # 3. reward initialisation: ln pi_phi fitted on D_K, or on the last clone_window trajectories
+    # (each on its own policy's normalisation, as in step 1); the last normalisation from here on.
     t0 = time.perf_counter()
     s_last, _ = _stack([last.normalize(t.observations, clip) for t in trajectories[:K]])
-    s2_last, _ = _stack([last.normalize(t.next_observations, clip) for t in trajectories[:K]])
-    obs_K = torch.as_tensor(last.normalize(trajectories[-1].observations, clip))[None]
-    act_K = torch.as_tensor(trajectories[-1].actions)[None]
+    # f_k(s') needs no pass of its own where s' is the next row's s (all but the episode ends).
+    s_both, s2_index = _states_and_successors(
+        [last.normalize(t.observations, clip) for t in trajectories[:K]],
+        [last.normalize(t.next_observations, clip) for t in trajectories[:K]],
+    )
+    w = K + 1 if cfg.clone_window <= 0 else min(cfg.clone_window, K + 1)
+    obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
-    reward = fit_policies(obs_K, act_K, torch.ones(obs_K.shape[:2]), init_cfg)
-    cloned = reward.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
+    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg)
+    reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
+    cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0
 
     # 4. consistency with one shaping network per improvement.
@@ -263,12 +304,11 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     acts_K = acts[:K]
     denom = mk.sum(1)
     B = s_last.shape[1]
-    s_both = torch.cat([s_last, s2_last], dim=1)
 
     def consistency():
-        r = reward.log_prob(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
-        f = shaping(s_both)[..., 0]  # one batched pass over s and s'
-        f_s, f_s2 = f[:, :B], f[:, B:]
+        r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
+        f = shaping(s_both)[..., 0]
+        f_s, f_s2 = f[:, :B], f.gather(1, s2_index)
         resid = target - r - f_s + cfg.gamma * live * f_s2
         assert resid.shape == mk.shape, resid.shape
         return ((resid**2 * mk).sum(1) / denom).sum()
@@ -278,7 +318,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     seconds["consistency"] = time.perf_counter() - t0
     arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": cfg.policy_hidden,
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K,
-            "kl_target": cfg.kl_target}  # fmt: skip
+            "kl_target": cfg.kl_target, "state_head": cfg.state_head}  # fmt: skip
     return RewardModelResult(
         reward_state={k: v.detach().clone() for k, v in reward.state_dict().items()},
         architecture=arch,
@@ -290,6 +330,26 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
         losses={"consistency": final / K},
         seconds=seconds,
     )
+
+
+def _states_and_successors(obs: list[np.ndarray], next_obs: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    """(K, B + E, d) states: each trajectory's s, padded to B, then the E successors s' that are
+    not the next row's s; and the (K, B) index of every s' in it."""
+    B = max(o.shape[0] for o in obs)
+    extra = []
+    index = np.zeros((len(obs), B), np.int64)
+    for k, (o, o2) in enumerate(zip(obs, next_obs, strict=True)):
+        n = o.shape[0]
+        reuse = np.zeros(n, bool)
+        reuse[:-1] = (o2[:-1] == o[1:]).all(axis=1)
+        index[k, :n] = np.where(reuse, np.arange(1, n + 1), 0)
+        extra.append(o2[~reuse])
+        index[k, np.flatnonzero(~reuse)] = B + np.arange(int((~reuse).sum()))
+    E = max(e.shape[0] for e in extra)
+    out = np.zeros((len(obs), B + E, obs[0].shape[1]), np.float32)
+    for k, (o, e) in enumerate(zip(obs, extra, strict=True)):
+        out[k, : o.shape[0]], out[k, B : B + e.shape[0]] = o, e
+    return torch.as_tensor(out), torch.as_tensor(index)
 
 
 def _member_slice_mean_std(pols: BatchedGaussian, obs: torch.Tensor, offset: int):
@@ -335,7 +395,7 @@ class RewardFunction:
         a = architecture
         if a.get("kind") != "gaussian_log_density":
             raise ValueError(f"unsupported reward architecture {a.get('kind')!r}")
-        self.net = BatchedGaussian(1, a["obs_dim"], a["act_dim"], a["hidden"])
+        self.net = RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
         self.net.load_state_dict(reward_state)
         self.norm = RunningMeanStd(a["obs_dim"])
         self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
@@ -344,4 +404,4 @@ class RewardFunction:
     def __call__(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray | None = None) -> np.ndarray:
         with torch.no_grad():
             x = torch.as_tensor(self.norm.normalize(obs, self.clip))[None]
-            return self.net.log_prob(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
+            return self.net(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()

@@ -30,11 +30,14 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
 )
 
-# MuJoCo demo sizes. small: HalfCheetah-sized run in minutes here (8 envs, the paper's observed
-# updates 30..40, observer 15 updates); tiny: seconds, for tests.
+# MuJoCo demo sizes. medium (the default): half the paper's batch (16 envs x 2048 steps), the paper's
+# observed updates 30..40, observer 20 updates, about 15 minutes here; small: 8 envs, observer 15
+# updates; tiny: seconds, for tests. The clone pools all observed trajectories (see Algorithm1Config).
 MUJOCO_SIZES = {
+    "medium": {"ppo": {"num_envs": 16, "num_minibatches": 16}, "learner_updates": 41, "publish_from": 30,
+               "observer_updates": 20, "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
     "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "learner_updates": 41, "publish_from": 30,
-              "observer_updates": 15, "eval_episodes": 10, "alg1": {}},
+              "observer_updates": 15, "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
     "tiny": {"ppo": {"num_envs": 2, "num_steps": 256, "num_minibatches": 2}, "learner_updates": 3, "publish_from": 1,
              "observer_updates": 2, "eval_episodes": 2,
              "alg1": {"neural_policy_steps": 30, "neural_reward_init_steps": 30, "neural_consistency_steps": 30}},
@@ -131,8 +134,8 @@ def plot_curves(w: Watcher, path: Path, title: str, grid: bool = True) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="gridworld", help="gridworld, or a Gymnasium MuJoCo id (HalfCheetah-v5, ...)")
-    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="small", help="MuJoCo run size")
+    ap.add_argument("--env", default="HalfCheetah-v5", help="a Gymnasium MuJoCo id, or gridworld (seconds)")
+    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="medium", help="MuJoCo run size")
     ap.add_argument("--learner", default="spi", help="grid-world learner: spi | svi | qlearning | random")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
