@@ -82,3 +82,36 @@ def test_ros2_run_with_params_file_and_overrides(processes, tmp_path):
     log = processes.log(p)
     assert "learner='svi'" in log and "improvements=2" in log and "seed=7" in log and "trajectory_length=50" in log
     assert "policy 2 (3/3)" in log and "done: 3 policies published" in log
+
+
+def test_params_files_name_only_real_parameters():
+    """Every key of every shipped params file is a parameter its node declares (a typo would
+    otherwise be silently ignored by rclpy)."""
+    import dataclasses
+
+    import yaml
+
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.core.gridworld_learners import GridLearnerConfig
+    from lfl_nodes.core.ppo import PPOConfig
+    from lfl_nodes.nodes.learner import LearnerNodeConfig
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+
+    def names(*classes, prefix=""):
+        return {prefix + f.name for c in classes for f in dataclasses.fields(c)}
+
+    declared = {
+        "learner": names(LearnerNodeConfig, GridLearnerConfig, PPOConfig),
+        "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_"),
+        "observer_policy": names(ObserverPolicyConfig, PPOConfig),
+    }
+    files = sorted((ROOT / "lfl_nodes/config").glob("*.yaml"))
+    assert len(files) >= 6
+    for path in files:
+        doc = yaml.safe_load(path.read_text())
+        assert set(doc) == set(declared), path
+        for node, section in doc.items():
+            unknown = set(section["ros__parameters"]) - declared[node]
+            assert not unknown, f"{path.name}: {node} has no parameters {sorted(unknown)}"

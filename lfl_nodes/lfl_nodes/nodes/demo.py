@@ -30,12 +30,13 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
 )
 
-# MuJoCo demo sizes. medium (the default): half the paper's batch (16 envs x 2048 steps), the paper's
-# observed updates 30..40, observer 20 updates, about 15 minutes here; small: 8 envs, observer 15
-# updates; tiny: seconds, for tests. The clone pools all observed trajectories (see Algorithm1Config).
+# MuJoCo demo sizes. demo (the default): the paper's learner (32 envs x 2048 steps, observed updates
+# 30..40 of HalfCheetah) and observer PPO for 20 updates (the paper: 30), about 15 minutes here;
+# small: 8 envs, observer 15 updates (its learner is still too poor for LfL to beat); tiny: seconds,
+# for tests. The clone pools all observed trajectories (Algorithm1Config.clone_window).
 MUJOCO_SIZES = {
-    "medium": {"ppo": {"num_envs": 16, "num_minibatches": 16}, "learner_updates": 41, "publish_from": 30,
-               "observer_updates": 20, "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
+    "demo": {"ppo": {}, "learner_updates": 41, "publish_from": 30, "observer_updates": 20, "eval_episodes": 10,
+             "alg1": {"neural_clone_window": 0}},
     "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "learner_updates": 41, "publish_from": 30,
               "observer_updates": 15, "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
     "tiny": {"ppo": {"num_envs": 2, "num_steps": 256, "num_minibatches": 2}, "learner_updates": 3, "publish_from": 1,
@@ -135,7 +136,7 @@ def plot_curves(w: Watcher, path: Path, title: str, grid: bool = True) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="HalfCheetah-v5", help="a Gymnasium MuJoCo id, or gridworld (seconds)")
-    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="medium", help="MuJoCo run size")
+    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="demo", help="MuJoCo run size")
     ap.add_argument("--learner", default="spi", help="grid-world learner: spi | svi | qlearning | random")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
