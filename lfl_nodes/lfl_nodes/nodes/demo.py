@@ -204,6 +204,9 @@ def main(argv=None) -> int:
                 [executable(name), "--ros-args", *params], stdout=log, stderr=subprocess.STDOUT
             )
             print(f"started {name:16s} pid {procs[name].pid:6d}  log {out / (name + '.log')}", flush=True)
+        if not grid:
+            print(f"the learner trains policies 0..{m['publish_from'] - 1} unobserved (progress in its log), then "
+                  f"publishes {published}; the observer fits once all are in", flush=True)  # fmt: skip
         shown = set()
         while True:
             watcher.spin(0.2)

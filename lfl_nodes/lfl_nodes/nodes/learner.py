@@ -129,6 +129,14 @@ class LearnerNode(Node):
             item = self.steps.get_nowait()
         except queue.Empty:
             return
+        if isinstance(item, UpdateProgress):
+            done = item.policy_index + 1
+            eta = (self.learner_cfg.num_updates - done) * (time.monotonic() - self.t0) / done
+            self.get_logger().info(
+                f"update {done}/{self.learner_cfg.num_updates} (policy {item.policy_index}, not observed): train "
+                f"return {item.train_return:.1f}, {item.steps_per_second:.0f} steps/s, ETA {eta:.0f} s"
+            )
+            return
         if item is _DONE or item is None or isinstance(item, Exception):
             if isinstance(item, Exception):
                 self.get_logger().error(f"learner failed: {item}")
@@ -185,12 +193,25 @@ class LearnerNode(Node):
             proc.join(timeout=10)
 
 
+@dataclass
+class UpdateProgress:
+    """An update before ``publish_from``: logged, not published (picklable, plain values)."""
+
+    policy_index: int
+    env_steps: int
+    steps_per_second: float
+    train_return: float
+
+
 def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed: int, out) -> None:
     """The PPO learner in a child process: each published update (with its evaluation) goes to
     ``out``; None marks the end, an exception a failure."""
     try:
         for step in train(cfg):
             if step.policy_index < publish_from:
+                r = step.episode_returns
+                out.put(UpdateProgress(step.policy_index, step.env_steps, step.steps_per_second,
+                                       float(np.mean(r)) if r else math.nan))  # fmt: skip
                 continue
             p = step.policy
             step.evaluation = (
