@@ -33,3 +33,23 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     assert "training PPO on reward model v" in po
     assert "observer update 1: true return" in po and "observer update 2: true return" in po
     assert list((tmp_path / "obs" / "checkpoints").glob("reward_v*_policy.safetensors"))
+
+
+def test_learner_publishes_every_nth_policy_from_publish_from(graph, tmp_path):
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.learner import LearnerNode
+    from lfl_nodes.nodes.observer import ObserverNode
+
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0)))  # fmt: skip
+    learner = graph.add(
+        LearnerNode(
+            context=graph.context,
+            parameter_overrides=overrides(
+                env_id=ENV, num_envs=2, num_steps=128, num_minibatches=2, num_updates=6, publish_from=1, publish_every=2
+            ),
+        )
+    )
+    graph.wait_for(lambda: learner.done, 240, "learner")
+    assert learner.published == 3
+    graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 3, 5], 30, "policies 1, 3 and 5 only")

@@ -49,6 +49,7 @@ class LearnerNodeConfig:
     wait_for_progress_subscribers: int = 0  # ... and this many LearnerProgress subscribers
     exit_when_done: bool = True
     publish_from: int = 0  # MuJoCo: publish policies from this index on (the paper observes 30..40)
+    publish_every: int = 1  # MuJoCo: ... and every N-th after it (Hopper, Ant: 10..30 every 5)
     eval_episodes: int = 0  # MuJoCo: score each published policy on this many fixed-seed episodes
     eval_seed: int = 10_000  # (0 episodes: LearnerProgress carries the training episodes' returns)
 
@@ -66,7 +67,9 @@ class LearnerNode(Node):
             name = self.learner_cfg.learner
         else:
             self.learner_cfg = declare_config(self, PPOConfig)
-            self.total = self.learner_cfg.num_updates - self.cfg.publish_from
+            if self.cfg.publish_every < 1:
+                raise ValueError(f"publish_every must be >= 1, got {self.cfg.publish_every}")
+            self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
             name = "ppo"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
         self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
@@ -81,7 +84,14 @@ class LearnerNode(Node):
                 target=ppo_worker,
                 name="ppo_learner",
                 daemon=True,
-                args=(self.learner_cfg, self.cfg.publish_from, self.cfg.eval_episodes, self.cfg.eval_seed, self.steps),
+                args=(
+                    self.learner_cfg,
+                    self.cfg.publish_from,
+                    self.cfg.eval_episodes,
+                    self.cfg.eval_seed,
+                    self.steps,
+                    self.cfg.publish_every,
+                ),
             )
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._learn, name="learner", daemon=True)
@@ -195,7 +205,7 @@ class LearnerNode(Node):
 
 @dataclass
 class UpdateProgress:
-    """An update before ``publish_from``: logged, not published (picklable, plain values)."""
+    """An update that is not published: logged (picklable, plain values)."""
 
     policy_index: int
     env_steps: int
@@ -203,12 +213,13 @@ class UpdateProgress:
     train_return: float
 
 
-def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed: int, out) -> None:
+def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed: int, out, publish_every: int = 1
+               ) -> None:  # fmt: skip
     """The PPO learner in a child process: each published update (with its evaluation) goes to
     ``out``; None marks the end, an exception a failure."""
     try:
         for step in train(cfg):
-            if step.policy_index < publish_from:
+            if step.policy_index < publish_from or (step.policy_index - publish_from) % publish_every:
                 r = step.episode_returns
                 out.put(UpdateProgress(step.policy_index, step.env_steps, step.steps_per_second,
                                        float(np.mean(r)) if r else math.nan))  # fmt: skip

@@ -1,0 +1,34 @@
+# Paper sec. 6.2, Table 3, Ant: PPO 32 envs x 2048 steps, observed updates 10..30 every 5, observer PPO
+# for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
+# Not the paper's: neural_clone_window 0 pools the 5 observed trajectories for the clone / reward
+# initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_HalfCheetah-v5.md).
+learner:
+  ros__parameters:
+    env_id: Ant-v5
+    num_envs: 32
+    num_steps: 2048
+    num_updates: 31      # policies 0..30
+    publish_from: 10     # the observer sees policies 10, 15, .., 30 (env 0 of 32: 2048 pairs each)
+    publish_every: 5
+    eval_episodes: 10
+    seed: 0
+observer:
+  ros__parameters:
+    env_id: Ant-v5
+    output_dir: out/observer_ant
+    fit_every: 5         # one fit once all 5 observed policies are in
+    window: 5
+    neural_alpha_m: 0.7
+    neural_gamma: 0.99
+    neural_policy_steps: 1000
+    neural_reward_init_steps: 3000
+    neural_consistency_steps: 1000
+    neural_clone_window: 0
+observer_policy:
+  ros__parameters:
+    env_id: Ant-v5
+    num_envs: 32
+    num_updates: 30
+    eval_every: 5
+    eval_episodes: 10
+    seed: 1
