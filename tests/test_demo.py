@@ -1,6 +1,7 @@
 """scripts/demo's pipeline as separate OS processes (grid world): the output contract holds."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -55,3 +56,27 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert KEYS <= set(results) and results["env"] == "InvertedPendulum-v5" and results["learner"] == "ppo"
     assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
     assert (out / "curves.png").exists() and list((out / "observer" / "checkpoints").glob("reward_v0001*"))
+
+
+def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
+    import re
+    import signal
+    import time
+
+    out = tmp_path / "demo"
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "InvertedPendulum-v5", "--size", "tiny",
+                         "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
+    processes.wait_for_line(p, "started learner", timeout=120)
+    end = time.monotonic() + 120
+    while "run InvertedPendulum" not in (out / "learner.log").read_text():  # mid-run: the learner node is up
+        assert time.monotonic() < end, (out / "learner.log").read_text()
+        time.sleep(0.2)
+    p.send_signal(signal.SIGINT)
+    assert processes.wait(p, timeout=120) == 130, processes.log(p)
+    log = processes.log(p)
+    assert "interrupted: stopping the nodes" in log and "did not stop" not in log
+    pids = [int(x) for x in re.findall(r"pid\s+(\d+)", log)]
+    assert len(pids) == 3
+    for pid in pids:  # reaped by the demo: gone
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)

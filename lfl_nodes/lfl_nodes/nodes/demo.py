@@ -262,7 +262,7 @@ def main(argv=None) -> int:
                 print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
                 code = 1
     if code:
-        rclpy.shutdown()
+        rclpy.try_shutdown()
         return code
 
     final = watcher.final_progress(0 if grid else m["observer_updates"])
@@ -285,7 +285,7 @@ def main(argv=None) -> int:
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner if grid else 'PPO'} learner)", grid)
-    rclpy.shutdown()
+    rclpy.try_shutdown()
     rows = [("learner, first observed policy", first), ("learner, last observed policy", last),
             ("observer (LfL)", final.return_mean), ("behaviour cloning", final.bc_return_mean)]  # fmt: skip
     print(f"\n{'':34s}{'true score':>12s}{'normalised':>12s}")
