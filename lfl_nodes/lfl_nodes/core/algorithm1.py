@@ -169,8 +169,7 @@ def _fit(params, loss_fn, steps: int, lr: float) -> float:
     return float(loss.detach())
 
 
-def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
-                 init: BatchedGaussian | None = None, steps: int | None = None) -> BatchedGaussian:  # fmt: skip
+def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config) -> BatchedGaussian:
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
@@ -179,11 +178,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     """
     n, B, d = obs.shape
     pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
-    if init is not None:  # every member starts from member 0 of init
-        with torch.no_grad():
-            for p, q in zip(pol.parameters(), init.parameters(), strict=True):
-                p.copy_(q[:1].expand_as(p))
-    steps = cfg.policy_steps if steps is None else steps
+    steps = cfg.policy_steps
     g = torch.Generator().manual_seed(cfg.seed)
     held = (torch.rand(n, B, generator=g) < cfg.holdout).float() * mask
     train_m = mask - held
