@@ -202,3 +202,53 @@ def test_mujoco_bag_offline_observer_is_bit_identical_to_live(recorded_mujoco, t
     assert live.policy_indices == offline.policy_indices == [0, 1, 2]
     assert offline.architecture["kind"] == "gaussian_log_density" and offline.architecture["obs_dim"] == 4
     assert weights == live_weights and policy == live_policy and offline.sha256 == live.sha256
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_killed_recorder_bag_is_recovered(recorded, graph, processes, tmp_path, storage):
+    """SIGKILL skips close(): no metadata.yaml, no MCAP summary, no sqlite commit. What the recorder
+    flushed before the kill comes back with bag_recover, and gives the same reward model."""
+    from lfl_nodes.nodes.bag_io import recover_bag
+
+    bag = tmp_path / "killed"
+    rec = processes.start([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
+                           "--ros-args", "-p", f"output:={bag}", "-p", f"storage:={storage}",
+                           "-p", "flush_period:=0.2"], "bag_record")  # fmt: skip
+    processes.wait_for_line(rec, "recording")
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        learner="spi", seed=0, chunk_steps=300, wait_for_subscribers=1)))  # fmt: skip
+    graph.wait_for(lambda: learner.done, 60, "learner")
+
+    def flushed() -> bool:  # everything published has reached the disk
+        probe = tmp_path / "probe"
+        shutil.rmtree(probe, ignore_errors=True)
+        recover_bag(bag, probe, storage)
+        return sum(m.topic == TRAJECTORY_TOPIC for m in read_bag(probe)) == 16
+
+    graph.wait_for(flushed, 30, "recorder flushed 16 trajectory chunks")
+    rec.kill()
+    rec.wait()
+    assert not (bag / "metadata.yaml").exists()
+    with pytest.raises(BagError, match="bag_recover"):
+        list(read_bag(bag))
+
+    out = tmp_path / "recovered"
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import recover_main; recover_main()",
+                        str(bag), "--out", str(out), "--storage", storage], capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    s = bag_summary(str(out))
+    assert s["topics"][TRAJECTORY_TOPIC] == 16 and s["topics"]["lfl/learner_progress"] == 4
+    _, weights, _ = load_checkpoint(offline_observer(str(out), str(tmp_path / "o1"), env_id="gridworld"))
+    _, reference, _ = load_checkpoint(offline_observer(str(recorded / "bag"), str(tmp_path / "o2"), env_id="gridworld"))
+    assert weights == reference
+    with pytest.raises(BagError, match="output exists"):  # never overwrites
+        recover_bag(bag, out, storage)
+
+
+def test_recover_refuses_a_directory_without_storage(tmp_path):
+    from lfl_nodes.nodes.bag_io import recover_bag
+
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(BagError, match="no storage file") as e:
+        recover_bag(tmp_path / "empty", tmp_path / "out")
+    assert str(tmp_path / "empty") in str(e.value) and not (tmp_path / "out").exists()

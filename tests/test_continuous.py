@@ -136,6 +136,22 @@ def test_reward_model_safetensors_round_trip_is_bit_identical(state_head):
     assert np.array_equal(r1(s, a), r2(s, a))
 
 
+def test_absorbing_state_reward_is_a_quantile_of_r_on_the_data():
+    """absorbing_quantile q: every observed pair's reward minus the absorbing state's is >= 0 for q = 0,
+    and half of them for the median; off (the paper), the reward is the network's own."""
+    trajs, _, _ = quadratic_bandit(2, n=256)
+    kw = dict(policy_steps=20, reward_init_steps=20, consistency_steps=20)
+    s, a = trajs[0].observations, trajs[0].actions  # D_1: the pairs the consistency loss sees (K = 1)
+    rewards = {}
+    for q in (-1.0, 0.0, 0.5):
+        model = fit_reward(trajs, Algorithm1Config(absorbing_quantile=q, **kw))
+        rewards[q] = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)(s, a)
+        assert (model.architecture["absorbing_reward"] == 0.0) == (q < 0)
+    assert rewards[0.0].min() == pytest.approx(0.0, abs=1e-5)
+    assert np.mean(rewards[0.5] >= 0) == pytest.approx(0.5, abs=0.01)
+    assert np.allclose(rewards[-1.0] - rewards[0.0], rewards[-1.0].min(), atol=1e-5)
+
+
 def test_algorithm1_refuses_bad_input():
     trajs, _, _ = quadratic_bandit(2, n=64)
     with pytest.raises(ValueError, match="at least 2"):

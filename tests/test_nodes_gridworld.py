@@ -74,7 +74,7 @@ def _gridworld_chunks(seed=0, policies=3, run="run-a"):
     return [trajectory_to_chunks(s.trajectory, run, max_steps=400) for s in steps]
 
 
-def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_path):
+def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_path, capfd):
     import rclpy
 
     params = overrides(output_dir=str(tmp_path), fit_every=0)
@@ -97,6 +97,9 @@ def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_pat
     graph.wait_for(lambda: observer.buffer.complete_policies() == [0, 1], 10, "two complete policies")
     rejected = dict(observer.buffer.rejected)
     assert rejected == {"malformed": 2, "duplicate": 1, "out_of_order": 1, "foreign_run": 1}
+    dropped = [ln for ln in capfd.readouterr().err.splitlines() if "[observer]: dropped chunk (policy" in ln]
+    assert [ln.split(": ")[2] for ln in dropped] == ["malformed", "malformed", "duplicate", "out_of_order",
+                                                     "foreign_run"]  # fmt: skip
     reply = call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request())
     assert reply.accepted and reply.next_version == 1
     graph.wait_for(lambda: observer.version == 1, 20, "triggered fit")

@@ -53,3 +53,32 @@ def test_learner_publishes_every_nth_policy_from_publish_from(graph, tmp_path):
     graph.wait_for(lambda: learner.done, 240, "learner")
     assert learner.published == 3
     graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 3, 5], 30, "policies 1, 3 and 5 only")
+
+
+def test_observer_policy_refuses_models_that_do_not_fit_its_env(graph, capfd):
+    """Wrong (obs, act) dims and tensors that do not load are refused with a log line; the node stays
+    up without training, and then accepts nothing older than what it already has."""
+    import numpy as np
+
+    from lfl_msgs.msg import RewardModel
+    from lfl_nodes.core.checkpoint import RewardHeader, encode_tensors
+    from lfl_nodes.nodes.common import LATCHED_QOS, REWARD_MODEL_TOPIC, overrides
+    from lfl_nodes.nodes.conversions import reward_model_to_msg
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+
+    policy = graph.add(ObserverPolicyNode(context=graph.context, parameter_overrides=overrides(env_id=ENV)))
+    pub_node = graph.add(__import__("rclpy").create_node("model_pub", context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    weights = encode_tensors({"bogus": np.zeros(3, np.float32)})
+    for version, (obs_dim, act_dim) in ((1, (17, 6)), (2, (4, 1))):  # HalfCheetah's dims, then the right ones
+        arch = {"kind": "gaussian_log_density", "obs_dim": obs_dim, "act_dim": act_dim}
+        header = RewardHeader("run", ENV, version, [0, 1], arch, obs_mean=[0.0] * obs_dim, obs_var=[1.0] * obs_dim,
+                              obs_count=1.0)  # fmt: skip
+        pub.publish(reward_model_to_msg(header, weights))
+        graph.wait_for(lambda v=version: policy.refused == v, 10, f"refusal of v{version}")
+    assert policy.version == 0 and policy.reward is None and policy.thread is None
+    err = capfd.readouterr().err
+    assert "refused reward model v1 of run 'run': architecture {'kind': 'gaussian_log_density', 'obs_dim': 17" in err
+    assert f"does not fit {ENV} (obs, act) = (4, 1)" in err
+    assert "refused reward model v2 of run 'run': reward tensors do not load" in err

@@ -1,9 +1,14 @@
 """Bag throughput: TrajectoryChunk (2048 HalfCheetah steps) written to and read from MCAP with
 rosbags, and what recording costs a learner -> docs/results/bags.{md,json}.
 
-The learner ratio compares the core PPO learner (HalfCheetah-v5, 8 envs) alone with the learner
-node publishing to a ``bag_record`` process that writes every lfl topic to an MCAP bag, in
-alternating rounds of one run; the bag is then read back to check that nothing was lost.
+What recording costs: two learner nodes (HalfCheetah-v5, 8 envs, one torch thread each, own ROS
+domains) run at the same time; one publishes to a plain subscriber process, the other to a
+``bag_record`` process writing every lfl topic to an MCAP bag (read back afterwards: nothing may
+be missing). Run one after the other, the arms of earlier versions of this bench differed by
++-20 % from minute to minute on this VM whatever they did, far more than the 3 % in question;
+run side by side, both see the same machine, and the ratio of their rates cancels the drift.
+Which learner starts first alternates between rounds. Each rate is 16,384 env steps over the
+median update time inside the window where both ran.
 """
 
 from __future__ import annotations
@@ -11,10 +16,10 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -22,7 +27,7 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.bench.ros_overhead import core_rate, node_rate
+from lfl_nodes.bench.ros_overhead import SUBSCRIBER, node_stamps
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
@@ -38,30 +43,99 @@ def _chunk_bytes(seed: int) -> bytes:
     return serialize_message(trajectory_to_chunks(t, "bench")[0])
 
 
-def _recorded_rate(cfg: PPOConfig, domain: int, bag: Path) -> float:
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _machine_idle_seconds() -> float:
+    """Idle CPU seconds of the whole machine since boot, all cores (Linux /proc/stat)."""
+    fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    return (int(fields[4]) + int(fields[5])) / os.sysconf("SC_CLK_TCK")  # idle + iowait
+
+
+def _stamps_with(argv: list[str], cfg: PPOConfig, domain: int, cpu: list) -> list[float]:
+    """The learner node's publish times while the process ``argv`` subscribes to it; ``cpu`` gets
+    (that process's CPU seconds, the machine's idle seconds) at each publish."""
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    rec = subprocess.Popen([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
-                            "--ros-args", "-p", f"output:={bag}"], env=env)  # fmt: skip
+    proc = subprocess.Popen(argv, env=env)
     try:
-        rate = node_rate(cfg, domain)  # the learner starts once the recorder's subscription matched
+        sample = lambda: cpu.append((_cpu_seconds(proc.pid), _machine_idle_seconds()))  # noqa: E731
+        return node_stamps(cfg, domain, on_publish=sample)  # the learner starts once the subscription matched
     finally:
-        rec.send_signal(signal.SIGINT)
-        rec.wait(timeout=60)
+        proc.terminate()  # bag_record closes its bag on SIGTERM
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # DDS teardown hangs now and then; the bag check below tells
+            print(f"warning: {argv[-1][:40]!r} still running 30 s after SIGTERM; killed", flush=True)
+            proc.kill()
+            proc.wait()
+
+
+def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_first: bool) -> dict:
+    """One round: the plain and the recorded learner side by side."""
+    argv = {"plain": [sys.executable, "-c", SUBSCRIBER],
+            "recorded": [sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
+                         "--ros-args", "-p", f"output:={bag}"]}  # fmt: skip
+    stamps, cpu, errors = {}, {"plain": [], "recorded": []}, []
+
+    def arm(name: str, domain: int) -> None:
+        try:
+            stamps[name] = _stamps_with(argv[name], cfg, domain, cpu[name])
+        except BaseException as e:  # surfaced below, on the main thread
+            errors.append(e)
+
+    names = ["recorded", "plain"] if recorded_first else ["plain", "recorded"]
+    threads = [threading.Thread(target=arm, args=(n, d)) for n, d in zip(names, domains, strict=True)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
     chunks = sum(1 for m in read_bag(bag) if m.topic == TRAJECTORY_TOPIC)
     if chunks != cfg.num_updates:
         raise RuntimeError(f"{bag}: {chunks} trajectory chunks recorded, expected {cfg.num_updates}")
-    return rate
+    lo, hi = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
+    out = {}
+    for name, st in stamps.items():
+        st = np.asarray(st)
+        dt = [b - a for a, b in zip(st[:-1], st[1:], strict=True) if a >= lo and b <= hi]
+        if not dt:
+            raise RuntimeError("the two learners did not overlap for a whole update; use more updates")
+        wall = st[-1] - st[0]
+        (c0, i0), (c1, i1) = cpu[name][0], cpu[name][-1]
+        out[name] = {"rate": cfg.num_envs * cfg.num_steps / float(np.median(dt)), "update_seconds": dt,
+                     "cpu_share": (c1 - c0) / wall, "machine_idle": (i1 - i0) / wall / os.cpu_count()}  # fmt: skip
+    return out
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--chunks", type=int, default=2000)
-    ap.add_argument("--learner-updates", type=int, default=6, help="PPO updates per arm and round")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--learner-updates", type=int, default=8, help="PPO updates per learner and round")
+    ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="lfl_bench_bags_"))
     try:
+        # The learner first: the 660 MB of the throughput test would still be written back to
+        # disk while it ran.
+        cfg = PPOConfig(env_id="HalfCheetah-v5", num_envs=8, num_minibatches=8, num_updates=args.learner_updates,
+                        torch_threads=1)  # fmt: skip
+        domain = int(os.environ.get("ROS_DOMAIN_ID", "213"))
+        rounds = []
+        for r in range(args.rounds):
+            rounds.append(_paired_round(cfg, (domain, domain + 1), tmp / f"recorded_{r}", recorded_first=r % 2 == 0))
+            p, q = rounds[-1]["plain"], rounds[-1]["recorded"]
+            print(f"round {r + 1}/{args.rounds}: plain {p['rate']:.0f}, recorded {q['rate']:.0f} env steps/s "
+                  f"(ratio {q['rate'] / p['rate']:.3f}); recorder CPU {100 * q['cpu_share']:.1f} % of a core",
+                  flush=True)  # fmt: skip
+        plain = np.array([x["plain"]["rate"] for x in rounds])
+        recorded = np.array([x["recorded"]["rate"] for x in rounds])
+        ratio = float(np.median(recorded / plain))
+
         raw = _chunk_bytes(0)
         mb = len(raw) / 1e6
         t0 = time.perf_counter()
@@ -76,18 +150,6 @@ def main(argv=None) -> int:
             n += 1
         read_s = time.perf_counter() - t0
         assert n == args.chunks
-
-        # Learner alone vs the learner node recorded by bag_record in another process.
-        cfg = PPOConfig(env_id="HalfCheetah-v5", num_envs=8, num_minibatches=8, num_updates=args.learner_updates)
-        domain = int(os.environ.get("ROS_DOMAIN_ID", "213"))
-        alone, recording = [], []
-        for r in range(args.rounds):
-            print(f"round {r + 1}/{args.rounds}: core PPO alone ...", flush=True)
-            alone.append(core_rate(cfg))
-            print(f"  {alone[-1]:.0f} env steps/s; learner node recorded by bag_record ...", flush=True)
-            recording.append(_recorded_rate(cfg, domain, tmp / f"recorded_{r}"))
-            print(f"  {recording[-1]:.0f} env steps/s", flush=True)
-        ratio = float(np.mean(recording) / np.mean(alone))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     data = {
@@ -96,9 +158,15 @@ def main(argv=None) -> int:
         "steps_per_s_write": args.chunks * 2048 / write_s,
         "steps_per_s_read": args.chunks * 2048 / read_s,
         "learner_ratio_with_recording": ratio,
-        "learner_steps_per_s_alone": float(np.mean(alone)),
-        "learner_steps_per_s_recording": float(np.mean(recording)),
-        "learner_rounds": {"alone": alone, "recording": recording},
+        "learner_ratio_rounds": (recorded / plain).tolist(),
+        "learner_ratio_of_means": float(recorded.mean() / plain.mean()),
+        "learner_steps_per_s_plain": float(plain.mean()),
+        "learner_steps_per_s_recording": float(recorded.mean()),
+        "recorder_cpu_share": float(np.median([x["recorded"]["cpu_share"] for x in rounds])),
+        "subscriber_cpu_share": float(np.median([x["plain"]["cpu_share"] for x in rounds])),
+        "machine_idle_share": float(np.median([x["recorded"]["machine_idle"] for x in rounds])),
+        "learner_update_seconds": [{n: x[n]["update_seconds"] for n in x} for x in rounds],
+        "learner_updates": args.learner_updates,
         "chunk_mb": mb,
         "chunks": args.chunks,
     }
@@ -106,14 +174,29 @@ def main(argv=None) -> int:
         ["write (MCAP, rosbags)", data["write_mb_per_s"], data["steps_per_s_write"]],
         ["read + deserialise", data["read_mb_per_s"], data["steps_per_s_read"]],
     ])  # fmt: skip
+    table_rounds = markdown_table(
+        ["round", "plain learner", "recorded learner", "recorded / plain", "bag_record CPU (% of a core)"],
+        [[r + 1, plain[r], recorded[r], recorded[r] / plain[r], 100 * x["recorded"]["cpu_share"]]
+         for r, x in enumerate(rounds)],
+    )  # fmt: skip
     body = f"""# Bags: TrajectoryChunk throughput ({args.chunks} chunks of 2048 HalfCheetah steps, {mb:.3f} MB each)
 
 {table}
 
-Learner (HalfCheetah-v5, 8 envs x 2048 steps, {args.learner_updates} updates per arm, {args.rounds} alternating
-rounds): core PPO alone {data["learner_steps_per_s_alone"]:.0f} env steps/s; the learner node while a
-`bag_record` process records every lfl topic {data["learner_steps_per_s_recording"]:.0f}: ratio **{ratio:.3f}**
-(target >= 0.97). Every recorded bag was read back: all {args.learner_updates} trajectories present.
+## What recording costs the learner
+
+Two learner nodes side by side (HalfCheetah-v5, 8 envs x 2048 steps, one torch thread each,
+{args.learner_updates} updates, the first one warm-up), one publishing to a plain subscriber process, the other to a
+`bag_record` process; env steps/s = 16,384 / the median update time while both ran:
+
+{table_rounds}
+
+Ratio recorded / plain, median over {args.rounds} rounds: **{ratio:.3f}** (target >= 0.97); ratio of the means
+{data["learner_ratio_of_means"]:.3f}. Every recorded bag was read back: all {args.learner_updates} trajectories present.
+CPU between the first and the last update (median over rounds): `bag_record`
+{100 * data["recorder_cpu_share"]:.2f} % of one core, the plain subscriber
+{100 * data["subscriber_cpu_share"]:.2f} %; the machine ({os.cpu_count()} cores) was
+{100 * data["machine_idle_share"]:.0f} % idle.
 """
     md = write_results("bags", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())

@@ -38,6 +38,8 @@ def main(argv=None) -> int:
         help="trajectories pooled for the clone / reward init (0 = all; the paper's is 1)",
     )
     ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
+    ap.add_argument("--absorbing-quantile", type=float, default=-1.0,
+                    help="absorbing state's reward: this quantile of r on the data (-1 = off, the paper)")  # fmt: skip
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -48,7 +50,8 @@ def main(argv=None) -> int:
         cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
                                observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
-                                                           state_head=args.state_head))  # fmt: skip
+                                                           state_head=args.state_head,
+                                                           absorbing_quantile=args.absorbing_quantile))  # fmt: skip
         t0 = time.perf_counter()
         r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
         r["wall_seconds"] = time.perf_counter() - t0
@@ -84,6 +87,8 @@ def main(argv=None) -> int:
     table = markdown_table(
         ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "Alg. 1 s",
          "learner s", "observer s", "total s"], rows)  # fmt: skip
+    q = args.absorbing_quantile
+    absorbing = f"the {q:g}-quantile of r on the observed pairs" if q >= 0 else "0 (the paper's; no absorbing state)"
     body = f"""# LfL on {args.env} ({args.size} size), {args.seeds} seeds
 
 True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {cfg.eval_seed}..), the same
@@ -91,7 +96,8 @@ for every policy. Normalised: 0 = the learner's first observed policy (update {m
 1 = its last (update {max(cfg.observed)}). Observer: PPO for {cfg.observer_updates} updates on the recovered
 reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
 except: the clone / reward initialisation pools the last {args.clone_window or "K + 1 (all)"} observed trajectories
-(the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"}.
+(the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
+absorbing state reward {absorbing}.
 
 {table}
 

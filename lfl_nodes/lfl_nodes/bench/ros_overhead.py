@@ -35,19 +35,33 @@ except BaseException:
 """
 
 
+def core_stamps(cfg: PPOConfig) -> list[float]:
+    """perf_counter at the end of every PPO update of the core learner."""
+    return [time.perf_counter() for _ in train(cfg)]
+
+
+def rate(cfg: PPOConfig, stamps: list[float]) -> float:
+    """Env steps/s between the first update (warm-up) and the last."""
+    return (len(stamps) - 1) * cfg.num_envs * cfg.num_steps / (stamps[-1] - stamps[0])
+
+
 def core_rate(cfg: PPOConfig) -> float:
-    t = []
-    for _ in train(cfg):
-        t.append(time.perf_counter())
-    return (len(t) - 1) * cfg.num_envs * cfg.num_steps / (t[-1] - t[0])
+    return rate(cfg, core_stamps(cfg))
 
 
 def node_rate(cfg: PPOConfig, domain_id: int) -> float:
+    return rate(cfg, node_stamps(cfg, domain_id))
+
+
+def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
+    """perf_counter at every policy the learner node publishes (one per update); ``on_publish()``
+    runs right after each."""
     from lfl_nodes.nodes.learner import LearnerNode
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain_id)
-    params = {f: getattr(cfg, f) for f in ("num_envs", "num_steps", "num_updates", "num_minibatches", "seed")}
+    params = {f: getattr(cfg, f) for f in ("num_envs", "num_steps", "num_updates", "num_minibatches", "seed",
+                                           "torch_threads")}  # fmt: skip
     node = LearnerNode(context=ctx, parameter_overrides=overrides(env_id=cfg.env_id, exit_when_done=True, **params))
     stamps = []
     publish = node._publish
@@ -55,6 +69,8 @@ def node_rate(cfg: PPOConfig, domain_id: int) -> float:
     def timed(step):  # wrap the node's publish to time each policy's hand-over
         publish(step)
         stamps.append(time.perf_counter())
+        if on_publish is not None:
+            on_publish()
 
     node._publish = timed
     ex = SingleThreadedExecutor(context=ctx)
@@ -71,7 +87,7 @@ def node_rate(cfg: PPOConfig, domain_id: int) -> float:
     node.close()
     node.destroy_node()
     ctx.try_shutdown()
-    return (len(stamps) - 1) * cfg.num_envs * cfg.num_steps / (stamps[-1] - stamps[0])
+    return stamps
 
 
 def main(argv=None) -> int:

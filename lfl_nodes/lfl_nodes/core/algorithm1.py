@@ -58,6 +58,11 @@ class Algorithm1Config:
     # state, so the paper's reward cannot say which states are better; Theorem 2's r_bar can
     # (its KL term depends on s). c starts at 0, so the initialisation is still ln pi_phi.
     state_head: int = 0
+    # Episodic tasks (Hopper): termination leads to an absorbing state whose reward the paper fixes
+    # at 0, while the recovered reward's level is arbitrary (a constant moves into the shaping),
+    # so a negative level makes falling the best plan. With q in [0, 1], the absorbing state's
+    # reward is the q-quantile of r over the observed pairs (DAC-style absorbing state; -1 = off).
+    absorbing_quantile: float = -1.0
     clip_obs: float = 10.0
     seed: int = 0
 
@@ -311,9 +316,14 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     final = _fit(list(reward.parameters()) + list(shaping.parameters()), consistency, cfg.consistency_steps,
                  cfg.learning_rate)  # fmt: skip
     seconds["consistency"] = time.perf_counter() - t0
+    absorbing = 0.0
+    if cfg.absorbing_quantile >= 0:
+        with torch.no_grad():
+            r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
+        absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
     arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": cfg.policy_hidden,
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K,
-            "kl_target": cfg.kl_target, "state_head": cfg.state_head}  # fmt: skip
+            "kl_target": cfg.kl_target, "state_head": cfg.state_head, "absorbing_reward": absorbing}  # fmt: skip
     return RewardModelResult(
         reward_state={k: v.detach().clone() for k, v in reward.state_dict().items()},
         architecture=arch,
@@ -395,8 +405,12 @@ class RewardFunction:
         self.norm = RunningMeanStd(a["obs_dim"])
         self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
         self.clip = a["clip_obs"]
+        # Living a step earns r - r_abs, and termination 0, which is the same objective as an absorbing
+        # state paying r_abs forever: sum_{t<T} g^t r_t + g^T r_abs / (1 - g) = sum_{t<T} g^t (r_t - r_abs) + const.
+        self.absorbing = float(a.get("absorbing_reward", 0.0))
 
     def __call__(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray | None = None) -> np.ndarray:
         with torch.no_grad():
             x = torch.as_tensor(self.norm.normalize(obs, self.clip))[None]
-            return self.net(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
+            r = self.net(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
+        return r - self.absorbing if self.absorbing else r

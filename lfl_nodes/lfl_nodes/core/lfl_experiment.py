@@ -87,6 +87,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "bc_normalized": normalized_score(j_bc, j_first, j_last),
         "alg1_seconds": phases["algorithm1"],
         "alg1_phase_seconds": model.seconds,
+        "absorbing_reward": model.architecture["absorbing_reward"],
         "phase_seconds": phases,
         "observer_curve": curve,
     }

@@ -7,11 +7,16 @@ raises ``BagError`` naming the bag and the problem.
 
 from __future__ import annotations
 
+import shutil
+import sqlite3
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
+from mcap.records import Channel, Message, Schema
+from mcap.stream_reader import StreamReader
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -72,10 +77,27 @@ class BagWriter:
             for topic, msgtype in (topics or LFL_TOPICS).items()
         }
         self.count = 0
+        self.flushed = 0
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         self.writer.write(self.connections[topic], timestamp_ns, data)
         self.count += 1
+
+    def flush(self) -> None:
+        """Hand everything written so far to the OS, so that a recorder killed afterwards (even by
+        SIGKILL, which skips close()) leaves it recoverable with ``recover_bag``. rosbags has no
+        public flush: its MCAP writer holds up to 1 MiB in a pending chunk and its sqlite3 writer
+        one open transaction until close(), so this reaches into both."""
+        if self.writer is None or self.flushed == self.count:
+            return
+        storage = self.writer.storage
+        if hasattr(storage, "close_chunk"):
+            if storage.chunk.bio.tell():
+                storage.close_chunk()
+            storage.bio.flush()
+        else:
+            storage.conn.commit()
+        self.flushed = self.count
 
     def close(self) -> None:
         if self.writer is not None:
@@ -112,7 +134,9 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
     if not path.exists():
         raise BagError(path, "no such bag")
     if not (path / "metadata.yaml").exists():
-        raise BagError(path, "missing metadata.yaml (not a rosbag2 bag, or the recording never closed)")
+        raise BagError(
+            path, "missing metadata.yaml (not a rosbag2 bag, or the recording never closed: bag_recover rebuilds it)"
+        )
     store = lfl_typestore()
     try:
         with Reader(path) as reader:
@@ -128,3 +152,64 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
         raise
     except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
         raise BagError(path, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
+
+
+def _storage_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, msgtype, timestamp, raw) of every complete message in the bag's storage file, read
+    without metadata.yaml or the MCAP summary (neither exists after a kill)."""
+    if (db := path / f"{path.name}.db3").exists():
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+        try:
+            topics = {i: (n, t) for i, n, t in con.execute("SELECT id, name, type FROM topics")}
+            for tid, ts, data in con.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
+                yield (*topics[tid], int(ts), bytes(data))
+        finally:
+            con.close()
+        return
+    if not (f := path / f"{path.name}.mcap").exists():
+        raise BagError(path, f"no storage file ({path.name}.mcap or {path.name}.db3)")
+    schemas, channels = {}, {}
+    with f.open("rb") as fh:
+        records = StreamReader(fh).records
+        while True:
+            try:
+                rec = next(records)
+            except StopIteration:
+                return
+            except Exception:  # the torn tail of a killed recording: a partial record or chunk
+                return
+            if isinstance(rec, Schema):
+                schemas[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+            elif isinstance(rec, Message) and rec.channel_id in channels:
+                yield (*channels[rec.channel_id], int(rec.log_time), bytes(rec.data))
+
+
+def recover_bag(src: Path | str, dst: Path | str, storage: str = "mcap") -> int:
+    """Rebuild a complete bag at ``dst`` from whatever a killed recording left in ``src`` (like
+    ``ros2 bag reindex`` and ``mcap recover``): every complete message, in order, with
+    metadata.yaml. ``src`` is left untouched; nothing is left at ``dst`` on error. Returns the
+    number of messages recovered."""
+    src, dst = Path(src), Path(dst)
+    if not src.is_dir():
+        raise BagError(src, "no such bag directory")
+    if dst.exists():
+        raise BagError(dst, "output exists")
+    store = lfl_typestore()
+    msgs = list(_storage_messages(src))
+    topics = {}
+    for topic, msgtype, _, _ in msgs:
+        if msgtype not in store.fielddefs:
+            raise BagError(src, f"unknown message type {msgtype!r} on {topic}")
+        topics[topic] = msgtype
+    tmp = Path(tempfile.mkdtemp(prefix=".recover.", dir=dst.parent if dst.parent.exists() else None))
+    try:
+        with BagWriter(tmp / dst.name, storage, topics or LFL_TOPICS) as w:
+            for topic, _, ts, raw in msgs:
+                w.write(topic, ts, raw)
+        # rosbags names the storage file after the directory, so the bag is built under dst's name
+        shutil.move(str(tmp / dst.name), str(dst))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return len(msgs)

@@ -3,6 +3,7 @@
 bag_record   node: writes every lfl topic to a rosbag2 bag (MCAP by default)
 bag_replay   node: publishes a bag's messages into the graph (ROS remapping with -r works)
 bag_info     prints topics, counts, run ids, and steps per policy
+bag_recover  rebuilds a complete bag from what a killed recording left (no metadata.yaml/summary)
 bag_observer runs the observer's Algorithm 1 on a bag directly (no DDS) and writes the checkpoint
 """
 
@@ -30,7 +31,7 @@ from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
-from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     PROGRESS_QOS,
@@ -56,6 +57,7 @@ def _msg_class(msgtype: str):
 class RecorderConfig:
     output: str = "out/bag"  # the bag directory (must not exist)
     storage: str = "mcap"  # mcap | sqlite3
+    flush_period: float = 1.0  # s between flushes: what a kill (even -9) can lose; bag_recover gets the rest
 
 
 class BagRecorder(Node):
@@ -70,6 +72,8 @@ class BagRecorder(Node):
             self.create_subscription(_msg_class(msgtype), topic, lambda raw, t=topic: self._write(t, raw), _qos(topic),
                                      raw=True)  # fmt: skip
         self.create_timer(5.0, self._report)
+        if self.cfg.flush_period > 0:
+            self.create_timer(self.cfg.flush_period, self.writer.flush)
         self.get_logger().info(f"recording {sorted(LFL_TOPICS)} to {self.cfg.output} ({self.cfg.storage})")
 
     def _write(self, topic: str, raw: bytes) -> None:
@@ -181,6 +185,21 @@ def info_main(args=None):
         print(f"  run {run}: {n} chunks, policies {pols[0]}..{pols[-1]} ({len(pols)}), {total} steps")
         for k in pols:
             print(f"    policy {k:4d}: {s['steps_per_policy'][(run, k)]} steps")
+
+
+def recover_main(args=None):
+    ap = argparse.ArgumentParser(prog="bag_recover", description=recover_bag.__doc__)
+    ap.add_argument("bag", help="the killed recording's directory (left untouched)")
+    ap.add_argument("--out", default="", help="the recovered bag (default: <bag>_recovered; must not exist)")
+    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"])
+    ns = ap.parse_args(args if args is not None else sys.argv[1:])
+    out = ns.out or ns.bag.rstrip("/") + "_recovered"
+    try:
+        n = recover_bag(ns.bag, out, ns.storage)
+    except BagError as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(f"recovered {n} messages from {ns.bag} into {out}")
 
 
 def offline_observer(

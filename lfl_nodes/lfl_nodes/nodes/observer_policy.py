@@ -81,8 +81,8 @@ class ObserverPolicyNode(Node):
         self.get_logger().info(f"waiting for reward models on {REWARD_MODEL_TOPIC}")
 
     def _refuse(self, msg: RewardModel, why: str) -> None:
-        self.refused += 1
         self.get_logger().error(f"refused reward model v{msg.version} of run {msg.run_id!r}: {why}")
+        self.refused += 1  # after the log line: a watcher of the count finds the line written
 
     def _drain(self) -> None:
         # Transient-local progress did not always reach a subscriber that matched after it was
