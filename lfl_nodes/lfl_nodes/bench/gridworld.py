@@ -71,6 +71,7 @@ def main(argv=None) -> int:
             "observer_mean": float(O.mean()),
             "observer_std": float(O.std()),
             "observer_beats_learner_in": int((O >= L).sum()),
+            "learner_above_ceiling_in": int((L > ceiling).sum()),
             "runs": len(rows),
         }
     wall = time.perf_counter() - t0
@@ -82,10 +83,12 @@ def main(argv=None) -> int:
         verdict = "yes" if v["observer_mean"] >= v["learner_mean"] else "no"
         rows2.append([name, v["k"], f"{v['learner_mean']:.2f} +- {v['learner_std']:.2f}",
                       f"{v['observer_mean']:.2f} +- {v['observer_std']:.2f}", verdict,
-                      f"{v['observer_beats_learner_in']}/{v['runs']}", p["learner"], p["observer"]])  # fmt: skip
+                      f"{v['observer_beats_learner_in']}/{v['runs']}", f"{v['learner_above_ceiling_in']}/{v['runs']}",
+                      p["learner"], p["observer"]])  # fmt: skip
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
     _plot(table2, ceiling, t1["optimal"], out_dir / "gridworld.png")
+    q_above = table2["qlearning"]["learner_above_ceiling_in"]
     body = f"""# Grid world (paper sec. 6.1): Tables 1 and 2
 
 5x5 grid, gamma = 0.96, learner alpha = 0.3, observer alpha_m = 0.7. Score J = soft value of the
@@ -110,6 +113,7 @@ of the state-only observer: {t1["optimal"] - t1["observer_state_only"]:.1e}.
                 "observer score",
                 "observer >= learner (mean)",
                 "seeds observer >= learner",
+                "seeds learner above ceiling",
                 "paper learner",
                 "paper observer",
             ],
@@ -141,10 +145,17 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 - svi: the learner's K = 20 policy scores above the perfect-inversion score, so no observer with
   the paper's alpha_m can beat it by inverting better; ours ends within 0.35 of it. (The paper's SVI learner
   scored 3.59, well below it: its SVI setting must have learned more slowly than plain SVI.)
-- qlearning: the learner converges within about 10 of its 51 policies and then stands still.
-  The 40 stationary policies tell the observer "this policy is soft-optimal", so the recovered
-  reward is essentially alpha_m ln pi_last: the observer reproduces the learner's own (partly
-  suboptimal, partly unexplored) solution at a colder temperature and lands just below it.
+- qlearning: the learner converges within about 10 of its 51 policies and then stands still, in
+  {q_above} of {args.seeds} seeds above the perfect-inversion score. The 40 stationary policies tell
+  the observer "this policy is soft-optimal", so the recovered reward is essentially alpha_m ln pi_last:
+  the observer reproduces the learner's own (partly suboptimal, partly unexplored) solution at a
+  colder temperature and lands just below it. Inverting only the first 3, 5, 10 or 20 improvements
+  does not help (10 seeds: observer 3.62, 3.86, 3.89, 3.91 against all 50's 3.91; learner 4.31),
+  nor do Q-learning settings that keep learning through all 50 policies: with step 0.05 to 0.5 and
+  one sweep the learner ends at -0.1 to 1.7 and the observer far below it (-2 to -79; 10-20
+  seeds each), the small sampled improvements being mostly estimation noise; an optimistic initial
+  Q (5 or 10) makes the learner converge higher (4.9 to 5.3), above the ceiling. We found no
+  Q-learning setting under which this observer beats the learner.
 """
     data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": table2, "ceiling": ceiling,
             "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": wall,
