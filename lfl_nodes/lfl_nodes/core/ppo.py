@@ -51,10 +51,6 @@ class PPOConfig:
     norm_obs: bool = True  # running observation normalisation
     clip_obs: float = 10.0
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
-    # KL(pi || pi_init) penalty when starting from an actor (the observer's clone); 0 = off, plain
-    # PPO. A recovered reward is only known near the learner's data: the penalty keeps the observer
-    # from drifting where it may be wrong.
-    anchor_coef: float = 0.0
     seed: int = 0
     torch_threads: int = 0  # 0 = torch's default
 
@@ -144,12 +140,8 @@ def train(
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
     agent = Agent(obs_dim, act_dim, cfg.hidden)
-    anchor = None
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
-        if cfg.anchor_coef > 0:
-            anchor = GaussianActor(obs_dim, act_dim, cfg.hidden).requires_grad_(False)
-            anchor.load_state_dict(init_actor)
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     norm = RunningMeanStd(obs_dim)
     frozen = obs_stats is not None
@@ -247,17 +239,12 @@ def train(
                 v_loss = 0.5 * ((agent.value(b_obs[idx]) - b_ret[idx]) ** 2).mean()
                 ent = dist.entropy().sum(-1).mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                if anchor is not None:
-                    kl = torch.distributions.kl_divergence(dist, anchor.dist(b_obs[idx])).sum(-1).mean()
-                    loss = loss + cfg.anchor_coef * kl
                 opt.zero_grad()
                 loss.backward()
                 nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
                 opt.step()
             stats["policy_loss"], stats["value_loss"] = pg.item(), v_loss.item()
             stats["approx_kl"] = ((ratio - 1) - (logp - b_logp[idx])).mean().item()
-            if anchor is not None:
-                stats["anchor_kl"] = kl.item()
         if cfg.norm_obs and not frozen:
             norm.update(flat(S))
         update_s = time.perf_counter() - t1
