@@ -77,8 +77,46 @@ def test_observer_policy_refuses_models_that_do_not_fit_its_env(graph, capfd):
                               obs_count=1.0)  # fmt: skip
         pub.publish(reward_model_to_msg(header, weights))
         graph.wait_for(lambda v=version: policy.refused == v, 10, f"refusal of v{version}")
-    assert policy.version == 0 and policy.reward is None and policy.thread is None
+    assert policy.version == 0 and policy.proc is None
     err = capfd.readouterr().err
     assert "refused reward model v1 of run 'run': architecture {'kind': 'gaussian_log_density', 'obs_dim': 17" in err
     assert f"does not fit {ENV} (obs, act) = (4, 1)" in err
     assert "refused reward model v2 of run 'run': reward tensors do not load" in err
+
+
+def test_observer_policy_swaps_in_a_newer_model_while_training(graph, capfd):
+    """PPO runs in the node's child process; a model that arrives while it trains is swapped in
+    there, and every evaluation after the swap carries the new version."""
+    import numpy as np
+
+    from lfl_msgs.msg import RewardModel
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.reward_fitting import fit_reward_model
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.common import LATCHED_QOS, REWARD_MODEL_TOPIC, overrides
+    from lfl_nodes.nodes.conversions import reward_model_to_msg
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+
+    rng = np.random.default_rng(0)
+    f32 = lambda *shape: rng.standard_normal(shape).astype(np.float32)  # noqa: E731
+    no = np.zeros(128, bool)
+    trajs = [Trajectory(f32(128, 4), f32(128, 4), f32(128, 1), no, no, policy_index=k, obs_mean=np.zeros(4),
+                        obs_var=np.ones(4), obs_count=1.0) for k in range(2)]  # fmt: skip
+    tiny = Algorithm1Config(policy_steps=5, reward_init_steps=5, consistency_steps=5)
+    header, weights, policy_bytes = fit_reward_model(trajs, "run", ENV, neural=tiny)
+    policy = graph.add(ObserverPolicyNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, num_envs=2, num_steps=64, num_minibatches=2, num_updates=4, eval_every=2, eval_episodes=1,
+        exit_when_done=True)))  # fmt: skip
+    pub_node = graph.add(__import__("rclpy").create_node("model_pub2", context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    header.version = 1
+    pub.publish(reward_model_to_msg(header, weights, policy_bytes))
+    graph.wait_for(lambda: policy.proc is not None, 10, "training started")
+    header.version = 2  # the child is still starting up: the swap comes before its first step
+    pub.publish(reward_model_to_msg(header, weights, policy_bytes))
+    graph.wait_for(lambda: policy.done, 120, "training done")
+    assert [p.update_index for p in policy.history] == [2, 4]
+    assert all(p.reward_model_version == 2 for p in policy.history) and policy.version == 2
+    err = capfd.readouterr().err
+    assert "switched to reward model v2" in err and "observer update 1/4" in err

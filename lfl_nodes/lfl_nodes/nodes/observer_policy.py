@@ -7,15 +7,17 @@ baseline (the cloned last observed policy) beside it.
 Grid world: the observer's policy is the soft-optimal policy of the recovered reward under the
 true dynamics (alpha = 0.3), as in the paper; it takes milliseconds, so it runs in the callback.
 MuJoCo: PPO on the recovered reward (all PPOConfig fields are parameters; 30 updates by default)
-from the cloned last observed policy, in a worker thread; a newer model swaps the reward in place.
+from the cloned last observed policy, in a spawned child process (in a thread of this one it ran at
+half speed: 4,000 against 7,500 env steps/s in the demo); a newer model goes to the child, which
+swaps the reward between two environment steps.
 ObserverProgress then carries true-return evaluations on fixed seeds every ``eval_every`` updates.
 """
 
 from __future__ import annotations
 
 import math
+import multiprocessing
 import queue
-import threading
 from dataclasses import dataclass, replace
 
 import gymnasium as gym
@@ -65,10 +67,7 @@ class ObserverPolicyNode(Node):
             probe = gym.make(self.cfg.env_id)
             self.dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
             probe.close()
-            self.reward: SwappableReward | None = None
-            self.updates: queue.Queue = queue.Queue()
-            self.stop = threading.Event()
-            self.thread: threading.Thread | None = None
+            self.proc = None  # the PPO child, started by the first usable model
             self.done = False
         self.version = 0
         self.policy: np.ndarray | None = None
@@ -136,72 +135,109 @@ class ObserverPolicyNode(Node):
         arch = header.architecture
         if arch.get("kind") != "gaussian_log_density" or (arch.get("obs_dim"), arch.get("act_dim")) != self.dims:
             return self._refuse(msg, f"architecture {arch} does not fit {self.cfg.env_id} (obs, act) = {self.dims}")
-        try:
-            fn = RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean,
-                                header.obs_var, header.obs_count)  # fmt: skip
+        try:  # built here only to refuse a bad model; the child builds its own
+            tensors = {k: np.asarray(v) for k, v in tensors.items()}
+            RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean, header.obs_var,
+                           header.obs_count)  # fmt: skip
         except (RuntimeError, KeyError, ValueError) as e:
             return self._refuse(msg, f"reward tensors do not load ({e})")
-        self.version = header.version
-        self.num_policies = len(header.policy_indices)
-        if self.reward is not None:
-            self.reward.swap(fn, header.version)
-            self.get_logger().info(f"switched to reward model v{header.version}")
+        model = (header.version, tensors, arch, np.asarray(header.obs_mean), np.asarray(header.obs_var),
+                 header.obs_count)  # fmt: skip
+        if self.proc is not None:
+            self.version = header.version
+            self.num_policies = len(header.policy_indices)
+            self.models.put(model)  # the child swaps it in and says so
             return
         if not policy:
             return self._refuse(msg, "no cloned policy to start from")
-        self.reward = SwappableReward(fn, header.version)
+        self.version = header.version
+        self.num_policies = len(header.policy_indices)
         self.run_id = header.run_id
-        actor = {k: torch.as_tensor(v) for k, v in policy.items()}
         stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
-        self.thread = threading.Thread(target=self._train, args=(actor, stats), name="observer_ppo", daemon=True)
-        self.thread.start()
+        evaluation = (self.cfg.eval_every, self.cfg.eval_episodes, self.cfg.eval_seed)
+        cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1)
+        ctx = multiprocessing.get_context("spawn")
+        self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
+        args = (cfg, policy, stats, model, evaluation, self.updates, self.models, self.stop)
+        self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
+        self.proc.start()
         self.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
 
-    def _evaluate(self, actor, stats) -> tuple[float, float]:
-        c = self.ppo_cfg
-        return evaluate(actor, stats, c.env_id, self.cfg.eval_episodes, self.cfg.eval_seed, c.hidden, c.clip_obs)
-
-    def _train(self, actor, stats) -> None:
-        try:
-            bc = self._evaluate(actor, stats)[0]
-            cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1)
-            for u in train(cfg, reward_fn=self.reward, init_actor=actor, obs_stats=stats):
-                if self.stop.is_set():
-                    return
-                k = u.policy_index + 1
-                last = k == cfg.num_updates
-                if last or (self.cfg.eval_every > 0 and k % self.cfg.eval_every == 0):
-                    self.updates.put((k, u.env_steps, *self._evaluate(u.after.actor, stats), bc, self.reward.version))
-                else:
-                    self.get_logger().info(f"observer update {k}/{cfg.num_updates}: {u.steps_per_second:.0f} steps/s")
-        except Exception as e:  # reported on the executor thread
-            self.updates.put(e)
-        self.updates.put(None)
-
     def _drain_training(self) -> None:
-        while not self.updates.empty():
-            item = self.updates.get()
+        if self.proc is None:
+            return
+        while True:
+            try:
+                item = self.updates.get_nowait()
+            except queue.Empty:
+                return
             if item is None:
                 self.get_logger().info("observer training done")
                 self.done = self.cfg.exit_when_done
-                continue
-            if isinstance(item, Exception):
+            elif isinstance(item, Exception):
                 self.get_logger().error(f"observer training failed: {item}")
-                continue
-            k, steps, mean, std, bc, version = item
-            p = ObserverProgress(
-                header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id, reward_model_version=version,
-                reward_model_num_policies=self.num_policies, update_index=k, env_steps=steps, return_mean=mean,
-                return_std=std, num_episodes=self.cfg.eval_episodes, bc_return_mean=bc,
-            )  # fmt: skip
-            self.history.append(p)
-            self.progress.publish(p)
-            self.get_logger().info(f"observer update {k}: true return {mean:.1f} +- {std:.1f} (BC {bc:.1f})")
+            elif item[0] == "switched":
+                self.get_logger().info(f"switched to reward model v{item[1]}")
+            elif item[0] == "update":
+                _, k, n, rate = item
+                self.get_logger().info(f"observer update {k}/{n}: {rate:.0f} steps/s")
+            else:
+                _, k, steps, mean, std, bc, version = item
+                p = ObserverProgress(
+                    header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id,
+                    reward_model_version=version, reward_model_num_policies=self.num_policies, update_index=k,
+                    env_steps=steps, return_mean=mean, return_std=std, num_episodes=self.cfg.eval_episodes,
+                    bc_return_mean=bc,
+                )  # fmt: skip
+                self.history.append(p)
+                self.progress.publish(p)
+                self.get_logger().info(f"observer update {k}: true return {mean:.1f} +- {std:.1f} (BC {bc:.1f})")
 
     def close(self) -> None:
-        if not self.grid and self.thread is not None:
+        if not self.grid and self.proc is not None:
             self.stop.set()
-            self.thread.join(timeout=30)
+            self.proc.join(timeout=30)
+            if self.proc.is_alive():
+                self.proc.terminate()
+
+
+def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, models, stop) -> None:
+    """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
+    (version, tensors, architecture, obs_mean, obs_var, obs_count), numpy only (torch tensors would
+    travel as shared-memory handles that die with their process). Sends ("update", k, n, steps/s),
+    ("eval", k, env steps, mean, std, BC, version), ("switched", version); None at the end."""
+
+    def load(m):
+        version, tensors, arch, mean, var, count = m
+        return RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, mean, var, count), version
+
+    try:
+        reward = SwappableReward(*load(model))
+
+        def reward_fn(obs, act, next_obs):
+            try:  # a newer model, between two environment steps
+                while True:
+                    reward.swap(*load(models.get_nowait()))
+                    out.put(("switched", reward.version))
+            except queue.Empty:
+                pass
+            return reward(obs, act, next_obs)
+
+        every, episodes, seed = evaluation
+        actor = {k: torch.as_tensor(v) for k, v in actor.items()}
+        score = lambda a: evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs)  # noqa: E731
+        bc = score(actor)[0]
+        for u in train(cfg, reward_fn=reward_fn, init_actor=actor, obs_stats=stats):
+            if stop.is_set():
+                break
+            k = u.policy_index + 1
+            if k == cfg.num_updates or (every > 0 and k % every == 0):
+                out.put(("eval", k, u.env_steps, *score(u.after.actor), bc, reward.version))
+            else:
+                out.put(("update", k, cfg.num_updates, u.steps_per_second))
+    except Exception as e:
+        out.put(RuntimeError(f"{type(e).__name__}: {e}"))
+    out.put(None)
 
 
 def main(args=None):
