@@ -11,6 +11,7 @@ import shutil
 import sqlite3
 import tempfile
 from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -170,20 +171,16 @@ def _storage_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
         raise BagError(path, f"no storage file ({path.name}.mcap or {path.name}.db3)")
     schemas, channels = {}, {}
     with f.open("rb") as fh:
-        records = StreamReader(fh).records
-        while True:
-            try:
-                rec = next(records)
-            except StopIteration:
-                return
-            except Exception:  # the torn tail of a killed recording: a partial record or chunk
-                return
-            if isinstance(rec, Schema):
-                schemas[rec.id] = rec.name
-            elif isinstance(rec, Channel):
-                channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-            elif isinstance(rec, Message) and rec.channel_id in channels:
-                yield (*channels[rec.channel_id], int(rec.log_time), bytes(rec.data))
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
+                elif isinstance(rec, Message) and rec.channel_id in channels:
+                    yield (*channels[rec.channel_id], int(rec.log_time), bytes(rec.data))
+        except Exception:  # the torn tail of a killed recording: a partial record or chunk
+            return
 
 
 def recover_bag(src: Path | str, dst: Path | str, storage: str = "mcap") -> int:
@@ -203,13 +200,22 @@ def recover_bag(src: Path | str, dst: Path | str, storage: str = "mcap") -> int:
         if msgtype not in store.fielddefs:
             raise BagError(src, f"unknown message type {msgtype!r} on {topic}")
         topics[topic] = msgtype
-    tmp = Path(tempfile.mkdtemp(prefix=".recover.", dir=dst.parent if dst.parent.exists() else None))
-    try:
-        with BagWriter(tmp / dst.name, storage, topics or LFL_TOPICS) as w:
+    with built_atomically(dst, ".recover.") as tmp:
+        with BagWriter(tmp, storage, topics or LFL_TOPICS) as w:
             for topic, _, ts, raw in msgs:
                 w.write(topic, ts, raw)
-        # rosbags names the storage file after the directory, so the bag is built under dst's name
+    return len(msgs)
+
+
+@contextmanager
+def built_atomically(dst: Path | str, prefix: str) -> Iterator[Path]:
+    """A directory path to build ``dst`` under, moved to ``dst`` only if the block succeeds:
+    a failure leaves nothing at ``dst``. The path ends in dst's name (rosbags names the storage
+    file after its directory)."""
+    dst = Path(dst)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=dst.parent if dst.parent.exists() else None))
+    try:
+        yield tmp / dst.name
         shutil.move(str(tmp / dst.name), str(dst))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return len(msgs)

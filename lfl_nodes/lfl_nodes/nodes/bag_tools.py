@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import shutil
 import sys
-import tempfile
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass
@@ -31,7 +29,7 @@ from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
-from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag, recover_bag
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, built_atomically, read_bag, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     PROGRESS_QOS,
@@ -231,12 +229,8 @@ def offline_observer(
         raise BagError(bag, f"needs complete trajectories of at least 2 policies, found {len(trajectories)}")
     header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural)
     header.version = 1
-    tmp = Path(tempfile.mkdtemp(prefix=".bag_observer.", dir=out_dir.parent if out_dir.parent.exists() else None))
-    try:
+    with built_atomically(out_dir, ".bag_observer.") as tmp:
         save_checkpoint(tmp / "checkpoints", header, weights, policy)
-        shutil.move(str(tmp), str(out_dir))
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out_dir / "checkpoints" / "reward_v0001.json"
 
 
