@@ -79,6 +79,24 @@ def test_replay_window_by_policy_index(recorded, graph, tmp_path):
     graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 2], 10, "policies 1 and 2 only")
 
 
+def test_replay_of_chosen_topics_only(recorded, graph):
+    """topics: only trajectory chunks (of policies 1 and 2) go out, no recorded models or progress."""
+    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(
+        bag=str(recorded / "bag"), topics=TRAJECTORY_TOPIC, start_policy=1, stop_policy=2,
+        wait_for_subscribers=0)))  # fmt: skip
+    graph.wait_for(lambda: replay.done, 30, "replay")
+    assert replay.sent == 8 and set(replay.pubs) == {TRAJECTORY_TOPIC}  # 2 policies x 4 chunks
+
+
+def test_replay_of_a_bad_bag_is_one_clear_error(recorded, tmp_path):
+    bag = tmp_path / "bag"
+    shutil.copytree(recorded / "bag", bag)
+    (bag / "metadata.yaml").unlink()
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import replay_main; replay_main()",
+                        "--ros-args", "-p", f"bag:={bag}"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert r.returncode == 1 and f"error: {bag}: missing metadata.yaml" in r.stderr and "Traceback" not in r.stderr
+
+
 def test_independent_mcap_reader_decodes_everything(recorded):
     from mcap.reader import make_reader
     from mcap_ros2.decoder import DecoderFactory

@@ -98,6 +98,7 @@ class ReplayConfig:
     start_policy: int = 0  # replay TrajectoryChunks from this policy index ...
     stop_policy: int = -1  # ... up to and including this one (-1 = to the end)
     wait_for_subscribers: int = 1  # trajectory subscribers to wait for before starting
+    topics: str = ""  # comma-separated lfl topics to replay ("" = all of them)
     exit_when_done: bool = True
 
 
@@ -107,8 +108,13 @@ class BagReplay(Node):
         self.cfg = declare_config(self, ReplayConfig)
         if not self.cfg.bag:
             raise ValueError("parameter 'bag' is required")
-        self.messages = list(read_bag(self.cfg.bag))  # raises BagError with the file and problem
-        self.pubs = {t: self.create_publisher(_msg_class(m), t, _qos(t)) for t, m in LFL_TOPICS.items()}
+        topics = [t.strip() for t in self.cfg.topics.split(",") if t.strip()] or list(LFL_TOPICS)
+        if unknown := sorted(set(topics) - set(LFL_TOPICS)):
+            raise ValueError(f"parameter 'topics': {unknown} are not lfl topics {sorted(LFL_TOPICS)}")
+        # Filtered up front, so that the recorded rate counts from the first message replayed.
+        # read_bag raises BagError with the file and the problem.
+        self.messages = [m for m in read_bag(self.cfg.bag, topics) if self._keep(m)]
+        self.pubs = {t: self.create_publisher(_msg_class(LFL_TOPICS[t]), t, _qos(t)) for t in topics}
         self.i = 0
         self.sent = 0
         self.t0 = None
@@ -124,7 +130,8 @@ class BagReplay(Node):
 
     def _tick(self) -> None:
         if self.t0 is None:
-            if self.pubs[TRAJECTORY_TOPIC].get_subscription_count() < self.cfg.wait_for_subscribers:
+            traj = self.pubs.get(TRAJECTORY_TOPIC)
+            if traj is not None and traj.get_subscription_count() < self.cfg.wait_for_subscribers:
                 return
             self.t0 = time.monotonic()
         while self.i < len(self.messages):
@@ -134,9 +141,8 @@ class BagReplay(Node):
                 if time.monotonic() - self.t0 < due:
                     return
             self.i += 1
-            if self._keep(m):
-                self.pubs[m.topic].publish(m.raw)  # bag bytes arrive typed on the other side
-                self.sent += 1
+            self.pubs[m.topic].publish(m.raw)  # bag bytes arrive typed on the other side
+            self.sent += 1
             if self.cfg.rate > 0:
                 return
         self.timer.cancel()
@@ -148,7 +154,11 @@ class BagReplay(Node):
 
 
 def replay_main(args=None):
-    raise SystemExit(spin_node(BagReplay, args))
+    try:
+        raise SystemExit(spin_node(BagReplay, args))
+    except BagError as e:  # a bad bag: one clear line, not a traceback
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
 
 
 # ---- offline tools ---------------------------------------------------------------------------
