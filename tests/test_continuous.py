@@ -6,6 +6,7 @@ import torch
 
 from lfl_nodes.core.algorithm1 import (
     Algorithm1Config,
+    FitCancelled,
     RewardFunction,
     _states_and_successors,
     fit_policies,
@@ -158,3 +159,27 @@ def test_algorithm1_refuses_bad_input():
         fit_reward(trajs[:1], Algorithm1Config())
     with pytest.raises(ValueError, match="kl_target"):
         fit_reward(trajs, Algorithm1Config(kl_target="bogus", policy_steps=1))
+
+
+def test_a_fit_stops_when_asked_to():
+    """A node shutting down cancels its running fit: should_stop is polled in every optimiser loop."""
+    trajs, _, _ = quadratic_bandit(2, n=64)
+    calls = []
+
+    def stop_after(n):
+        def should_stop():
+            calls.append(1)
+            return len(calls) > n
+
+        return should_stop
+
+    cfg = Algorithm1Config(policy_steps=200, reward_init_steps=200, consistency_steps=200, holdout=0.0)
+    # The policy loops check at steps 0, 25, .., 200 (9 times), the consistency loop at 0 .. 175 (8).
+    for n in (0, 9, 18):  # stop in the policy fits, the reward initialisation, the consistency fit
+        calls.clear()
+        with pytest.raises(FitCancelled):
+            fit_reward(trajs, cfg, stop_after(n))
+        assert len(calls) == n + 1
+    calls.clear()
+    fit_reward(trajs, cfg, lambda: calls.append(1) or False)
+    assert len(calls) == 9 + 9 + 8

@@ -35,13 +35,15 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     assert list((tmp_path / "obs" / "checkpoints").glob("reward_v*_policy.safetensors"))
 
 
-def test_learner_publishes_every_nth_policy_from_publish_from(graph, tmp_path):
+def test_learner_publishes_every_nth_policy_and_a_fit_is_cancelled_on_close(graph, tmp_path):
+    from lfl_nodes.core.algorithm1 import FitCancelled
     from lfl_nodes.nodes.common import overrides
     from lfl_nodes.nodes.learner import LearnerNode
     from lfl_nodes.nodes.observer import ObserverNode
 
     obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
-        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0)))  # fmt: skip
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0, neural_policy_steps=10**7,
+        neural_patience=0)))  # fmt: skip
     learner = graph.add(
         LearnerNode(
             context=graph.context,
@@ -53,6 +55,12 @@ def test_learner_publishes_every_nth_policy_from_publish_from(graph, tmp_path):
     graph.wait_for(lambda: learner.done, 240, "learner")
     assert learner.published == 3
     graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 3, 5], 30, "policies 1, 3 and 5 only")
+    # Shutting down cancels a running fit (here one of 10^7 steps) instead of waiting for it.
+    assert obs.request_fit()
+    future = obs.future
+    graph.wait_for(future.running, 30, "the fit to start")
+    obs.close()
+    assert future.done() and isinstance(future.exception(), FitCancelled)
 
 
 def test_observer_policy_refuses_models_that_do_not_fit_its_env(graph, capfd):

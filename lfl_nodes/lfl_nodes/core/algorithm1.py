@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -163,10 +164,23 @@ def _stack(arrays: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.as_tensor(out), torch.as_tensor(mask)
 
 
-def _fit(params, loss_fn, steps: int, lr: float) -> float:
+class FitCancelled(Exception):
+    """Raised inside a fit when its ``should_stop`` says so (a node shutting down)."""
+
+
+StopCheck = Callable[[], bool] | None
+
+
+def _check(should_stop: StopCheck, step: int) -> None:
+    if should_stop is not None and step % 25 == 0 and should_stop():
+        raise FitCancelled("Algorithm 1 cancelled")
+
+
+def _fit(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) -> float:
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
-    for _ in range(steps):
+    for step in range(steps):
+        _check(should_stop, step)
         loss = loss_fn()
         opt.zero_grad()
         loss.backward()
@@ -174,7 +188,8 @@ def _fit(params, loss_fn, steps: int, lr: float) -> float:
     return float(loss.detach())
 
 
-def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config) -> BatchedGaussian:
+def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
+                 should_stop: StopCheck = None) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
@@ -193,6 +208,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     stale = 0
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     for step in range(steps + 1):
+        _check(should_stop, step)
         lp = pol.log_prob(obs, act)
         assert lp.shape == mask.shape
         if cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps):
@@ -233,8 +249,10 @@ def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
     return (torch.log(std_q / std_p) + (std_p**2 + (mu_p - mu_q) ** 2) / (2 * std_q**2) - 0.5).sum(-1)
 
 
-def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardModelResult:
-    """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions)."""
+def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None
+               ) -> RewardModelResult:  # fmt: skip
+    """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
+    ``should_stop`` is polled every 25 optimiser steps; True raises FitCancelled."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -254,7 +272,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     t0 = time.perf_counter()
     own_obs, mask = _stack([nm.normalize(t.observations, clip) for nm, t in zip(norms, trajectories, strict=True)])
     acts, _ = _stack([t.actions for t in trajectories])
-    pols = fit_policies(own_obs, acts, mask, cfg)
+    pols = fit_policies(own_obs, acts, mask, cfg, should_stop)
     seconds["policies"] = time.perf_counter() - t0
 
     # Targets for improvement k live on D_k: s, a, s' of trajectory k.
@@ -293,7 +311,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
     w = K + 1 if cfg.clone_window <= 0 else min(cfg.clone_window, K + 1)
     obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
-    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg)
+    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop)
     reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0
@@ -314,7 +332,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config) -> RewardM
         return ((resid**2 * mk).sum(1) / denom).sum()
 
     final = _fit(list(reward.parameters()) + list(shaping.parameters()), consistency, cfg.consistency_steps,
-                 cfg.learning_rate)  # fmt: skip
+                 cfg.learning_rate, should_stop)  # fmt: skip
     seconds["consistency"] = time.perf_counter() - t0
     absorbing = 0.0
     if cfg.absorbing_quantile >= 0:

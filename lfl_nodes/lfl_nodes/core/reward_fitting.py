@@ -3,7 +3,7 @@ node and the offline (bag) observer, so both produce the same bytes from the sam
 
 from __future__ import annotations
 
-from lfl_nodes.core.algorithm1 import Algorithm1Config
+from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck
 from lfl_nodes.core.algorithm1 import fit_reward as fit_neural
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, model_tensors
 from lfl_nodes.core.algorithm1_tabular import fit_reward as fit_tabular
@@ -17,6 +17,7 @@ def fit_reward_model(
     env_id: str,
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
+    should_stop: StopCheck = None,
 ) -> tuple[RewardHeader, bytes, bytes]:
     """(header without version, reward safetensors bytes, cloned-policy safetensors bytes).
     Discrete trajectories use the tabular Algorithm 1, continuous ones the neural one."""
@@ -28,7 +29,7 @@ def fit_reward_model(
                               architecture=arch, losses=losses, policy_architecture=policy_arch)  # fmt: skip
         return header, encode_tensors(reward), encode_tensors(policy)
     cfg = neural or Algorithm1Config()
-    m = fit_neural(trajectories, cfg)
+    m = fit_neural(trajectories, cfg, should_stop)
     header = RewardHeader(
         run_id=run_id, env_id=env_id, version=0, policy_indices=m.policy_indices, architecture=m.architecture,
         losses=m.losses, obs_mean=m.obs_mean.tolist(), obs_var=m.obs_var.tolist(), obs_count=m.obs_count,

@@ -4,7 +4,9 @@ and the init/spin/shutdown sequence that shut down cleanly in every trial here."
 from __future__ import annotations
 
 import dataclasses
+import faulthandler
 import os
+import signal
 import sys
 import threading
 
@@ -65,9 +67,16 @@ def _default_of(f: dataclasses.Field):
     raise TypeError(f"config field {f.name} has no default")
 
 
+# The demo waits 30 s for a node to stop; tests shorten the grace through the environment.
+SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
+
+
 def spin_node(node_factory, args=None) -> int:
-    """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up."""
+    """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
+    For a node's own process (its main): it arms an exit watchdog for the rest of the process."""
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    # A node that does not stop can be asked where it is: SIGUSR1 dumps every thread's stack to stderr.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=args if args is not None else sys.argv)
     node = None
     code = 0
@@ -83,6 +92,11 @@ def spin_node(node_factory, args=None) -> int:
     finally:
         # Each step is logged so that a shutdown that hangs shows where (seen once under CI load).
         # (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)
+        # Whatever hangs from here on (DDS teardown, interpreter exit), the process leaves after
+        # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1: all it owns is
+        # already persisted (atomic files). faulthandler's watchdog is a C thread: it fires even
+        # when the hang holds the GIL or sits in interpreter finalisation.
+        faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
         if node is not None:
             name = node.get_name()
             print(f"[lfl] {name}: shutting down", flush=True)

@@ -250,13 +250,20 @@ def main(argv=None) -> int:
             try:
                 p.wait(timeout=30)
             except subprocess.TimeoutExpired:
-                print(f"warning: {name} did not stop within 30 s of SIGINT; sending SIGTERM", file=sys.stderr)
+                print(f"warning: {name} did not stop within 30 s of SIGINT; its stacks (SIGUSR1) and log end:",
+                      file=sys.stderr)  # fmt: skip
+                p.send_signal(signal.SIGUSR1)  # spin_node registered faulthandler for it
+                time.sleep(2)
+                print("".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-60:]), file=sys.stderr)
+                print(f"warning: sending {name} SIGTERM", file=sys.stderr)
                 p.terminate()
                 try:
                     p.wait(timeout=10)
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
+            if p.returncode == 1 and "Timeout (" in (out / f"{name}.log").read_text():
+                print(f"warning: {name}'s shutdown hung; its watchdog ended it (stacks in {name}.log)", file=sys.stderr)
             if code == 0 and p.returncode not in (0, -signal.SIGINT):
                 tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
                 print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)

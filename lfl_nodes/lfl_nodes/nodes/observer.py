@@ -8,6 +8,7 @@ polls for the result, so callbacks keep flowing while Algorithm 1 runs.
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -72,6 +73,7 @@ class ObserverNode(Node):
         self.new_complete = 0
         self.pending_window: int | None = None
         self.worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="algorithm1")
+        self.cancel = threading.Event()  # set on shutdown: a running fit stops within 25 optimiser steps
         self.future: Future | None = None
         self.fit_started = 0.0
 
@@ -164,7 +166,8 @@ class ObserverNode(Node):
         return True
 
     def _fit(self, trajectories, cfg, run_id):
-        return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg)
+        return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
+                                should_stop=self.cancel.is_set)  # fmt: skip
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():
@@ -218,6 +221,7 @@ class ObserverNode(Node):
         return response
 
     def close(self) -> None:
+        self.cancel.set()  # a fit's result could no longer be published: do not wait for it
         self.worker.shutdown(wait=True, cancel_futures=True)
 
 

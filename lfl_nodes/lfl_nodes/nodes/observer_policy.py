@@ -195,10 +195,11 @@ class ObserverPolicyNode(Node):
 
     def close(self) -> None:
         if not self.grid and self.proc is not None:
-            self.stop.set()
-            self.proc.join(timeout=30)
+            self.stop.set()  # seen between updates; an update mid-way is not worth waiting for
+            self.proc.join(timeout=10)
             if self.proc.is_alive():
                 self.proc.terminate()
+                self.proc.join(timeout=5)
 
 
 def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, models, stop) -> None:
