@@ -9,7 +9,7 @@ import numpy as np
 
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, fit_reward
 from lfl_nodes.core.evaluation import grid_observer_score, grid_score
-from lfl_nodes.core.gridworld import GridWorld, make_gridworld
+from lfl_nodes.core.gridworld import GridWorld, make_gridworld, sample_trajectory
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
 from lfl_nodes.core.inversion import r_bar, state_only_reward
 from lfl_nodes.core.soft_mdp import soft_policy_improvement, soft_value_iteration
@@ -55,11 +55,19 @@ class Table2Run:
     fit_loss: float
 
 
-def table2_run(learner: GridLearnerConfig, observer: TabularAlgorithm1Config, world: GridWorld | None = None):
-    """One seed of Table 2: run the learner, invert its trajectories, score the observer."""
+def table2_run(learner: GridLearnerConfig, observer: TabularAlgorithm1Config, world: GridWorld | None = None,
+               observer_length: int = 0):  # fmt: skip
+    """One seed of Table 2: run the learner, invert its trajectories, score the observer.
+    observer_length > 0: the observer sees instead fresh trajectories of that length, one per learner
+    policy (the learner still learns from its own), which tells estimation error from the model's."""
     w = world or make_gridworld()
     steps = list(run_learner(w, learner))
-    model = fit_reward([s.trajectory for s in steps], observer)
+    trajs = [s.trajectory for s in steps]
+    if observer_length:
+        rng = np.random.default_rng([learner.seed, observer_length])
+        trajs = [sample_trajectory(w.P, s.policy, observer_length, rng, w.start, policy_index=s.policy_index)
+                 for s in steps]  # fmt: skip
+    model = fit_reward(trajs, observer)
     return Table2Run(
         learner=learner.learner,
         seed=learner.seed,
