@@ -59,6 +59,38 @@ def test_offline_observer_is_bit_identical_to_live(recorded, tmp_path):
     assert weights == live_weights and offline.sha256 == live.sha256
 
 
+def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_path):
+    """--params-file reads the observer section (node-only keys ignored), flags override it, and an
+    unknown key is refused with the file's name."""
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.nodes.bag_tools import observer_main
+
+    params = tmp_path / "params.yaml"
+    params.write_text("observer:\n  ros__parameters:\n    env_id: gridworld\n    output_dir: out/x\n"
+                      "    fit_every: 4\n    window: 3\n    policy_prior: 0.5\n    reward_ridge: 1\n")  # fmt: skip
+    bag = str(recorded / "bag")
+
+    def sha(out, *flags):
+        observer_main([bag, "--out", str(tmp_path / out), "--params-file", str(params), *flags])
+        return load_checkpoint(tmp_path / out / "checkpoints" / "reward_v0001.json")[0]
+
+    from_file = sha("file")
+    tab = TabularAlgorithm1Config(policy_prior=0.5, reward_ridge=1.0)
+    ref = load_checkpoint(offline_observer(bag, str(tmp_path / "ref"), window=3, env_id="gridworld", tabular=tab))[0]
+    assert from_file.policy_indices == [1, 2, 3] and from_file.sha256 == ref.sha256
+    overridden = sha("flag", "--policy-prior", "0.1", "--window", "0")
+    default = load_checkpoint(offline_observer(bag, str(tmp_path / "d"), env_id="gridworld",
+                                               tabular=TabularAlgorithm1Config(reward_ridge=1.0)))[0]  # fmt: skip
+    assert overridden.sha256 == default.sha256 != from_file.sha256
+
+    params.write_text("observer:\n  ros__parameters:\n    polcy_prior: 0.5\n")
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
+                        bag, "--out", str(tmp_path / "bad"), "--params-file", str(params)], capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 1 and f"error: {params}: " in r.stderr and "polcy_prior" in r.stderr
+    assert not (tmp_path / "bad").exists()
+
+
 def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):
     header_path = offline_observer(str(recorded / "bag"), str(tmp_path / "offline"), env_id="gridworld")
     offline, _, _ = load_checkpoint(header_path)

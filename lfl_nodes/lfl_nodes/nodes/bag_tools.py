@@ -251,9 +251,40 @@ def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> N
         ap.add_argument(f"--{prefix}{f.name.replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind, default=default)
 
 
+# Observer node parameters that mean nothing offline (DDS timing, the live node's own output).
+_LIVE_ONLY = {"output_dir", "fit_every", "fit_period_s", "min_policies", "use_sim_time"}
+
+
+def params_file_defaults(path: str, node: str, known: set[str]) -> dict:
+    """The ``node`` section of a ROS 2 params file (``node`` or ``/**``: ros__parameters), restricted
+    to ``known`` names; an unknown name or a malformed file is an error naming the file."""
+    import yaml
+
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise BagError(path, f"cannot read params file: {e}") from None
+    if not isinstance(doc, dict):
+        raise BagError(path, "params file: expected a mapping of node names")
+    values = {}
+    for name in ("/**", node, "/" + node):  # later sections override the wildcard
+        section = doc.get(name) or {}
+        params = section.get("ros__parameters") if isinstance(section, dict) else None
+        if name in doc and not isinstance(params, dict):
+            raise BagError(path, f"params file: section {name!r} has no ros__parameters mapping")
+        values.update(params or {})
+    unknown = sorted(set(values) - known - _LIVE_ONLY)
+    if unknown:
+        raise BagError(path, f"params file: unknown {node} parameter(s) {', '.join(unknown)}")
+    return {k: v for k, v in values.items() if k in known}
+
+
 def observer_main(args=None):
     ap = argparse.ArgumentParser(prog="bag_observer", description="Run the observer's Algorithm 1 on a bag.")
     ap.add_argument("bag")
+    ap.add_argument("--params-file", default="",
+                    help="ROS 2 params file: its observer section sets the defaults (the live observer's file works); "
+                         "flags override it")  # fmt: skip
     ap.add_argument("--out", required=True, help="output directory (must not exist)")
     ap.add_argument("--run-id", default="")
     ap.add_argument("--env-index", type=int, default=-1)
@@ -261,7 +292,19 @@ def observer_main(args=None):
     ap.add_argument("--env-id", default="gridworld")
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
-    ns = vars(ap.parse_args(args if args is not None else sys.argv[1:]))
+    argv = args if args is not None else sys.argv[1:]
+    params_file = ap.parse_known_args(argv)[0].params_file
+    if params_file:
+        known = {a.dest for a in ap._actions} - {"help", "bag", "out", "params_file"}
+        try:
+            defaults = params_file_defaults(params_file, "observer", known)
+        except BagError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(1) from None
+        types = {a.dest: a.type for a in ap._actions if a.dest in defaults}
+        ap.set_defaults(**{k: types[k](v) if types[k] is not None and not isinstance(v, bool) else v
+                           for k, v in defaults.items()})  # fmt: skip
+    ns = vars(ap.parse_args(argv))
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
     neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
     try:
