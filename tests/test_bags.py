@@ -151,15 +151,17 @@ def test_independent_mcap_reader_decodes_everything(recorded):
             assert decoded.run_id == mine.run_id
 
 
-def _expect_refusal(bag, tmp_path, problem):
+def _expect_refusal(bag, tmp_path, problem, names_storage_file=True):
+    """Refused with the problem, naming the storage file (the bag directory where there is none)."""
     out = tmp_path / "out"
     with pytest.raises(BagError, match=problem) as e:
         offline_observer(str(bag), str(out))
-    assert str(bag) in str(e.value)
+    named = next(bag.glob("*.mcap")) if names_storage_file else bag
+    assert str(e.value).startswith(f"{named}: ")
     assert not out.exists() and not list(tmp_path.glob(".bag_observer*"))  # no partial output
     r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
                         str(bag), "--out", str(out)], capture_output=True, text=True)  # fmt: skip
-    assert r.returncode != 0 and str(bag) in r.stderr and not out.exists()
+    assert r.returncode != 0 and f"error: {named}: " in r.stderr and not out.exists()
 
 
 def test_truncated_bag_is_refused(recorded, tmp_path):
@@ -175,7 +177,7 @@ def test_bag_without_metadata_is_refused(recorded, tmp_path):
     bag = tmp_path / "bag"
     shutil.copytree(recorded / "bag", bag)
     (bag / "metadata.yaml").unlink()
-    _expect_refusal(bag, tmp_path, "missing metadata.yaml")
+    _expect_refusal(bag, tmp_path, "missing metadata.yaml", names_storage_file=False)
 
 
 def test_unknown_message_type_is_refused(tmp_path):

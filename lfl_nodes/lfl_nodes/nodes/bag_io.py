@@ -112,19 +112,26 @@ class BagWriter:
         self.close()
 
 
+def storage_file(path: Path) -> Path:
+    """The bag's storage file when it has exactly one (what an error should name), else the bag."""
+    files = sorted(path.glob("*.mcap")) + sorted(path.glob("*.db3"))
+    return files[0] if len(files) == 1 else path
+
+
 @dataclass
 class BagMessage:
     topic: str
     msgtype: str
     timestamp: int
     raw: bytes
+    source: Path | None = None  # the storage file it came from
 
     def decode(self, path):
-        """Deserialise with the lfl typestore; BagError on bytes that do not decode."""
+        """Deserialise with the lfl typestore; BagError (naming the storage file) on bytes that do not decode."""
         try:
             return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
         except Exception as e:  # rosbags raises assorted errors on bad CDR
-            raise BagError(path, f"a {self.msgtype} message on {self.topic} at t={self.timestamp} "
+            raise BagError(self.source or path, f"a {self.msgtype} message on {self.topic} at t={self.timestamp} "
                                  f"does not decode ({type(e).__name__}: {e})") from e  # fmt: skip
 
 
@@ -139,20 +146,21 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
             path, "missing metadata.yaml (not a rosbag2 bag, or the recording never closed: bag_recover rebuilds it)"
         )
     store = lfl_typestore()
+    source = storage_file(path)
     try:
         with Reader(path) as reader:
             unknown = sorted({c.msgtype for c in reader.connections if c.msgtype not in store.fielddefs})
             if unknown:
-                raise BagError(path, f"unknown message type(s) {unknown}")
+                raise BagError(source, f"unknown message type(s) {unknown}")
             conns = [c for c in reader.connections if topics is None or c.topic in topics]
             for conn, timestamp, raw in reader.messages(connections=conns):
-                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw))
+                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source)
     except ReaderError as e:
-        raise BagError(path, f"unreadable ({e})") from e
+        raise BagError(source, f"unreadable ({e})") from e
     except BagError:
         raise
     except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
-        raise BagError(path, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
+        raise BagError(source, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
 
 
 def _storage_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
