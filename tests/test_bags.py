@@ -120,6 +120,35 @@ def test_replay_of_chosen_topics_only(recorded, graph):
     assert replay.sent == 8 and set(replay.pubs) == {TRAJECTORY_TOPIC}  # 2 policies x 4 chunks
 
 
+@pytest.mark.parametrize("rate", [1.0, 2.0])
+def test_replay_at_the_recorded_rate_on_a_remapped_topic(recorded, graph, tmp_path, rate):
+    """rate: message i goes out no earlier than (t_i - t_0) / rate after the first; -r remaps the topic."""
+    import time
+
+    import rclpy
+
+    from lfl_msgs.msg import TrajectoryChunk
+    from lfl_nodes.nodes.bag_io import BagWriter
+    from lfl_nodes.nodes.common import TRAJECTORY_QOS
+
+    gap_s, chunks = 0.2, list(read_bag(recorded / "bag", [TRAJECTORY_TOPIC]))[:6]
+    bag = tmp_path / "spaced"
+    with BagWriter(bag) as w:
+        for i, m in enumerate(chunks):
+            w.write(TRAJECTORY_TOPIC, 10**9 + int(i * gap_s * 1e9), m.raw)
+    arrivals, original = [], []
+    sub = graph.add(rclpy.create_node("sub", context=graph.context))
+    sub.create_subscription(TrajectoryChunk, "replayed", lambda _: arrivals.append(time.monotonic()), TRAJECTORY_QOS)
+    sub.create_subscription(TrajectoryChunk, TRAJECTORY_TOPIC, original.append, TRAJECTORY_QOS)
+    replay = graph.add(BagReplay(context=graph.context, cli_args=["--ros-args", "-r", f"{TRAJECTORY_TOPIC}:=replayed"],
+                                 parameter_overrides=overrides(bag=str(bag), rate=rate)))  # fmt: skip
+    graph.wait_for(lambda: replay.done and len(arrivals) == len(chunks), 30, "replay")
+    assert replay.pubs[TRAJECTORY_TOPIC].topic_name == "/replayed" and not original
+    # A lower bound only: under load a replay can run late, never early.
+    for i, t in enumerate(arrivals):
+        assert t - arrivals[0] >= 0.9 * i * gap_s / rate, (i, t - arrivals[0])
+
+
 def test_replay_of_a_bad_bag_is_one_clear_error(recorded, tmp_path):
     bag = tmp_path / "bag"
     shutil.copytree(recorded / "bag", bag)
