@@ -170,14 +170,24 @@ def test_independent_mcap_reader_decodes_everything(recorded):
     assert len(theirs) == len(ours)
     for m, (schema, channel, message, decoded) in zip(ours, theirs, strict=True):
         assert channel.topic == m.topic and schema.name == m.msgtype and message.log_time == m.timestamp
-        mine = m.decode(bag)
-        if m.topic == TRAJECTORY_TOPIC:
-            assert decoded.run_id == mine.run_id and decoded.policy_index == mine.policy_index
-            for f in ("observations", "next_observations", "actions"):
-                assert np.array_equal(np.asarray(getattr(decoded, f), np.float32), getattr(mine, f))
-            assert bytes(decoded.terminated) == mine.terminated.tobytes()
+        _assert_same_message(decoded, m.decode(bag), m.msgtype)
+
+
+def _assert_same_message(theirs, mine, where: str) -> None:
+    """Every field, recursively (header.stamp included): arrays by value and dtype-exact."""
+    import dataclasses
+
+    fields = [f.name for f in dataclasses.fields(mine) if not f.name.startswith("__")]  # not __msgtype__
+    assert fields, where
+    for name in fields:
+        a, b = getattr(theirs, name), getattr(mine, name)
+        if dataclasses.is_dataclass(b):
+            _assert_same_message(a, b, f"{where}.{name}")
+        elif isinstance(b, np.ndarray):
+            a = np.frombuffer(a, b.dtype) if isinstance(a, bytes | bytearray) else np.asarray(a, b.dtype)
+            assert a.shape == b.shape and np.array_equal(a, b), f"{where}.{name}"
         else:
-            assert decoded.run_id == mine.run_id
+            assert a == b, (f"{where}.{name}", a, b)
 
 
 def _expect_refusal(bag, tmp_path, problem, names_storage_file=True):
