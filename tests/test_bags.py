@@ -295,6 +295,24 @@ def test_mujoco_bag_offline_observer_is_bit_identical_to_live(recorded_mujoco, t
     assert weights == live_weights and policy == live_policy and offline.sha256 == live.sha256
 
 
+def test_sqlite3_recording_of_a_replay_keeps_every_message(recorded, graph, tmp_path):
+    """bag_replay -> bag_record (sqlite3, closed cleanly): the same messages byte for byte, in order.
+    The recorder is created here and spun by the graph's thread (sqlite3 objects are thread-bound)."""
+    out = tmp_path / "sqlite"
+    rec = graph.add(BagRecorder(context=graph.context, parameter_overrides=overrides(output=str(out),
+                                                                                     storage="sqlite3")))  # fmt: skip
+    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(
+        bag=str(recorded / "bag"), topics=TRAJECTORY_TOPIC)))  # fmt: skip
+    graph.wait_for(lambda: replay.done and rec.counts[TRAJECTORY_TOPIC] == 16, 30, "replay recorded")
+    rec.close()
+    assert (out / "metadata.yaml").exists() and list(out.glob("*.db3")) and not list(out.glob("*.mcap"))
+    source = [m.raw for m in read_bag(recorded / "bag", [TRAJECTORY_TOPIC])]
+    assert [m.raw for m in read_bag(out)] == source
+    _, weights, _ = load_checkpoint(offline_observer(str(out), str(tmp_path / "o1"), env_id="gridworld"))
+    _, reference, _ = load_checkpoint(latest_checkpoint(recorded / "live" / "checkpoints"))
+    assert weights == reference
+
+
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
 def test_killed_recorder_bag_is_recovered(recorded, graph, processes, tmp_path, storage):
     """SIGKILL skips close(): no metadata.yaml, no MCAP summary, no sqlite commit. What the recorder

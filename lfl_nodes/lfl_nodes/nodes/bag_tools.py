@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import queue
 import sys
+import threading
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass
@@ -59,31 +61,65 @@ class RecorderConfig:
 
 
 class BagRecorder(Node):
-    """Raw subscriptions (the CDR bytes go into the bag untouched) on every lfl topic."""
+    """Raw subscriptions (the CDR bytes go into the bag untouched) on every lfl topic.
+
+    One writer thread owns the bag: it opens, writes, flushes and closes it. Disk I/O then never
+    blocks the executor, and sqlite3 (whose connection refuses every thread but its creator's) works
+    whichever thread spins the node and whichever calls close()."""
 
     def __init__(self, **node_kwargs):
         super().__init__("bag_record", **node_kwargs)
         self.cfg = declare_config(self, RecorderConfig)
-        self.writer = BagWriter(self.cfg.output, self.cfg.storage)
         self.counts: Counter[str] = Counter()
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        opened: queue.SimpleQueue = queue.SimpleQueue()
+        # A daemon: a process that never calls close() exits instead of waiting on the queue.
+        self._thread = threading.Thread(target=self._writer_loop, args=(opened,), name="bag_writer", daemon=True)
+        self._thread.start()
+        if isinstance(err := opened.get(), Exception):  # BagError: output exists, cannot create, ...
+            self._thread.join()
+            raise err
         for topic, msgtype in LFL_TOPICS.items():
             self.create_subscription(_msg_class(msgtype), topic, lambda raw, t=topic: self._write(t, raw), _qos(topic),
                                      raw=True)  # fmt: skip
         self.create_timer(5.0, self._report)
         if self.cfg.flush_period > 0:
-            self.create_timer(self.cfg.flush_period, self.writer.flush)
+            self.create_timer(self.cfg.flush_period, lambda: self._queue.put(_FLUSH))
         self.get_logger().info(f"recording {sorted(LFL_TOPICS)} to {self.cfg.output} ({self.cfg.storage})")
 
+    def _writer_loop(self, opened: queue.SimpleQueue) -> None:
+        try:
+            writer = BagWriter(self.cfg.output, self.cfg.storage)
+        except Exception as e:
+            opened.put(e)
+            return
+        opened.put(None)
+        try:
+            with writer:
+                while (item := self._queue.get()) is not None:
+                    if item is _FLUSH:
+                        writer.flush()
+                    else:
+                        writer.write(*item)
+        except Exception as e:  # disk full, ...: say so; what was flushed stays recoverable
+            self.get_logger().error(f"bag writer failed, recording stopped: {type(e).__name__}: {e}")
+
     def _write(self, topic: str, raw: bytes) -> None:
-        self.writer.write(topic, self.get_clock().now().nanoseconds, raw)
+        self._queue.put((topic, self.get_clock().now().nanoseconds, raw))  # stamped on receipt
         self.counts[topic] += 1
 
     def _report(self) -> None:
         self.get_logger().info(f"recorded {dict(self.counts)}")
 
     def close(self) -> None:
-        self.writer.close()
-        self.get_logger().info(f"closed {self.cfg.output}: {dict(self.counts)}")
+        """Write what is queued, close the bag (metadata.yaml, MCAP summary). Idempotent."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+            self.get_logger().info(f"closed {self.cfg.output}: {dict(self.counts)}")
+
+
+_FLUSH = object()
 
 
 def record_main(args=None):
