@@ -36,6 +36,18 @@ def test_ppo_is_deterministic_for_a_seed():
         assert all(torch.equal(x.after.actor[k], y.after.actor[k]) for k in x.after.actor)
 
 
+def test_evaluating_between_updates_leaves_the_training_run_unchanged():
+    """The learner node evaluates each published policy mid-run; that must not change what it learns."""
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, **SMALL)
+    plain = [u.after.actor for u in train(cfg)]
+    evaluated = []
+    for u in train(cfg):
+        evaluate(u.after.actor, (u.after.obs_mean, u.after.obs_var, u.after.obs_count), cfg.env_id, 2, 7)
+        evaluated.append(u.after.actor)
+    for x, y in zip(plain, evaluated, strict=True):
+        assert all(torch.equal(x[k], y[k]) for k in x)
+
+
 def test_recording_keeps_true_next_state_and_splits_termination_from_truncation():
     # Pendulum never terminates and is truncated at 200 steps.
     u = next(train(PPOConfig(env_id="Pendulum-v1", num_updates=1, seed=0, **SMALL)))

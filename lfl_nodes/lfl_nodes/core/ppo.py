@@ -274,7 +274,10 @@ def evaluate(
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
-    actor = GaussianActor(obs_dim, act_dim, hidden)
+    # Built under a forked RNG: its (overwritten) initialisation must not advance the global torch
+    # RNG, or evaluating a policy mid-run would change the training run that follows.
+    with torch.random.fork_rng(devices=[]):
+        actor = GaussianActor(obs_dim, act_dim, hidden)
     actor.load_state_dict(actor_state)
     norm = RunningMeanStd(obs_dim)
     if obs_stats is not None:
