@@ -83,12 +83,17 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
                                                tabular=TabularAlgorithm1Config(reward_ridge=1.0)))[0]  # fmt: skip
     assert overridden.sha256 == default.sha256 != from_file.sha256
 
-    params.write_text("observer:\n  ros__parameters:\n    polcy_prior: 0.5\n")
-    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
-                        bag, "--out", str(tmp_path / "bad"), "--params-file", str(params)], capture_output=True,
-                       text=True)  # fmt: skip
-    assert r.returncode == 1 and f"error: {params}: " in r.stderr and "polcy_prior" in r.stderr
-    assert not (tmp_path / "bad").exists()
+    bad = {"observer:\n  ros__parameters:\n    polcy_prior: 0.5\n": "polcy_prior",  # a typo
+           "learner:\n  ros__parameters:\n    seed: 1\n": "no 'observer'",  # another node's file
+           "observer:\n  ros__parameters:\n    window: 2.5\n": "window must be a int",  # ROS refuses it too
+           "observer: [1\n": "cannot read"}  # fmt: skip
+    main = "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()"
+    for text, problem in bad.items():
+        params.write_text(text)
+        r = subprocess.run([sys.executable, "-c", main, bag, "--out", str(tmp_path / "bad"), "--params-file",
+                            str(params)], capture_output=True, text=True)  # fmt: skip
+        assert r.returncode == 1 and f"error: {params}: " in r.stderr and problem in r.stderr, (text, r.stderr)
+        assert "Traceback" not in r.stderr and not (tmp_path / "bad").exists()
 
 
 def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):
@@ -144,9 +149,10 @@ def test_replay_at_the_recorded_rate_on_a_remapped_topic(recorded, graph, tmp_pa
                                  parameter_overrides=overrides(bag=str(bag), rate=rate)))  # fmt: skip
     graph.wait_for(lambda: replay.done and len(arrivals) == len(chunks), 30, "replay")
     assert replay.pubs[TRAJECTORY_TOPIC].topic_name == "/replayed" and not original
-    # A lower bound only: under load a replay can run late, never early.
+    # A lower bound only, from the replay's own start (same clock, same process): under load a
+    # message can arrive late, never before it was due.
     for i, t in enumerate(arrivals):
-        assert t - arrivals[0] >= 0.9 * i * gap_s / rate, (i, t - arrivals[0])
+        assert t - replay.t0 >= i * gap_s / rate - 1e-3, (i, t - replay.t0)
 
 
 def test_replay_of_a_bad_bag_is_one_clear_error(recorded, tmp_path):
@@ -311,6 +317,29 @@ def test_sqlite3_recording_of_a_replay_keeps_every_message(recorded, graph, tmp_
     _, weights, _ = load_checkpoint(offline_observer(str(out), str(tmp_path / "o1"), env_id="gridworld"))
     _, reference, _ = load_checkpoint(latest_checkpoint(recorded / "live" / "checkpoints"))
     assert weights == reference
+
+
+def test_recorder_stops_when_its_writer_fails_and_ignores_messages_after_close(graph, tmp_path, monkeypatch, capfd):
+    from lfl_nodes.nodes import bag_io
+
+    ok = BagRecorder(context=graph.context, parameter_overrides=overrides(output=str(tmp_path / "ok")))
+    ok.close()
+    ok._write(TRAJECTORY_TOPIC, b"late")  # after close: ignored, not counted, no error
+    ok.close()  # idempotent
+    assert not ok.counts and (tmp_path / "ok" / "metadata.yaml").exists()
+
+    def disk_full(self, *a):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(bag_io.BagWriter, "write", disk_full)
+    rec = graph.add(BagRecorder(context=graph.context, parameter_overrides=overrides(output=str(tmp_path / "full"))))
+    rec._write(TRAJECTORY_TOPIC, b"x")
+    graph.wait_for(lambda: rec.done, 10, "the recorder to stop")
+    rec._write(TRAJECTORY_TOPIC, b"y")
+    assert rec.exit_code == 1 and "No space left" in rec.failed and rec.counts[TRAJECTORY_TOPIC] == 1
+    rec.close()
+    err = capfd.readouterr().err
+    assert "bag writer failed, recording stopped: OSError" in err and "is incomplete" in err
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])

@@ -175,9 +175,9 @@ def test_wrong_parameters_are_refused_with_a_clear_error(graph):
 
 
 def test_a_shutdown_that_hangs_ends_the_process_with_its_stacks(processes):
-    processes.env["LFL_SHUTDOWN_GRACE_S"] = "1"
+    processes.env["LFL_SHUTDOWN_GRACE_S"] = "3"
     p = processes.python("hanging_node.py")
     assert processes.wait(p, timeout=60) == 1, processes.log(p)
     log = processes.log(p)
     assert "hanging_node: shutting down" in log and "closed; destroying" not in log
-    assert "Timeout (0:00:01)!" in log and "in close" in log and "hanging_node.py" in log, log
+    assert "Timeout (0:00:03)!" in log and "in close" in log and "hanging_node.py" in log, log

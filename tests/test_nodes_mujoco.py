@@ -2,6 +2,7 @@
 the observer policy trains PPO on it and publishes progress, and every process exits 0."""
 
 import signal
+import threading
 
 from conftest import ROOT
 
@@ -59,8 +60,10 @@ def test_learner_publishes_every_nth_policy_and_a_fit_is_cancelled_on_close(grap
     assert obs.request_fit()
     future = obs.future
     graph.wait_for(future.running, 30, "the fit to start")
-    obs.close()
-    assert future.done() and isinstance(future.exception(), FitCancelled)
+    closer = threading.Thread(target=obs.close, daemon=True)  # a broken cancel must fail, not hang
+    closer.start()
+    closer.join(timeout=60)
+    assert not closer.is_alive() and future.done() and isinstance(future.exception(), FitCancelled)
 
 
 def test_observer_policy_refuses_models_that_do_not_fit_its_env(graph, capfd):

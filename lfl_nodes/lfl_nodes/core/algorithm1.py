@@ -252,7 +252,8 @@ def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None
                ) -> RewardModelResult:  # fmt: skip
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
-    ``should_stop`` is polled every 25 optimiser steps; True raises FitCancelled."""
+    ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
+    fits (not the short one-sample KL regression); True raises FitCancelled."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)

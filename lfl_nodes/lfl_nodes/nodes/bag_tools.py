@@ -65,12 +65,17 @@ class BagRecorder(Node):
 
     One writer thread owns the bag: it opens, writes, flushes and closes it. Disk I/O then never
     blocks the executor, and sqlite3 (whose connection refuses every thread but its creator's) works
-    whichever thread spins the node and whichever calls close()."""
+    whichever thread spins the node and whichever calls close(). If the writer fails (disk full, ...)
+    the node stops with exit code 1 and counts nothing more."""
 
     def __init__(self, **node_kwargs):
         super().__init__("bag_record", **node_kwargs)
         self.cfg = declare_config(self, RecorderConfig)
-        self.counts: Counter[str] = Counter()
+        self.counts: Counter[str] = Counter()  # messages handed to the writer
+        self.failed = ""  # the writer's error, once it failed
+        self.done, self.exit_code = False, 0  # read by spin_node
+        self._lock = threading.Lock()
+        self._closed = False
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         opened: queue.SimpleQueue = queue.SimpleQueue()
         # A daemon: a process that never calls close() exits instead of waiting on the queue.
@@ -83,8 +88,9 @@ class BagRecorder(Node):
             self.create_subscription(_msg_class(msgtype), topic, lambda raw, t=topic: self._write(t, raw), _qos(topic),
                                      raw=True)  # fmt: skip
         self.create_timer(5.0, self._report)
+        self._flush_timer = None
         if self.cfg.flush_period > 0:
-            self.create_timer(self.cfg.flush_period, lambda: self._queue.put(_FLUSH))
+            self._flush_timer = self.create_timer(self.cfg.flush_period, lambda: self._put(_FLUSH))
         self.get_logger().info(f"recording {sorted(LFL_TOPICS)} to {self.cfg.output} ({self.cfg.storage})")
 
     def _writer_loop(self, opened: queue.SimpleQueue) -> None:
@@ -101,21 +107,40 @@ class BagRecorder(Node):
                         writer.flush()
                     else:
                         writer.write(*item)
-        except Exception as e:  # disk full, ...: say so; what was flushed stays recoverable
-            self.get_logger().error(f"bag writer failed, recording stopped: {type(e).__name__}: {e}")
+        except Exception as e:  # disk full, ...: stop the node; what was flushed stays recoverable
+            self.failed = f"{type(e).__name__}: {e}"
+            self.get_logger().error(f"bag writer failed, recording stopped: {self.failed} (bag_recover reads "
+                                    f"what was flushed)")  # fmt: skip
+            self.exit_code, self.done = 1, True
+
+    def _put(self, item) -> bool:
+        with self._lock:
+            if self._closed or self.failed:
+                return False
+            self._queue.put(item)
+            return True
 
     def _write(self, topic: str, raw: bytes) -> None:
-        self._queue.put((topic, self.get_clock().now().nanoseconds, raw))  # stamped on receipt
-        self.counts[topic] += 1
+        if self._put((topic, self.get_clock().now().nanoseconds, raw)):  # stamped on receipt
+            self.counts[topic] += 1
 
     def _report(self) -> None:
         self.get_logger().info(f"recorded {dict(self.counts)}")
 
     def close(self) -> None:
-        """Write what is queued, close the bag (metadata.yaml, MCAP summary). Idempotent."""
-        if self._thread.is_alive():
+        """Write what is queued, close the bag (metadata.yaml, MCAP summary); messages arriving
+        afterwards are ignored. Idempotent, from any thread."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
             self._queue.put(None)
-            self._thread.join()
+        if self._flush_timer is not None:
+            self._flush_timer.cancel()
+        self._thread.join()
+        if self.failed:
+            self.get_logger().error(f"{self.cfg.output} is incomplete: the writer failed ({self.failed})")
+        else:
             self.get_logger().info(f"closed {self.cfg.output}: {dict(self.counts)}")
 
 
@@ -303,16 +328,28 @@ def params_file_defaults(path: str, node: str, known: set[str]) -> dict:
     if not isinstance(doc, dict):
         raise BagError(path, "params file: expected a mapping of node names")
     values = {}
-    for name in ("/**", node, "/" + node):  # later sections override the wildcard
-        section = doc.get(name) or {}
-        params = section.get("ros__parameters") if isinstance(section, dict) else None
-        if name in doc and not isinstance(params, dict):
+    names = [n for n in ("/**", "/*", node, "/" + node) if n in doc]  # later sections override wildcards
+    if not names:
+        raise BagError(path, f"params file: no {node!r} (or '/**') section; sections: {sorted(doc)}")
+    for name in names:
+        params = doc[name].get("ros__parameters") if isinstance(doc[name], dict) else None
+        if not isinstance(params, dict):
             raise BagError(path, f"params file: section {name!r} has no ros__parameters mapping")
-        values.update(params or {})
+        values.update(params)
     unknown = sorted(set(values) - known - _LIVE_ONLY)
     if unknown:
         raise BagError(path, f"params file: unknown {node} parameter(s) {', '.join(unknown)}")
     return {k: v for k, v in values.items() if k in known}
+
+
+def _param_value(v, kind: type, name: str):
+    """A params-file value as the field's type, refusing what ROS would (2.5 for an int, 1 for a bool)."""
+    number = isinstance(v, int | float) and not isinstance(v, bool)
+    ok = {bool: isinstance(v, bool), int: number and isinstance(v, int), float: number,
+          str: isinstance(v, str)}.get(kind, False)  # fmt: skip
+    if not ok:
+        raise ValueError(f"{name} must be a {kind.__name__}, got {v!r}")
+    return kind(v)
 
 
 def observer_main(args=None):
@@ -337,9 +374,12 @@ def observer_main(args=None):
         except BagError as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(1) from None
-        types = {a.dest: a.type for a in ap._actions if a.dest in defaults}
-        ap.set_defaults(**{k: types[k](v) if types[k] is not None and not isinstance(v, bool) else v
-                           for k, v in defaults.items()})  # fmt: skip
+        kinds = {a.dest: type(a.default) for a in ap._actions if a.dest in defaults}
+        try:
+            ap.set_defaults(**{k: _param_value(v, kinds[k], k) for k, v in defaults.items()})
+        except ValueError as e:
+            print(f"error: {params_file}: params file: {e}", file=sys.stderr)
+            raise SystemExit(1) from None
     ns = vars(ap.parse_args(argv))
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
     neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})

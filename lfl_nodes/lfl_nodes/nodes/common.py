@@ -92,10 +92,11 @@ def spin_node(node_factory, args=None) -> int:
     finally:
         # Each step is logged so that a shutdown that hangs shows where (seen once under CI load).
         # (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)
-        # Whatever hangs from here on (DDS teardown, interpreter exit), the process leaves after
-        # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1: all it owns is
-        # already persisted (atomic files). faulthandler's watchdog is a C thread: it fires even
-        # when the hang holds the GIL or sits in interpreter finalisation.
+        # Whatever hangs from here on (close, DDS teardown, atexit), the process leaves after
+        # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1. The nodes' files are
+        # atomic; a recorder cut short leaves a bag that bag_recover reads. faulthandler's watchdog is a
+        # C thread, so it fires even while the hang holds the GIL, until faulthandler itself is
+        # finalised late in interpreter exit (C++ static destructors after that are not covered).
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
         if node is not None:
             name = node.get_name()
