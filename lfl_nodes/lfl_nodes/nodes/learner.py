@@ -200,7 +200,7 @@ class LearnerNode(Node):
         proc = getattr(self, "proc", None)
         if proc is not None and proc.is_alive():
             proc.terminate()
-            proc.join(timeout=10)
+            proc.join(timeout=5)  # close + destroy_node (10 s) stay well inside spin_node's grace
 
 
 @dataclass
