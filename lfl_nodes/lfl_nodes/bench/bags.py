@@ -27,7 +27,7 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.bench.ros_overhead import SUBSCRIBER, node_stamps
+from lfl_nodes.bench.ros_overhead import SUBSCRIBER, node_stamps, overlap_rates
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
@@ -97,17 +97,11 @@ def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_
     chunks = sum(1 for m in read_bag(bag) if m.topic == TRAJECTORY_TOPIC)
     if chunks != cfg.num_updates:
         raise RuntimeError(f"{bag}: {chunks} trajectory chunks recorded, expected {cfg.num_updates}")
-    lo, hi = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
-    out = {}
+    out = overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
     for name, st in stamps.items():
-        st = np.asarray(st)
-        dt = [b - a for a, b in zip(st[:-1], st[1:], strict=True) if a >= lo and b <= hi]
-        if not dt:
-            raise RuntimeError("the two learners did not overlap for a whole update; use more updates")
         wall = st[-1] - st[0]
         (c0, i0), (c1, i1) = cpu[name][0], cpu[name][-1]
-        out[name] = {"rate": cfg.num_envs * cfg.num_steps / float(np.median(dt)), "update_seconds": dt,
-                     "cpu_share": (c1 - c0) / wall, "machine_idle": (i1 - i0) / wall / os.cpu_count()}  # fmt: skip
+        out[name].update(cpu_share=(c1 - c0) / wall, machine_idle=(i1 - i0) / wall / os.cpu_count())
     return out
 
 

@@ -1,11 +1,19 @@
 """What publishing costs the learner: core PPO alone vs the learner node publishing every policy's
-trajectory (TrajectoryChunk) and LearnerProgress to a subscriber in another process, in one run,
-alternating arms -> docs/results/ros_overhead.{md,json}."""
+trajectory (TrajectoryChunk) and LearnerProgress to a subscriber in another process
+-> docs/results/ros_overhead.{md,json}.
+
+The two arms run side by side (one torch thread each, each PPO in its own process), so both see the
+same machine: run one after the other, arms drifted by +-20 % from minute to minute on this VM,
+far more than the 3 % in question (bench_bags measured that). Which arm starts first alternates.
+Each rate is 16,384 env steps over the median update time inside the window where both ran.
+"""
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
+import queue
 import subprocess
 import sys
 import threading
@@ -40,17 +48,20 @@ def core_stamps(cfg: PPOConfig) -> list[float]:
     return [time.perf_counter() for _ in train(cfg)]
 
 
-def rate(cfg: PPOConfig, stamps: list[float]) -> float:
-    """Env steps/s between the first update (warm-up) and the last."""
-    return (len(stamps) - 1) * cfg.num_envs * cfg.num_steps / (stamps[-1] - stamps[0])
+def _core_worker(cfg: PPOConfig, out) -> None:
+    out.put(core_stamps(cfg))  # perf_counter is CLOCK_MONOTONIC: comparable across processes
 
 
-def core_rate(cfg: PPOConfig) -> float:
-    return rate(cfg, core_stamps(cfg))
-
-
-def node_rate(cfg: PPOConfig, domain_id: int) -> float:
-    return rate(cfg, node_stamps(cfg, domain_id))
+def overlap_rates(stamps: dict[str, list[float]], steps_per_update: int) -> dict[str, dict]:
+    """Per arm: env steps/s over the median update time inside the window where every arm ran."""
+    lo, hi = max(s[0] for s in stamps.values()), min(s[-1] for s in stamps.values())
+    out = {}
+    for name, st in stamps.items():
+        dt = [b - a for a, b in zip(st[:-1], st[1:], strict=True) if a >= lo and b <= hi]
+        if not dt:
+            raise RuntimeError("the arms did not overlap for a whole update; use more updates")
+        out[name] = {"rate": steps_per_update / float(np.median(dt)), "update_seconds": dt}
+    return out
 
 
 def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
@@ -90,48 +101,88 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
     return stamps
 
 
+def paired_round(cfg: PPOConfig, domain: int, core_first: bool) -> dict:
+    """Core PPO (spawned process) and the learner node (its PPO in its own child) side by side."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    stamps, errors = {}, []
+
+    def core() -> None:
+        p = ctx.Process(target=_core_worker, args=(cfg, q))
+        p.start()
+        while "core" not in stamps:
+            try:
+                stamps["core"] = q.get(timeout=1.0)
+            except queue.Empty:
+                if not p.is_alive():
+                    errors.append(RuntimeError(f"the core PPO process exited with {p.exitcode}"))
+                    return
+        p.join()
+
+    def ros() -> None:
+        try:
+            stamps["ros"] = node_stamps(cfg, domain)
+        except BaseException as e:  # surfaced below, on the main thread
+            errors.append(e)
+
+    arms = [core, ros] if core_first else [ros, core]
+    threads = [threading.Thread(target=a) for a in arms]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+    return overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--env", default="HalfCheetah-v5")
-    ap.add_argument("--updates", type=int, default=6, help="PPO updates per arm and round")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--updates", type=int, default=8, help="PPO updates per arm and round")
+    ap.add_argument("--rounds", type=int, default=6)
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
-    cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates)
+    cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates, torch_threads=1)
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE, text=True,
                            env={**os.environ, "ROS_DOMAIN_ID": str(domain)})  # fmt: skip
     assert sub.stdout.readline().strip() == "READY"
-    core, ros = [], []
+    rounds = []
     try:
         for r in range(args.rounds):
-            print(f"round {r + 1}/{args.rounds}: core PPO alone ...", flush=True)
-            core.append(core_rate(cfg))
-            print(f"  {core[-1]:.0f} env steps/s; learner node publishing ...", flush=True)
-            ros.append(node_rate(cfg, domain))
-            print(f"  {ros[-1]:.0f} env steps/s", flush=True)
+            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0))
+            c, n = rounds[-1]["core"]["rate"], rounds[-1]["ros"]["rate"]
+            print(f"round {r + 1}/{args.rounds}: core {c:.0f}, node {n:.0f} env steps/s (ratio {n / c:.3f})",
+                  flush=True)  # fmt: skip
     finally:
         sub.terminate()
-        sub.wait(timeout=10)
-    data = {"core_steps_per_s": float(np.mean(core)), "with_ros_steps_per_s": float(np.mean(ros)),
-            "ratio": float(np.mean(ros) / np.mean(core)), "rounds": {"core": core, "with_ros": ros},
-            "env": args.env, "updates_per_arm": args.updates}  # fmt: skip
+        try:
+            sub.wait(timeout=30)
+        except subprocess.TimeoutExpired:  # a plain rclpy subscriber sometimes ignores SIGTERM here
+            sub.kill()
+            sub.wait()
+    core = np.array([x["core"]["rate"] for x in rounds])
+    ros = np.array([x["ros"]["rate"] for x in rounds])
+    ratio = float(np.median(ros / core))
+    data = {"core_steps_per_s": float(core.mean()), "with_ros_steps_per_s": float(ros.mean()), "ratio": ratio,
+            "ratio_rounds": (ros / core).tolist(), "ratio_of_means": float(ros.mean() / core.mean()),
+            "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": args.env,
+            "updates_per_arm": args.updates, "rounds": args.rounds}  # fmt: skip
+    table = markdown_table(["round", "core PPO alone", "learner node, publishing", "node / core"],
+                           [[r + 1, core[r], ros[r], ros[r] / core[r]] for r in range(args.rounds)])  # fmt: skip
     body = f"""# ROS overhead: the learner with and without publishing
 
-Core PPO ({args.env}, 8 envs x 2048 steps, paper hyperparameters otherwise) alone, and the same PPO in the
-learner node publishing each policy's 2048-step trajectory and LearnerProgress to a subscriber in another
-process; {args.rounds} alternating rounds of {args.updates} updates each (the first update of each arm is
-warm-up).
+Core PPO ({args.env}, 8 envs x 2048 steps, paper hyperparameters otherwise, one torch thread) in its own
+process, and side by side with it the same PPO in the learner node publishing each policy's 2048-step
+trajectory and LearnerProgress to a subscriber in another process; {args.rounds} rounds of {args.updates}
+updates, the arm that starts first alternating; env steps/s = 16,384 / the median update time while both ran:
 
-{
-        markdown_table(
-            ["arm", "env steps/s"],
-            [["core PPO alone", data["core_steps_per_s"]], ["learner node, publishing", data["with_ros_steps_per_s"]]],
-        )
-    }
+{table}
 
-Ratio **{data["ratio"]:.3f}** (target >= 0.97).
+Ratio node / core, median over {args.rounds} rounds: **{ratio:.3f}** (target >= 0.97); ratio of the means
+{data["ratio_of_means"]:.3f}.
 """
     md = write_results("ros_overhead", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())
