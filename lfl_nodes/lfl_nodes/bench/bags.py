@@ -27,7 +27,7 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.bench.ros_overhead import SUBSCRIBER, node_stamps, overlap_rates
+from lfl_nodes.bench.ros_overhead import SUBSCRIBER, cpu_seconds, node_stamps, overlap_rates
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
@@ -43,12 +43,6 @@ def _chunk_bytes(seed: int) -> bytes:
     return serialize_message(trajectory_to_chunks(t, "bench")[0])
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a live process (Linux /proc)."""
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _machine_idle_seconds() -> float:
     """Idle CPU seconds of the whole machine since boot, all cores (Linux /proc/stat)."""
     fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
@@ -61,7 +55,7 @@ def _stamps_with(argv: list[str], cfg: PPOConfig, domain: int, cpu: list) -> lis
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     proc = subprocess.Popen(argv, env=env)
     try:
-        sample = lambda: cpu.append((_cpu_seconds(proc.pid), _machine_idle_seconds()))  # noqa: E731
+        sample = lambda: cpu.append((cpu_seconds(proc.pid), _machine_idle_seconds()))  # noqa: E731
         return node_stamps(cfg, domain, on_publish=sample)  # the learner starts once the subscription matched
     finally:
         proc.terminate()  # bag_record closes its bag on SIGTERM

@@ -43,6 +43,12 @@ except BaseException:
 """
 
 
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a live process, its children excluded (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def core_stamps(cfg: PPOConfig) -> list[float]:
     """perf_counter at the end of every PPO update of the core learner."""
     return [time.perf_counter() for _ in train(cfg)]
@@ -101,11 +107,13 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
     return stamps
 
 
-def paired_round(cfg: PPOConfig, domain: int, core_first: bool) -> dict:
-    """Core PPO (spawned process) and the learner node (its PPO in its own child) side by side."""
+def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: int) -> dict:
+    """Core PPO (spawned process) and the learner node (its PPO in its own child) side by side.
+    Also the CPU shares, while the node ran, of this process (the node itself, its DDS threads)
+    and of the subscriber: what the node arm adds to the machine besides its PPO."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    stamps, errors = {}, []
+    stamps, errors, cpu = {}, [], []
 
     def core() -> None:
         p = ctx.Process(target=_core_worker, args=(cfg, q))
@@ -121,7 +129,8 @@ def paired_round(cfg: PPOConfig, domain: int, core_first: bool) -> dict:
 
     def ros() -> None:
         try:
-            stamps["ros"] = node_stamps(cfg, domain)
+            sample = lambda: cpu.append((cpu_seconds(os.getpid()), cpu_seconds(subscriber_pid)))  # noqa: E731
+            stamps["ros"] = node_stamps(cfg, domain, on_publish=sample)
         except BaseException as e:  # surfaced below, on the main thread
             errors.append(e)
 
@@ -133,7 +142,11 @@ def paired_round(cfg: PPOConfig, domain: int, core_first: bool) -> dict:
         t.join()
     if errors:
         raise errors[0]
-    return overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
+    out = overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
+    wall = stamps["ros"][-1] - stamps["ros"][0]
+    out["ros"]["node_cpu_share"] = (cpu[-1][0] - cpu[0][0]) / wall
+    out["ros"]["subscriber_cpu_share"] = (cpu[-1][1] - cpu[0][1]) / wall
+    return out
 
 
 def main(argv=None) -> int:
@@ -152,7 +165,7 @@ def main(argv=None) -> int:
     rounds = []
     try:
         for r in range(args.rounds):
-            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0))
+            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0, subscriber_pid=sub.pid))
             c, n = rounds[-1]["core"]["rate"], rounds[-1]["ros"]["rate"]
             print(f"round {r + 1}/{args.rounds}: core {c:.0f}, node {n:.0f} env steps/s (ratio {n / c:.3f})",
                   flush=True)  # fmt: skip
@@ -166,10 +179,13 @@ def main(argv=None) -> int:
     core = np.array([x["core"]["rate"] for x in rounds])
     ros = np.array([x["ros"]["rate"] for x in rounds])
     ratio = float(np.median(ros / core))
+    node_cpu = float(np.median([x["ros"]["node_cpu_share"] for x in rounds]))
+    sub_cpu = float(np.median([x["ros"]["subscriber_cpu_share"] for x in rounds]))
     data = {"core_steps_per_s": float(core.mean()), "with_ros_steps_per_s": float(ros.mean()), "ratio": ratio,
             "ratio_rounds": (ros / core).tolist(), "ratio_of_means": float(ros.mean() / core.mean()),
             "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": args.env,
-            "updates_per_arm": args.updates, "rounds": args.rounds}  # fmt: skip
+            "updates_per_arm": args.updates, "rounds": args.rounds, "node_process_cpu_share": node_cpu,
+            "subscriber_cpu_share": sub_cpu}  # fmt: skip
     table = markdown_table(["round", "core PPO alone", "learner node, publishing", "node / core"],
                            [[r + 1, core[r], ros[r], ros[r] / core[r]] for r in range(args.rounds)])  # fmt: skip
     body = f"""# ROS overhead: the learner with and without publishing
@@ -182,7 +198,12 @@ updates, the arm that starts first alternating; env steps/s = 16,384 / the media
 {table}
 
 Ratio node / core, median over {args.rounds} rounds: **{ratio:.3f}** (target >= 0.97); ratio of the means
-{data["ratio_of_means"]:.3f}.
+{data["ratio_of_means"]:.3f}. Besides its PPO child, the node arm runs the node's own process
+({100 * node_cpu:.1f} % of one core while it ran, median over rounds: executor, DDS threads, the
+hand-over from the child) and the subscriber ({100 * sub_cpu:.1f} %). Both arms saturate the
+{os.cpu_count()} cores, so that CPU comes out of the same machine the two PPO processes share. (Earlier
+versions of this bench ran the arms one after the other and reported 1.01; their arms drifted by
+more than the margin from minute to minute.)
 """
     md = write_results("ros_overhead", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())
