@@ -19,7 +19,6 @@ import shutil
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -27,7 +26,7 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.bench.ros_overhead import SUBSCRIBER, cpu_seconds, node_stamps, overlap_rates
+from lfl_nodes.bench.ros_overhead import SUBSCRIBER, cpu_seconds, node_stamps, overlap_rates, side_by_side
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
@@ -72,22 +71,13 @@ def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_
     argv = {"plain": [sys.executable, "-c", SUBSCRIBER],
             "recorded": [sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
                          "--ros-args", "-p", f"output:={bag}"]}  # fmt: skip
-    stamps, cpu, errors = {}, {"plain": [], "recorded": []}, []
+    stamps, cpu = {}, {"plain": [], "recorded": []}
 
     def arm(name: str, domain: int) -> None:
-        try:
-            stamps[name] = _stamps_with(argv[name], cfg, domain, cpu[name])
-        except BaseException as e:  # surfaced below, on the main thread
-            errors.append(e)
+        stamps[name] = _stamps_with(argv[name], cfg, domain, cpu[name])
 
     names = ["recorded", "plain"] if recorded_first else ["plain", "recorded"]
-    threads = [threading.Thread(target=arm, args=(n, d)) for n, d in zip(names, domains, strict=True)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise errors[0]
+    side_by_side([lambda n=n, d=d: arm(n, d) for n, d in zip(names, domains, strict=True)])
     chunks = sum(1 for m in read_bag(bag) if m.topic == TRAJECTORY_TOPIC)
     if chunks != cfg.num_updates:
         raise RuntimeError(f"{bag}: {chunks} trajectory chunks recorded, expected {cfg.num_updates}")

@@ -107,13 +107,32 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
     return stamps
 
 
+def side_by_side(arms) -> None:
+    """Run the callables at the same time, each in a thread; re-raise the first error here."""
+    errors = []
+
+    def run(arm) -> None:
+        try:
+            arm()
+        except BaseException as e:  # surfaced below, on the calling thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(a,)) for a in arms]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    if errors:
+        raise errors[0]
+
+
 def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: int) -> dict:
     """Core PPO (spawned process) and the learner node (its PPO in its own child) side by side.
     Also the CPU shares, while the node ran, of this process (the node itself, its DDS threads)
     and of the subscriber: what the node arm adds to the machine besides its PPO."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
-    stamps, errors, cpu = {}, [], []
+    stamps, cpu = {}, []
 
     def core() -> None:
         p = ctx.Process(target=_core_worker, args=(cfg, q))
@@ -123,25 +142,14 @@ def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: 
                 stamps["core"] = q.get(timeout=1.0)
             except queue.Empty:
                 if not p.is_alive():
-                    errors.append(RuntimeError(f"the core PPO process exited with {p.exitcode}"))
-                    return
+                    raise RuntimeError(f"the core PPO process exited with {p.exitcode}") from None
         p.join()
 
     def ros() -> None:
-        try:
-            sample = lambda: cpu.append((cpu_seconds(os.getpid()), cpu_seconds(subscriber_pid)))  # noqa: E731
-            stamps["ros"] = node_stamps(cfg, domain, on_publish=sample)
-        except BaseException as e:  # surfaced below, on the main thread
-            errors.append(e)
+        sample = lambda: cpu.append((cpu_seconds(os.getpid()), cpu_seconds(subscriber_pid)))  # noqa: E731
+        stamps["ros"] = node_stamps(cfg, domain, on_publish=sample)
 
-    arms = [core, ros] if core_first else [ros, core]
-    threads = [threading.Thread(target=a) for a in arms]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    if errors:
-        raise errors[0]
+    side_by_side([core, ros] if core_first else [ros, core])
     out = overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
     wall = stamps["ros"][-1] - stamps["ros"][0]
     out["ros"]["node_cpu_share"] = (cpu[-1][0] - cpu[0][0]) / wall
