@@ -42,6 +42,7 @@ from lfl_nodes.nodes.common import (
     spin_node,
 )
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
+from lfl_nodes.nodes.observer import ObserverNodeConfig
 
 
 def _qos(topic: str):
@@ -312,8 +313,10 @@ def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> N
         ap.add_argument(f"--{prefix}{f.name.replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind, default=default)
 
 
-# Observer node parameters that mean nothing offline (DDS timing, the live node's own output).
-_LIVE_ONLY = {"output_dir", "fit_every", "fit_period_s", "min_policies", "use_sim_time"}
+# Observer node parameters that mean nothing offline (DDS timing, the live node's own output):
+# every ObserverNodeConfig field bag_observer has no flag for, so the set follows the dataclass.
+_OFFLINE = {"env_id", "run_id", "env_index", "window"}
+_LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE | {"use_sim_time"}
 
 
 def params_file_defaults(path: str, node: str, known: set[str]) -> dict:
