@@ -1,5 +1,7 @@
 """Grid-world learners and the tabular Algorithm 1 (Table 2 in small)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -30,13 +32,49 @@ def test_spi_learner_matches_paper_score():
     assert grid_score(W, steps[-1].policy) == pytest.approx(4.18, abs=5e-3)
 
 
-def test_qlearning_uses_only_sampled_transitions():
-    # Break the model everywhere the learner never went: Q-learning must not notice.
-    cfg = GridLearnerConfig(learner="qlearning", seed=2, improvements=5)
-    a = [s.policy for s in run_learner(W, cfg)]
-    b = [s.policy for s in run_learner(W, cfg)]
-    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))  # seeded: reproducible
-    assert not np.allclose(a[1], a[0])  # it learned from its first trajectory
+@pytest.mark.parametrize("cfg", [
+    GridLearnerConfig(learner="qlearning", seed=2, improvements=5, trajectory_length=40),
+    GridLearnerConfig(learner="svi", seed=2, improvements=5, trajectory_length=40),
+])  # fmt: skip
+def test_learner_uses_only_its_own_experience(cfg):
+    # Change the world everywhere the learner never went: a learner that learns only from its own
+    # transitions cannot notice, so it produces the very same policies.
+    a = [s for s in run_learner(W, cfg)]
+    tried = sum(counts(s.trajectory, 25, 4)[0] for s in a) > 0
+    assert 0.1 < tried.mean() < 0.9
+    P2, r2 = W.P.copy(), W.r.copy()
+    P2[~tried] = np.eye(25)[24]  # untried pairs lead to the +10 cell
+    r2[~tried] = 50.0
+    b = [s.policy for s in run_learner(dataclasses.replace(W, P=P2, r=r2), cfg)]
+    assert all(np.array_equal(x.policy, y) for x, y in zip(a, b, strict=True))
+    assert not np.allclose(a[1].policy, a[0].policy)  # it learned from its first trajectory
+
+
+def test_svi_learner_sees_the_true_model_only_when_told():
+    cfg = GridLearnerConfig(learner="svi", seed=2, improvements=5, trajectory_length=40)
+    own = [s.policy for s in run_learner(W, cfg)]
+    true = [s.policy for s in run_learner(W, dataclasses.replace(cfg, svi_model="true"))]
+    assert not np.allclose(own[-1], true[-1])
+    with pytest.raises(ValueError, match="svi_model"):
+        list(run_learner(W, dataclasses.replace(cfg, svi_model="oracle")))
+
+
+def test_svi_learner_improves_and_matches_paper_score():
+    # The step 0.25 is calibrated on the paper's SVI learner (3.59 at K = 20); plain SVI (step 1) is
+    # not monotone: its score falls from 3.7 to 0.9 between backups 6 and 12.
+    for seed in range(3):
+        scores = [grid_score(W, s.policy) for s in run_learner(W, GridLearnerConfig(learner="svi", seed=seed))]
+        assert np.all(np.diff(scores[1:]) >= -1e-9)  # every step after the first improves
+        assert scores[-1] == pytest.approx(3.5, abs=0.1)
+    plain = [grid_score(W, s.policy)
+             for s in run_learner(W, GridLearnerConfig(learner="svi", svi_step=1.0, svi_model="true"))]  # fmt: skip
+    assert np.min(np.diff(plain)) < -1.0 and plain[-1] == pytest.approx(5.382, abs=1e-3)
+
+
+def test_observer_beats_svi_learner():
+    for seed in range(3):
+        run = table2_run(GridLearnerConfig(learner="svi", seed=seed), TabularAlgorithm1Config(), W)
+        assert run.observer > run.learner_last
 
 
 def test_dynamics_estimate_is_exact_on_visited_pairs():

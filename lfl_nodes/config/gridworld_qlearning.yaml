@@ -5,6 +5,9 @@ learner:
     learner: qlearning
     improvements: 0          # 0 = the paper's K for this learner
     trajectory_length: 1000  # pairs observed per policy
+    q_lr: 0.5                # soft Q-learning step size
+    q_passes: 3              # sweeps over each trajectory
+    q_init: 0.0              # initial Q
     seed: 0
 observer:
   ros__parameters:

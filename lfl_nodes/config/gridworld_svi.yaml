@@ -5,6 +5,8 @@ learner:
     learner: svi
     improvements: 0          # 0 = the paper's K for this learner
     trajectory_length: 1000  # pairs observed per policy
+    svi_step: 0.25           # Q <- Q + step (T Q - Q); 1.0 = plain soft value iteration
+    svi_model: experience    # experience (the learner's own transitions) | true
     seed: 0
 observer:
   ros__parameters:

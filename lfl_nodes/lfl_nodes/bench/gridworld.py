@@ -12,10 +12,29 @@ from tqdm import tqdm
 
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
-from lfl_nodes.core.evaluation import grid_ceiling
+from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
-from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig
+from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig, run_learner
+from lfl_nodes.core.soft_mdp import log_policy
+
+# svi settings compared in the bench: the default (last) against plain soft value iteration
+SVI_VARIANTS = (
+    ("eta 1, true model (plain SVI)", {"svi_step": 1.0, "svi_model": "true"}),
+    ("eta 1, own model", {"svi_step": 1.0}),
+    ("eta 0.25, true model", {"svi_model": "true"}),
+    ("eta 0.25, own model (default)", {}),
+)
+
+
+def _summary(rows) -> dict:
+    L = np.array([r.learner_last for r in rows])
+    O = np.array([r.observer for r in rows])
+    return {"learner_mean": float(L.mean()), "learner_std": float(L.std()), "observer_mean": float(O.mean()),
+            "observer_std": float(O.std()), "observer_beats_learner_in": int((O >= L).sum()),
+            "learner_improving_in": int(sum(r.learner_improving for r in rows)),
+            "learner_improving_after_first_in": int(sum(r.learner_improving_after_first for r in rows)),
+            "learner_worst_drop": max(r.learner_worst_drop for r in rows), "runs": len(rows)}  # fmt: skip
 
 
 def _plot(table2: dict, ceiling: float, optimal: float, path: Path) -> None:
@@ -63,17 +82,21 @@ def main(argv=None) -> int:
             rows.append(table2_run(lcfg, obs_cfg, world))
         runs += [dataclasses.asdict(r) for r in rows]
         L = np.array([r.learner_last for r in rows])
-        O = np.array([r.observer for r in rows])
-        table2[name] = {
-            "k": rows[0].k,
-            "learner_mean": float(L.mean()),
-            "learner_std": float(L.std()),
-            "observer_mean": float(O.mean()),
-            "observer_std": float(O.std()),
-            "observer_beats_learner_in": int((O >= L).sum()),
-            "learner_above_ceiling_in": int((L > ceiling).sum()),
-            "runs": len(rows),
-        }
+        table2[name] = {"k": rows[0].k, **_summary(rows), "learner_above_ceiling_in": int((L > ceiling).sum())}
+    svi = {}
+    for label, kw in tqdm(SVI_VARIANTS, desc="svi settings", leave=False):
+        cfgs = [GridLearnerConfig(learner="svi", seed=seed, **kw) for seed in range(args.seeds)]
+        rows = [table2_run(c, obs_cfg, world) for c in cfgs]
+        svi[label] = {"settings": kw, **_summary(rows)}
+    # Q-learning's policies stand still after a few updates; pi_{k+1} = pi_k means (Theorem 2, KL = 0)
+    # r = alpha_m ln pi_last up to shaping. Score that exact inversion (true policy, no sampling).
+    exact = []
+    for seed in tqdm(range(args.seeds), desc="qlearning, exact stationary inversion", leave=False):
+        last = list(run_learner(world, GridLearnerConfig(learner="qlearning", seed=seed)))[-1].policy
+        exact.append((grid_score(world, last), grid_observer_score(world, obs_cfg.alpha_m * log_policy(last))))
+    exact = np.array(exact)
+    q_exact = {"learner_mean": float(exact[:, 0].mean()), "observer_mean": float(exact[:, 1].mean()),
+               "observer_below_learner_in": int((exact[:, 1] < exact[:, 0]).sum()), "runs": len(exact)}  # fmt: skip
     # Q-learning: does more data per policy help the observer? (10x, first 5 seeds)
     more = [(table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world),
              table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world, 10 * args.trajectory_length))
@@ -92,8 +115,16 @@ def main(argv=None) -> int:
         verdict = "yes" if v["observer_mean"] >= v["learner_mean"] else "no"
         rows2.append([name, v["k"], f"{v['learner_mean']:.2f} +- {v['learner_std']:.2f}",
                       f"{v['observer_mean']:.2f} +- {v['observer_std']:.2f}", verdict,
-                      f"{v['observer_beats_learner_in']}/{v['runs']}", f"{v['learner_above_ceiling_in']}/{v['runs']}",
-                      p["learner"], p["observer"]])  # fmt: skip
+                      f"{v['observer_beats_learner_in']}/{v['runs']}", f"{v['learner_improving_in']}/{v['runs']}",
+                      f"{v['learner_above_ceiling_in']}/{v['runs']}", p["learner"], p["observer"]])  # fmt: skip
+    rows_svi = [[label, f"{v['learner_mean']:.2f} +- {v['learner_std']:.2f}",
+                 f"{v['observer_mean']:.2f} +- {v['observer_std']:.2f}",
+                 f"{v['observer_beats_learner_in']}/{v['runs']}", f"{v['learner_improving_in']}/{v['runs']}",
+                 f"{v['learner_improving_after_first_in']}/{v['runs']}", f"{v['learner_worst_drop']:.3f}"]
+                for label, v in svi.items()]  # fmt: skip
+    svi_default = svi[SVI_VARIANTS[-1][0]]
+    svi_cols = ["setting", "learner score", "observer score", "seeds observer >= learner", "seeds learner improving",
+                "... from its second policy on", "largest drop between consecutive policies"]  # fmt: skip
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
     out_dir.mkdir(parents=True, exist_ok=True)
     _plot(table2, ceiling, t1["optimal"], out_dir / "gridworld.png")
@@ -122,6 +153,7 @@ of the state-only observer: {t1["optimal"] - t1["observer_state_only"]:.1e}.
                 "observer score",
                 "observer >= learner (mean)",
                 "seeds observer >= learner",
+                "seeds learner improving",
                 "seeds learner above ceiling",
                 "paper learner",
                 "paper observer",
@@ -140,7 +172,9 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 ## Settings (the paper gives none for svi, qlearning, random)
 - K = observed improvements; K + 1 policies are observed (pi_1 uniform). SPI's last policy
   scores 4.179 with K = 3, the paper's 4.18, which fixes this convention.
-- svi: soft value iteration on the true model from Q = 0, one backup per improvement.
+- svi: relaxed soft value iteration on the learner's own model: after each trajectory it
+  re-estimates dynamics and reward from all the transitions it has seen (a pair never tried stays
+  put and pays 0) and steps Q <- Q + 0.25 (T_hat Q - Q), from Q = 0. See "Which SVI" below.
 - qlearning: soft Q-learning from sampled transitions only (step 0.5, 3 sweeps over each
   1000-pair trajectory the current softmax(Q/alpha) policy produced).
 - random: 15 sorted uniform draws t_k; policy k = (1 - t_k) uniform + t_k optimal; the uniform
@@ -151,10 +185,10 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 
 ## Reading the table
 - spi and random: the observer beats the learner in every seed.
-- svi: the learner's K = 20 policy scores above the perfect-inversion score, so no observer with
-  the paper's alpha_m can beat it by inverting better; ours ends within 0.35 of it. (The paper's SVI learner
-  scored 3.59, well below it: its SVI setting must have learned more slowly than plain SVI.)
-- qlearning: the learner converges within about 10 of its 51 policies and then stands still, in
+- svi: the observer beats the learner on the mean and in {svi_default["observer_beats_learner_in"]} of {args.seeds}
+  seeds;
+  learner and observer land close to the paper's (3.59 and 4.73 +- 0.61).
+- qlearning: the learner converges within about 5 of its 51 policies and then stands still, in
   {q_above} of {args.seeds} seeds above the perfect-inversion score. The 40 stationary policies tell
   the observer "this policy is soft-optimal", so the recovered reward is essentially alpha_m ln pi_last:
   the observer reproduces the learner's own (partly suboptimal, partly unexplored) solution at a
@@ -173,10 +207,30 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   policy is soft-optimal (the prior decides the pairs it never tried): nothing beyond the learner's own
   solution, which the observer then acts on 0.7 / 0.3 times colder. Acting at alpha_m instead (a
   departure from the issue's alpha = 0.3, measured outside this bench) gave 3.62 over 20 seeds, still below.
+- qlearning, the bound: for a stationary learner the inversion has one answer. pi_{{k+1}} = pi_k makes
+  the KL term vanish and Theorem 2 gives r = alpha_m ln pi_last up to shaping; acting on that exact
+  reward (the learner's true last policy, no sampling, no estimation) at alpha = 0.3 scores
+  {q_exact["observer_mean"]:.3f} against the learner's {q_exact["learner_mean"]:.3f}, below it in
+  {q_exact["observer_below_learner_in"]} of {q_exact["runs"]} seeds. Our observer
+  ({table2["qlearning"]["observer_mean"]:.2f}) sits at this bound:
+  what keeps it below the learner is this learner's setting (nothing left to invert once it
+  stands still), not the estimation.
+
+## Which SVI ({args.seeds} seeds each, K = 20)
+
+{markdown_table(svi_cols, rows_svi)}
+
+Plain soft value iteration from Q = 0 (eta = 1) does not produce a sequence of improving policies:
+its score climbs to 3.7 after 6 backups, falls to 0.9 after 12 and ends at 5.38, above the
+perfect-inversion score, where no observer with alpha_m = 0.7 can follow. With a step of 0.25 the
+policies improve (on the true model in every step; on its own model every step but the first,
+which can dip because its model pays 0 for the pairs its first trajectory never tried),
+and on its own model (learning from its own experience, as the Q-learner does) the learner's
+K = 20 policy scores what the paper's does: that is the default.
 """
     data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": table2, "ceiling": ceiling,
             "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": wall,
-            "qlearning_more_data": q_more,
+            "qlearning_more_data": q_more, "qlearning_exact_stationary_inversion": q_exact, "svi_settings": svi,
             "settings": {"seeds": args.seeds, "trajectory_length": args.trajectory_length,
                          "observer": dataclasses.asdict(obs_cfg)}, "runs": runs}  # fmt: skip
     md = write_results("gridworld", data, body, out_dir)

@@ -51,6 +51,9 @@ class Table2Run:
     k: int
     learner_first: float
     learner_last: float
+    learner_improving: bool  # every observed policy scores at least its predecessor
+    learner_improving_after_first: bool  # the same from the second policy on
+    learner_worst_drop: float  # largest fall in score from one observed policy to the next (0 if none)
     observer: float
     fit_loss: float
 
@@ -68,12 +71,16 @@ def table2_run(learner: GridLearnerConfig, observer: TabularAlgorithm1Config, wo
         trajs = [sample_trajectory(w.P, s.policy, observer_length, rng, w.start, policy_index=s.policy_index)
                  for s in steps]  # fmt: skip
     model = fit_reward(trajs, observer)
+    scores = [grid_score(w, s.policy) for s in steps]
     return Table2Run(
         learner=learner.learner,
         seed=learner.seed,
         k=len(steps) - 1,
-        learner_first=grid_score(w, steps[0].policy),
-        learner_last=grid_score(w, steps[-1].policy),
+        learner_first=scores[0],
+        learner_last=scores[-1],
+        learner_improving=bool(np.all(np.diff(scores) >= -1e-9)),
+        learner_improving_after_first=bool(np.all(np.diff(scores[1:]) >= -1e-9)),
+        learner_worst_drop=float(max(0.0, -np.min(np.diff(scores), initial=0.0))),
         observer=grid_observer_score(w, model.reward),
         fit_loss=model.loss,
     )

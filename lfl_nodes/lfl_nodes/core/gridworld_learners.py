@@ -5,8 +5,15 @@ K is the number of observed improvements, so a learner yields K + 1 policies pi_
 With K = 3, SPI's last policy scores 4.179, the paper's 4.18 for SPI: that fixes the convention.
 
 Settings the paper does not give, and our choices (documented in docs/results/gridworld.md):
-- svi: soft value iteration with the true model from Q = 0, one soft Bellman backup per
-  improvement, pi_k = softmax(Q_k / alpha).
+- svi: relaxed soft value iteration on the learner's own model. After each trajectory the learner
+  re-estimates the dynamics and the reward from every transition it has seen so far (counts and
+  observed rewards; a pair it never tried stays put and pays 0) and takes one step
+  Q <- Q + eta (T_hat Q - Q) with ``svi_step`` eta = 0.25, pi_k = softmax(Q_k / alpha), Q_1 = 0.
+  Why not plain SVI (eta = 1, true model): its policies do not improve monotonically (the score
+  climbs to 3.7 after 6 backups, falls to 0.9 after 12, ends at 5.38 after 20), so it is not the
+  "sequence of improving policies" LfL inverts, and its last policy is above what any inversion
+  with alpha_m = 0.7 can reach. eta = 0.25 improves monotonically and its K = 20 policy scores
+  3.49, the paper's 3.59 (the calibration used for SPI's K and for the random mixtures).
 - qlearning: soft Q-learning from sampled transitions only. pi_k = softmax(Q_k / alpha) acts for
   one trajectory; Q is then updated, transition by transition, on exactly that trajectory with
   the soft target r + gamma alpha logsumexp(Q(s')/alpha) and step size ``q_lr`` = 0.5,
@@ -50,6 +57,8 @@ class GridLearnerConfig:
     q_lr: float = 0.5  # qlearning step size (deterministic dynamics tolerate a large one)
     q_passes: int = 3  # qlearning sweeps over each trajectory
     q_init: float = 0.0  # qlearning initial Q (optimism drives exploration)
+    svi_step: float = 0.25  # svi: eta in Q <- Q + eta (T Q - Q); 1 = plain soft value iteration
+    svi_model: str = "experience"  # svi: experience (estimated from own transitions) | true
     random_points: int = 15  # random: interpolation points between uniform and optimal
     seed: int = 0
 
@@ -83,10 +92,19 @@ def run_learner(world: GridWorld, cfg: GridLearnerConfig) -> Iterator[LearnerSte
             yield step(k, pi)
             pi = soft_policy_improvement(world.P, world.r, pi, world.alpha, world.gamma)
     elif cfg.learner == "svi":
+        if cfg.svi_model not in ("experience", "true"):
+            raise ValueError(f"svi_model must be experience or true, got {cfg.svi_model!r}")
         Q = np.zeros((S, A))
+        C = np.zeros((S, A, S))  # transition counts over all of the learner's own trajectories
+        reward_sum = np.zeros((S, A))
         for k in range(K + 1):
-            yield step(k, softmax_policy(Q, world.alpha))
-            Q = soft_bellman_backup(world.P, world.r, Q, world.alpha, world.gamma)
+            s = step(k, softmax_policy(Q, world.alpha))
+            yield s
+            if cfg.svi_model == "true":
+                P, r = world.P, world.r
+            else:
+                P, r = _experience_model(s.trajectory, world, C, reward_sum)
+            Q += cfg.svi_step * (soft_bellman_backup(P, r, Q, world.alpha, world.gamma) - Q)
     elif cfg.learner == "qlearning":
         Q = np.full((S, A), cfg.q_init)
         for k in range(K + 1):
@@ -98,6 +116,21 @@ def run_learner(world: GridWorld, cfg: GridLearnerConfig) -> Iterator[LearnerSte
         t = np.concatenate([[0.0], np.sort(rng.uniform(0.0, 1.0, cfg.random_points))])
         for k in range(K + 1):
             yield step(k, (1.0 - t[k]) * uniform + t[k] * pi_star)
+
+
+def _experience_model(traj: Trajectory, world: GridWorld, C: np.ndarray, reward_sum: np.ndarray):
+    """Add the trajectory to the learner's counts (in place); return its (P_hat, r_hat).
+    Pairs it never tried: stay in place, reward 0 (what the learner knows: nothing)."""
+    S = world.num_states
+    s = traj.observations[:, 0].astype(np.int64)
+    a = traj.actions[:, 0].astype(np.int64)
+    s2 = traj.next_observations[:, 0].astype(np.int64)
+    np.add.at(C, (s, a, s2), 1.0)
+    np.add.at(reward_sum, (s, a), world.r[s, a])  # the learner's own reward signal
+    n = C.sum(axis=2)
+    P = np.where(n[..., None] > 0, C / np.maximum(n, 1.0)[..., None], np.eye(S)[:, None, :])
+    r = np.where(n > 0, reward_sum / np.maximum(n, 1.0), 0.0)
+    return P, r
 
 
 def _soft_q_learning(Q: np.ndarray, traj: Trajectory, world: GridWorld, lr: float, passes: int) -> None:
