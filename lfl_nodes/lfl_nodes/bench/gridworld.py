@@ -23,8 +23,11 @@ SVI_VARIANTS = (
     ("eta 1, true model (plain SVI)", {"svi_step": 1.0, "svi_model": "true"}),
     ("eta 1, own model", {"svi_step": 1.0}),
     ("eta 0.25, true model", {"svi_model": "true"}),
+    ("eta 0.4, own model", {"svi_step": 0.4}),
+    ("eta 0.3, own model", {"svi_step": 0.3}),
     ("eta 0.25, own model (default)", {}),
 )
+TRAJECTORY_LENGTHS = (1000, 3000, 10000)
 
 
 def _summary(rows) -> dict:
@@ -90,13 +93,28 @@ def main(argv=None) -> int:
         svi[label] = {"settings": kw, **_summary(rows)}
     # Q-learning's policies stand still after a few updates; pi_{k+1} = pi_k means (Theorem 2, KL = 0)
     # r = alpha_m ln pi_last up to shaping. Score that exact inversion (true policy, no sampling).
-    exact = []
+    exact, settled = [], []
     for seed in tqdm(range(args.seeds), desc="qlearning, exact stationary inversion", leave=False):
-        last = list(run_learner(world, GridLearnerConfig(learner="qlearning", seed=seed)))[-1].policy
-        exact.append((grid_score(world, last), grid_observer_score(world, obs_cfg.alpha_m * log_policy(last))))
+        pols = [s.policy for s in run_learner(world, GridLearnerConfig(learner="qlearning", seed=seed))]
+        scores = np.array([grid_score(world, p) for p in pols])
+        # the first policy from which every later one scores within 0.05 of the last
+        settled.append(int(np.flatnonzero(np.abs(scores - scores[-1]) >= 0.05).max(initial=-1) + 1))
+        exact.append((scores[-1], grid_observer_score(world, obs_cfg.alpha_m * log_policy(pols[-1]))))
     exact = np.array(exact)
     q_exact = {"learner_mean": float(exact[:, 0].mean()), "observer_mean": float(exact[:, 1].mean()),
-               "observer_below_learner_in": int((exact[:, 1] < exact[:, 0]).sum()), "runs": len(exact)}  # fmt: skip
+               "observer_below_learner_in": int((exact[:, 1] < exact[:, 0]).sum()), "runs": len(exact),
+               "settled_at_median": float(np.median(settled)), "settled_at_max": int(max(settled))}  # fmt: skip
+    # Does the observer's regret fall with more data? SPI, both model temperatures.
+    lengths = {}
+    for am in (world.alpha, obs_cfg.alpha_m):
+        ref = grid_ceiling(world, am)  # what a perfect inversion reaches at this alpha_m
+        for length in tqdm(TRAJECTORY_LENGTHS, desc=f"spi, trajectory length, alpha_m {am}", leave=False):
+            o = np.array([table2_run(GridLearnerConfig(learner="spi", seed=seed, trajectory_length=length),
+                                     dataclasses.replace(obs_cfg, alpha_m=am), world).observer
+                          for seed in range(min(10, args.seeds))])  # fmt: skip
+            lengths[f"{am}/{length}"] = {"alpha_m": am, "trajectory_length": length, "perfect_inversion": ref,
+                                         "observer_mean": float(o.mean()), "observer_min": float(o.min()),
+                                         "mean_abs_gap": float(np.abs(o - ref).mean()), "runs": len(o)}  # fmt: skip
     # Q-learning: does more data per policy help the observer? (10x, first 5 seeds)
     more = [(table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world),
              table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world, 10 * args.trajectory_length))
@@ -123,6 +141,10 @@ def main(argv=None) -> int:
                  f"{v['learner_improving_after_first_in']}/{v['runs']}", f"{v['learner_worst_drop']:.3f}"]
                 for label, v in svi.items()]  # fmt: skip
     svi_default = svi[SVI_VARIANTS[-1][0]]
+    len_cols = ["alpha_m", "pairs per policy", "perfect inversion", "observer mean", "observer min",
+                "mean abs gap to perfect"]  # fmt: skip
+    rows_len = [[v["alpha_m"], v["trajectory_length"], f"{v['perfect_inversion']:.3f}", f"{v['observer_mean']:.3f}",
+                 f"{v['observer_min']:.3f}", f"{v['mean_abs_gap']:.3f}"] for v in lengths.values()]  # fmt: skip
     svi_cols = ["setting", "learner score", "observer score", "seeds observer >= learner", "seeds learner improving",
                 "... from its second policy on", "largest drop between consecutive policies"]  # fmt: skip
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
@@ -184,37 +206,53 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   the estimated model, weighted least squares for r(s, a) and one potential per improvement.
 
 ## Reading the table
-- spi and random: the observer beats the learner in every seed.
+- spi and random: the observer beats the learner in {table2["spi"]["observer_beats_learner_in"]} and {
+        table2["random"]["observer_beats_learner_in"]
+    } of {args.seeds} seeds.
+  Our random learner (mixtures of uniform and optimal, see Settings) scores below the paper's
+  and so does our observer on it (2.9 against 3.95): the paper's interpolation is not given.
 - svi: the observer beats the learner on the mean and in {svi_default["observer_beats_learner_in"]} of {args.seeds}
-  seeds;
-  learner and observer land close to the paper's (3.59 and 4.73 +- 0.61).
-- qlearning: the learner converges within about 5 of its 51 policies and then stands still, in
-  {q_above} of {args.seeds} seeds above the perfect-inversion score. The 40 stationary policies tell
-  the observer "this policy is soft-optimal", so the recovered reward is essentially alpha_m ln pi_last:
-  the observer reproduces the learner's own (partly suboptimal, partly unexplored) solution at a
-  colder temperature and lands just below it. Inverting only the first 3, 5, 10 or 20 improvements
-  does not help (10 seeds: observer 3.62, 3.86, 3.89, 3.91 against all 50's 3.91; learner 4.31),
-  nor do Q-learning settings that keep learning through all 50 policies: with step 0.05 to 0.5 and
-  one sweep the learner ends at -0.1 to 1.7 and the observer far below it (-2 to -79; 10-20
-  seeds each), the small sampled improvements being mostly estimation noise; an optimistic initial
-  Q (5 or 10) makes the learner converge higher (4.9 to 5.3), above the ceiling. We found no
-  Q-learning setting under which this observer beats the learner.
-- qlearning, estimation or model? With {q_more["trajectory_length"]} fresh pairs per policy instead of
-  {args.trajectory_length} (first {q_more["seeds"]} seeds), the observer scores {q_more["observer_more_data_mean"]:.3f}
-  against {q_more["observer_mean"]:.3f} (largest change in one seed {q_more["max_abs_change"]:.3f}; learner
-  {q_more["learner_mean"]:.3f}). More data does not move it: the shortfall is not sampling noise. What the
-  observer recovers is what the stationary policies imply, a reward under which the learner's last
-  policy is soft-optimal (the prior decides the pairs it never tried): nothing beyond the learner's own
-  solution, which the observer then acts on 0.7 / 0.3 times colder. Acting at alpha_m instead (a
-  departure from the issue's alpha = 0.3, measured outside this bench) gave 3.62 over 20 seeds, still below.
+  seeds, with learner and observer near the paper's (3.59 and 4.73 +- 0.61). That depends on the
+  learner's step (see "Which SVI"): a faster learner (eta 0.3 or 0.4) ends near or above the
+  perfect-inversion score and the observer no longer beats it.
+- qlearning: the learner's policies settle (every later one within 0.05 of the last) after a
+  median of {q_exact["settled_at_median"]:.0f} of its 51 policies (at most {q_exact["settled_at_max"]}), and in {
+        q_above
+    } of {args.seeds} seeds it ends
+  above the perfect-inversion score. The stationary policies tell the observer "this policy is
+  soft-optimal", so the recovered reward is essentially alpha_m ln pi_last: the observer
+  reproduces the learner's own (partly suboptimal, partly unexplored) solution at a colder
+  temperature and lands just below it.
 - qlearning, the bound: for a stationary learner the inversion has one answer. pi_{{k+1}} = pi_k makes
   the KL term vanish and Theorem 2 gives r = alpha_m ln pi_last up to shaping; acting on that exact
   reward (the learner's true last policy, no sampling, no estimation) at alpha = 0.3 scores
   {q_exact["observer_mean"]:.3f} against the learner's {q_exact["learner_mean"]:.3f}, below it in
   {q_exact["observer_below_learner_in"]} of {q_exact["runs"]} seeds. Our observer
-  ({table2["qlearning"]["observer_mean"]:.2f}) sits at this bound:
-  what keeps it below the learner is this learner's setting (nothing left to invert once it
-  stands still), not the estimation.
+  ({table2["qlearning"]["observer_mean"]:.2f}) sits at this bound: what keeps it below the learner is this learner's
+  setting (nothing left to invert once it stands still), not the estimation.
+- qlearning, estimation or model? With {q_more["trajectory_length"]} fresh pairs per policy instead of
+  {args.trajectory_length} (first {q_more["seeds"]} seeds), the observer scores {q_more["observer_more_data_mean"]:.3f}
+  against {q_more["observer_mean"]:.3f} (largest change in one seed {q_more["max_abs_change"]:.3f}; learner
+  {q_more["learner_mean"]:.3f}): the shortfall is not sampling noise.
+- qlearning, other settings (measured in earlier sessions, outside this bench; numbers from
+  those runs): inverting only the first 3, 5, 10 or 20 improvements (10 seeds: observer 3.62,
+  3.86, 3.89, 3.91 against all 50's 3.91; learner 4.31); steps 0.05 to 0.5 with one sweep (the
+  learner ends at -0.1 to 1.7 and the observer far below it, -2 to -79; 10-20 seeds each); an
+  optimistic initial Q of 5 or 10 (the learner converges higher, 4.9 to 5.3, above the ceiling);
+  acting at alpha_m instead of 0.3 (3.62 over 20 seeds). None gave an observer above this learner.
+
+## Regret against trajectory length (spi, {min(10, args.seeds)} seeds)
+
+{markdown_table(len_cols, rows_len)}
+
+With alpha_m = alpha = 0.3 a perfect inversion reaches the optimum, and the gap falls with data
+(the test `test_regret_falls_with_trajectory_length` pins this). With alpha_m = 0.7 the target is
+the perfect-inversion score; at 1000 pairs estimation errors that shrink the reward's scale put the
+observer above it, and more data does not close the gap. At either temperature the estimate
+converges slowly: SPI's second policy runs to the (4,0) cell and stays there, so most states are
+visited once by it, however long the trajectory, and the policy estimates there stay one-sample
+estimates (with the true policies instead, seed 4 at 30000
+pairs and alpha_m = 0.3 scores 5.46 against 1.95 estimated; measured outside this bench).
 
 ## Which SVI ({args.seeds} seeds each, K = 20)
 
@@ -222,15 +260,18 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 
 Plain soft value iteration from Q = 0 (eta = 1) does not produce a sequence of improving policies:
 its score climbs to 3.7 after 6 backups, falls to 0.9 after 12 and ends at 5.38, above the
-perfect-inversion score, where no observer with alpha_m = 0.7 can follow. With a step of 0.25 the
-policies improve (on the true model in every step; on its own model every step but the first,
-which can dip because its model pays 0 for the pairs its first trajectory never tried),
-and on its own model (learning from its own experience, as the Q-learner does) the learner's
-K = 20 policy scores what the paper's does: that is the default.
+perfect-inversion score (which an observer passes only through estimation errors). Every step from
+0.25 to 0.4 gives improving policies (on its own model every step but the first, which can dip
+because its model pays 0 for the pairs its first trajectory never tried), so improvement alone
+does not pick the step. We calibrate it as we did SPI's K and the
+random mixtures: at 0.25, on its own model (learning from its own experience, as the Q-learner
+does), the K = 20 policy scores what the paper's SVI learner does, 3.49 against 3.59. Faster
+learners end where this observer no longer beats them.
 """
     data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": table2, "ceiling": ceiling,
             "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": wall,
             "qlearning_more_data": q_more, "qlearning_exact_stationary_inversion": q_exact, "svi_settings": svi,
+            "trajectory_length": lengths,
             "settings": {"seeds": args.seeds, "trajectory_length": args.trajectory_length,
                          "observer": dataclasses.asdict(obs_cfg)}, "runs": runs}  # fmt: skip
     md = write_results("gridworld", data, body, out_dir)

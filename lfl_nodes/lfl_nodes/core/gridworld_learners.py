@@ -11,9 +11,9 @@ Settings the paper does not give, and our choices (documented in docs/results/gr
   Q <- Q + eta (T_hat Q - Q) with ``svi_step`` eta = 0.25, pi_k = softmax(Q_k / alpha), Q_1 = 0.
   Why not plain SVI (eta = 1, true model): its policies do not improve monotonically (the score
   climbs to 3.7 after 6 backups, falls to 0.9 after 12, ends at 5.38 after 20), so it is not the
-  "sequence of improving policies" LfL inverts, and its last policy is above what any inversion
-  with alpha_m = 0.7 can reach. eta = 0.25 improves monotonically and its K = 20 policy scores
-  3.49, the paper's 3.59 (the calibration used for SPI's K and for the random mixtures).
+  "sequence of improving policies" LfL inverts. Every eta from 0.2 to 0.4 improves (on its own
+  model, from the second policy on); which of them is a choice, and we calibrate it like SPI's K
+  and the random mixtures: eta = 0.25 puts the K = 20 policy at 3.49, the paper's SVI 3.59.
 - qlearning: soft Q-learning from sampled transitions only. pi_k = softmax(Q_k / alpha) acts for
   one trajectory; Q is then updated, transition by transition, on exactly that trajectory with
   the soft target r + gamma alpha logsumexp(Q(s')/alpha) and step size ``q_lr`` = 0.5,
