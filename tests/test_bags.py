@@ -83,6 +83,14 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
                                                tabular=TabularAlgorithm1Config(reward_ridge=1.0)))[0]  # fmt: skip
     assert overridden.sha256 == default.sha256 != from_file.sha256
 
+    params.write_text("observer:\n  ros__parameters:\n    min_policies: 5\n")  # the bag has 4
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
+                        bag, "--out", str(tmp_path / "few"), "--params-file", str(params)], capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 1 and "at least 5 policies, found 4" in r.stderr and not (tmp_path / "few").exists()
+    plain = load_checkpoint(offline_observer(bag, str(tmp_path / "plain"), env_id="gridworld"))[0]
+    assert sha("four", "--min-policies", "4").sha256 == plain.sha256  # a flag overrides the file
+
     bad = {"observer:\n  ros__parameters:\n    polcy_prior: 0.5\n": "polcy_prior",  # a typo
            "learner:\n  ros__parameters:\n    seed: 1\n": "no 'observer'",  # another node's file
            "observer:\n  ros__parameters:\n    window: 2.5\n": "window must be a int",  # ROS refuses it too

@@ -237,7 +237,9 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 - qlearning, other settings (measured in earlier sessions, outside this bench; numbers from
   those runs): inverting only the first 3, 5, 10 or 20 improvements (10 seeds: observer 3.62,
   3.86, 3.89, 3.91 against all 50's 3.91; learner 4.31); steps 0.05 to 0.5 with one sweep (the
-  learner ends at -0.1 to 1.7 and the observer far below it, -2 to -79; 10-20 seeds each); an
+  learner ends at -0.1 to 1.7 and the observer far below it, -2 to -79; 10-20 seeds each); steps
+  0.2 or 0.3 with 1 to 3 sweeps (settled by policy 10 at 1.1 to 1.5, observer -12 to -3; 10 seeds
+  each: slower steps make this learner settle on worse solutions, not learn for longer); an
   optimistic initial Q of 5 or 10 (the learner converges higher, 4.9 to 5.3, above the ceiling);
   acting at alpha_m instead of 0.3 (3.62 over 20 seeds). None gave an observer above this learner.
 

@@ -6,6 +6,9 @@ The two arms run side by side (one torch thread each, each PPO in its own proces
 same machine: run one after the other, arms drifted by +-20 % from minute to minute on this VM,
 far more than the 3 % in question (bench_bags measured that). Which arm starts first alternates.
 Each rate is 16,384 env steps over the median update time inside the window where both ran.
+Unpinned, two side-by-side runs disagreed by 20 % (0.935 and 1.129): something lasting a whole run
+favoured one arm. So each arm's PPO process is pinned to its own core, and the cores swap every
+round (``--no-pin`` turns this off).
 """
 
 from __future__ import annotations
@@ -49,12 +52,23 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def pin(pid: int, cpu: int) -> None:
+    """Pin every thread of a process to one core (threads started later inherit their creator's)."""
+    for tid in os.listdir(f"/proc/{pid}/task"):
+        try:
+            os.sched_setaffinity(int(tid), {cpu})
+        except ProcessLookupError:  # the thread ended meanwhile
+            pass
+
+
 def core_stamps(cfg: PPOConfig) -> list[float]:
     """perf_counter at the end of every PPO update of the core learner."""
     return [time.perf_counter() for _ in train(cfg)]
 
 
-def _core_worker(cfg: PPOConfig, out) -> None:
+def _core_worker(cfg: PPOConfig, out, cpu: int | None) -> None:
+    if cpu is not None:
+        pin(os.getpid(), cpu)
     out.put(core_stamps(cfg))  # perf_counter is CLOCK_MONOTONIC: comparable across processes
 
 
@@ -70,9 +84,9 @@ def overlap_rates(stamps: dict[str, list[float]], steps_per_update: int) -> dict
     return out
 
 
-def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
+def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None, ppo_cpu: int | None = None) -> list[float]:
     """perf_counter at every policy the learner node publishes (one per update); ``on_publish()``
-    runs right after each."""
+    runs right after each. ``ppo_cpu``: pin the node's PPO child to that core."""
     from lfl_nodes.nodes.learner import LearnerNode
 
     ctx = Context()
@@ -86,6 +100,8 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
     def timed(step):  # wrap the node's publish to time each policy's hand-over
         publish(step)
         stamps.append(time.perf_counter())
+        if ppo_cpu is not None:
+            pin(node.proc.pid, ppo_cpu)  # again: catches threads the child started since
         if on_publish is not None:
             on_publish()
 
@@ -94,8 +110,12 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None) -> list[float]:
     ex.add_node(node)
 
     def spin():
+        pinned = ppo_cpu is None
         while not node.done:
             ex.spin_once(timeout_sec=0.05)
+            if not pinned and node.proc.pid is not None:
+                pin(node.proc.pid, ppo_cpu)
+                pinned = True
 
     th = threading.Thread(target=spin, daemon=True)
     th.start()
@@ -126,16 +146,18 @@ def side_by_side(arms) -> None:
         raise errors[0]
 
 
-def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: int) -> dict:
+def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: int,
+                 cpus: tuple[int, int] | None = None) -> dict:  # fmt: skip
     """Core PPO (spawned process) and the learner node (its PPO in its own child) side by side.
     Also the CPU shares, while the node ran, of this process (the node itself, its DDS threads)
-    and of the subscriber: what the node arm adds to the machine besides its PPO."""
+    and of the subscriber: what the node arm adds to the machine besides its PPO.
+    cpus: (core arm's core, node arm's PPO core), or None to leave placement to the scheduler."""
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
     stamps, cpu = {}, []
 
     def core() -> None:
-        p = ctx.Process(target=_core_worker, args=(cfg, q))
+        p = ctx.Process(target=_core_worker, args=(cfg, q, cpus[0] if cpus else None))
         p.start()
         while "core" not in stamps:
             try:
@@ -147,7 +169,7 @@ def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: 
 
     def ros() -> None:
         sample = lambda: cpu.append((cpu_seconds(os.getpid()), cpu_seconds(subscriber_pid)))  # noqa: E731
-        stamps["ros"] = node_stamps(cfg, domain, on_publish=sample)
+        stamps["ros"] = node_stamps(cfg, domain, on_publish=sample, ppo_cpu=cpus[1] if cpus else None)
 
     side_by_side([core, ros] if core_first else [ros, core])
     out = overlap_rates(stamps, cfg.num_envs * cfg.num_steps)
@@ -162,9 +184,13 @@ def main(argv=None) -> int:
     ap.add_argument("--env", default="HalfCheetah-v5")
     ap.add_argument("--updates", type=int, default=8, help="PPO updates per arm and round")
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--no-pin", action="store_true", help="do not pin each arm's PPO to its own core")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    allowed = sorted(os.sched_getaffinity(0))
+    pinning = not args.no_pin and len(allowed) >= 2
+    placements = []
     domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
     cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates, torch_threads=1)
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE, text=True,
@@ -173,7 +199,9 @@ def main(argv=None) -> int:
     rounds = []
     try:
         for r in range(args.rounds):
-            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0, subscriber_pid=sub.pid))
+            cpus = (allowed[r % 2], allowed[(r + 1) % 2]) if pinning else None  # swap the cores every round
+            placements.append(cpus)
+            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0, subscriber_pid=sub.pid, cpus=cpus))
             c, n = rounds[-1]["core"]["rate"], rounds[-1]["ros"]["rate"]
             print(f"round {r + 1}/{args.rounds}: core {c:.0f}, node {n:.0f} env steps/s (ratio {n / c:.3f})",
                   flush=True)  # fmt: skip
@@ -193,15 +221,21 @@ def main(argv=None) -> int:
             "ratio_rounds": (ros / core).tolist(), "ratio_of_means": float(ros.mean() / core.mean()),
             "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": args.env,
             "updates_per_arm": args.updates, "rounds": args.rounds, "node_process_cpu_share": node_cpu,
-            "subscriber_cpu_share": sub_cpu}  # fmt: skip
-    table = markdown_table(["round", "core PPO alone", "learner node, publishing", "node / core"],
-                           [[r + 1, core[r], ros[r], ros[r] / core[r]] for r in range(args.rounds)])  # fmt: skip
+            "subscriber_cpu_share": sub_cpu, "pinned_cores": placements}  # fmt: skip
+    where = lambda c: f"{c[0]} / {c[1]}" if c else "-"  # noqa: E731
+    table = markdown_table(["round", "cores (core / node PPO)", "core PPO alone", "learner node, publishing",
+                            "node / core"],
+                           [[r + 1, where(placements[r]), core[r], ros[r], ros[r] / core[r]]
+                            for r in range(args.rounds)])  # fmt: skip
+    placement = ("each arm's PPO process pinned to its own core, the cores swapped every round" if pinning
+                 else "placement left to the scheduler")  # fmt: skip
     body = f"""# ROS overhead: the learner with and without publishing
 
 Core PPO ({args.env}, 8 envs x 2048 steps, paper hyperparameters otherwise, one torch thread) in its own
 process, and side by side with it the same PPO in the learner node publishing each policy's 2048-step
 trajectory and LearnerProgress to a subscriber in another process; {args.rounds} rounds of {args.updates}
-updates, the arm that starts first alternating; env steps/s = 16,384 / the median update time while both ran:
+updates, the arm that starts first alternating, {placement}; env steps/s = 16,384 / the median update
+time while both ran:
 
 {table}
 
@@ -211,7 +245,8 @@ Ratio node / core, median over {args.rounds} rounds: **{ratio:.3f}** (target >= 
 hand-over from the child) and the subscriber ({100 * sub_cpu:.1f} %). Both arms saturate the
 {os.cpu_count()} cores, so that CPU comes out of the same machine the two PPO processes share. (Earlier
 versions of this bench ran the arms one after the other and reported 1.01; their arms drifted by
-more than the margin from minute to minute.)
+more than the margin from minute to minute. Side by side but unpinned, two runs gave 0.935 and
+1.129.)
 """
     md = write_results("ros_overhead", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())

@@ -281,9 +281,11 @@ def offline_observer(
     env_id: str = "",
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
+    min_policies: int = 2,
 ) -> Path:
     """Algorithm 1 on a bag's trajectory chunks, validated exactly as the live observer does.
-    Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error."""
+    Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error.
+    Like the live observer, it fits only on at least max(2, min_policies) complete policies."""
     out_dir = Path(out)
     if out_dir.exists():
         raise BagError(out, "output directory exists")
@@ -297,8 +299,9 @@ def offline_observer(
             rejected += 1
             print(f"dropped chunk: {e}", file=sys.stderr)
     trajectories = buffer.trajectories(window)
-    if len(trajectories) < 2:
-        raise BagError(bag, f"needs complete trajectories of at least 2 policies, found {len(trajectories)}")
+    need = max(2, min_policies)
+    if len(trajectories) < need:
+        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
     header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural)
     header.version = 1
     with built_atomically(out_dir, ".bag_observer.") as tmp:
@@ -315,7 +318,7 @@ def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> N
 
 # Observer node parameters that mean nothing offline (DDS timing, the live node's own output):
 # every ObserverNodeConfig field bag_observer has no flag for, so the set follows the dataclass.
-_OFFLINE = {"env_id", "run_id", "env_index", "window"}
+_OFFLINE = {"env_id", "run_id", "env_index", "window", "min_policies"}
 _LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE | {"use_sim_time"}
 
 
@@ -365,6 +368,7 @@ def observer_main(args=None):
     ap.add_argument("--run-id", default="")
     ap.add_argument("--env-index", type=int, default=-1)
     ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
+    ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
     ap.add_argument("--env-id", default="gridworld")
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
@@ -388,7 +392,7 @@ def observer_main(args=None):
     neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
     try:
         path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu)  # fmt: skip
+                                neu, ns["min_policies"])  # fmt: skip
     except BagError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
