@@ -8,7 +8,8 @@ be missing). Run one after the other, the arms of earlier versions of this bench
 +-20 % from minute to minute on this VM whatever they did, far more than the 3 % in question;
 run side by side, both see the same machine, and the ratio of their rates cancels the drift.
 Which learner starts first alternates between rounds. Each rate is 16,384 env steps over the
-median update time inside the window where both ran.
+median update time inside the window where both ran. Each learner's PPO process is pinned to its
+own core and the cores swap every round, as in bench_ros_overhead (``--no-pin`` turns it off).
 """
 
 from __future__ import annotations
@@ -48,14 +49,16 @@ def _machine_idle_seconds() -> float:
     return (int(fields[4]) + int(fields[5])) / os.sysconf("SC_CLK_TCK")  # idle + iowait
 
 
-def _stamps_with(argv: list[str], cfg: PPOConfig, domain: int, cpu: list) -> list[float]:
+def _stamps_with(argv: list[str], cfg: PPOConfig, domain: int, cpu: list, ppo_cpu: int | None) -> list[float]:
     """The learner node's publish times while the process ``argv`` subscribes to it; ``cpu`` gets
-    (that process's CPU seconds, the machine's idle seconds) at each publish."""
+    (that process's CPU seconds, the machine's idle seconds) at each publish. ``ppo_cpu``: the core
+    the learner's PPO child is pinned to (None: not pinned)."""
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
     proc = subprocess.Popen(argv, env=env)
     try:
         sample = lambda: cpu.append((cpu_seconds(proc.pid), _machine_idle_seconds()))  # noqa: E731
-        return node_stamps(cfg, domain, on_publish=sample)  # the learner starts once the subscription matched
+        # the learner starts once the subscription matched
+        return node_stamps(cfg, domain, on_publish=sample, ppo_cpu=ppo_cpu)
     finally:
         proc.terminate()  # bag_record closes its bag on SIGTERM
         try:
@@ -66,15 +69,16 @@ def _stamps_with(argv: list[str], cfg: PPOConfig, domain: int, cpu: list) -> lis
             proc.wait()
 
 
-def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_first: bool) -> dict:
-    """One round: the plain and the recorded learner side by side."""
+def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_first: bool,
+                  cpus: dict[str, int] | None = None) -> dict:  # fmt: skip
+    """One round: the plain and the recorded learner side by side (``cpus``: arm -> its PPO's core)."""
     argv = {"plain": [sys.executable, "-c", SUBSCRIBER],
             "recorded": [sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
                          "--ros-args", "-p", f"output:={bag}"]}  # fmt: skip
     stamps, cpu = {}, {"plain": [], "recorded": []}
 
     def arm(name: str, domain: int) -> None:
-        stamps[name] = _stamps_with(argv[name], cfg, domain, cpu[name])
+        stamps[name] = _stamps_with(argv[name], cfg, domain, cpu[name], cpus[name] if cpus else None)
 
     names = ["recorded", "plain"] if recorded_first else ["plain", "recorded"]
     side_by_side([lambda n=n, d=d: arm(n, d) for n, d in zip(names, domains, strict=True)])
@@ -94,8 +98,12 @@ def main(argv=None) -> int:
     ap.add_argument("--chunks", type=int, default=2000)
     ap.add_argument("--learner-updates", type=int, default=8, help="PPO updates per learner and round")
     ap.add_argument("--rounds", type=int, default=6)
+    ap.add_argument("--no-pin", action="store_true", help="do not pin each learner's PPO to its own core")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
+    allowed = sorted(os.sched_getaffinity(0))
+    pinning = not args.no_pin and len(allowed) >= 2
+    placements = []
     tmp = Path(tempfile.mkdtemp(prefix="lfl_bench_bags_"))
     try:
         # The learner first: the 660 MB of the throughput test would still be written back to
@@ -105,7 +113,10 @@ def main(argv=None) -> int:
         domain = int(os.environ.get("ROS_DOMAIN_ID", "213"))
         rounds = []
         for r in range(args.rounds):
-            rounds.append(_paired_round(cfg, (domain, domain + 1), tmp / f"recorded_{r}", recorded_first=r % 2 == 0))
+            cpus = {"plain": allowed[r % 2], "recorded": allowed[(r + 1) % 2]} if pinning else None  # swapped
+            placements.append(cpus)
+            rounds.append(_paired_round(cfg, (domain, domain + 1), tmp / f"recorded_{r}", recorded_first=r % 2 == 0,
+                                        cpus=cpus))  # fmt: skip
             p, q = rounds[-1]["plain"], rounds[-1]["recorded"]
             print(f"round {r + 1}/{args.rounds}: plain {p['rate']:.0f}, recorded {q['rate']:.0f} env steps/s "
                   f"(ratio {q['rate'] / p['rate']:.3f}); recorder CPU {100 * q['cpu_share']:.1f} % of a core",
@@ -131,6 +142,7 @@ def main(argv=None) -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     data = {
+        "pinned_cores": placements,
         "write_mb_per_s": args.chunks * mb / write_s,
         "read_mb_per_s": args.chunks * mb / read_s,
         "steps_per_s_write": args.chunks * 2048 / write_s,
@@ -152,11 +164,15 @@ def main(argv=None) -> int:
         ["write (MCAP, rosbags)", data["write_mb_per_s"], data["steps_per_s_write"]],
         ["read + deserialise", data["read_mb_per_s"], data["steps_per_s_read"]],
     ])  # fmt: skip
+    where = lambda c: f"{c['plain']} / {c['recorded']}" if c else "-"  # noqa: E731
     table_rounds = markdown_table(
-        ["round", "plain learner", "recorded learner", "recorded / plain", "bag_record CPU (% of a core)"],
-        [[r + 1, plain[r], recorded[r], recorded[r] / plain[r], 100 * x["recorded"]["cpu_share"]]
-         for r, x in enumerate(rounds)],
+        ["round", "cores (plain / recorded PPO)", "plain learner", "recorded learner", "recorded / plain",
+         "bag_record CPU (% of a core)"],
+        [[r + 1, where(placements[r]), plain[r], recorded[r], recorded[r] / plain[r],
+          100 * x["recorded"]["cpu_share"]] for r, x in enumerate(rounds)],
     )  # fmt: skip
+    placement = ("each learner's PPO process pinned to its own core, the cores swapped every round" if pinning
+                 else "placement left to the scheduler")  # fmt: skip
     body = f"""# Bags: TrajectoryChunk throughput ({args.chunks} chunks of 2048 HalfCheetah steps, {mb:.3f} MB each)
 
 {table}
@@ -165,7 +181,7 @@ def main(argv=None) -> int:
 
 Two learner nodes side by side (HalfCheetah-v5, 8 envs x 2048 steps, one torch thread each,
 {args.learner_updates} updates, the first one warm-up), one publishing to a plain subscriber process, the other to a
-`bag_record` process; env steps/s = 16,384 / the median update time while both ran:
+`bag_record` process; {placement}; env steps/s = 16,384 / the median update time while both ran:
 
 {table_rounds}
 
