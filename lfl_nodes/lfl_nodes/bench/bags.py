@@ -27,7 +27,15 @@ import numpy as np
 from rclpy.serialization import serialize_message
 
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.bench.ros_overhead import SUBSCRIBER, cpu_seconds, node_stamps, overlap_rates, side_by_side
+from lfl_nodes.bench.ros_overhead import (
+    SUBSCRIBER,
+    core_pairs,
+    cpu_seconds,
+    node_stamps,
+    overlap_rates,
+    placement_text,
+    side_by_side,
+)
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
@@ -101,9 +109,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-pin", action="store_true", help="do not pin each learner's PPO to its own core")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
-    allowed = sorted(os.sched_getaffinity(0))
-    pinning = not args.no_pin and len(allowed) >= 2
-    placements = []
+    placements = [dict(zip(("plain", "recorded"), c, strict=True)) if c else None
+                  for c in core_pairs(args.rounds, not args.no_pin)]  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="lfl_bench_bags_"))
     try:
         # The learner first: the 660 MB of the throughput test would still be written back to
@@ -113,10 +120,8 @@ def main(argv=None) -> int:
         domain = int(os.environ.get("ROS_DOMAIN_ID", "213"))
         rounds = []
         for r in range(args.rounds):
-            cpus = {"plain": allowed[r % 2], "recorded": allowed[(r + 1) % 2]} if pinning else None  # swapped
-            placements.append(cpus)
             rounds.append(_paired_round(cfg, (domain, domain + 1), tmp / f"recorded_{r}", recorded_first=r % 2 == 0,
-                                        cpus=cpus))  # fmt: skip
+                                        cpus=placements[r]))  # fmt: skip
             p, q = rounds[-1]["plain"], rounds[-1]["recorded"]
             print(f"round {r + 1}/{args.rounds}: plain {p['rate']:.0f}, recorded {q['rate']:.0f} env steps/s "
                   f"(ratio {q['rate'] / p['rate']:.3f}); recorder CPU {100 * q['cpu_share']:.1f} % of a core",
@@ -171,8 +176,7 @@ def main(argv=None) -> int:
         [[r + 1, where(placements[r]), plain[r], recorded[r], recorded[r] / plain[r],
           100 * x["recorded"]["cpu_share"]] for r, x in enumerate(rounds)],
     )  # fmt: skip
-    placement = ("each learner's PPO process pinned to its own core, the cores swapped every round" if pinning
-                 else "placement left to the scheduler")  # fmt: skip
+    placement = placement_text(placements)
     body = f"""# Bags: TrajectoryChunk throughput ({args.chunks} chunks of 2048 HalfCheetah steps, {mb:.3f} MB each)
 
 {table}

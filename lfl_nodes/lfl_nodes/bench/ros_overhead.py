@@ -61,6 +61,20 @@ def pin(pid: int, cpu: int) -> None:
             pass
 
 
+def core_pairs(rounds: int, enabled: bool) -> list[tuple[int, int] | None]:
+    """Per round, the two cores the arms' PPO processes get, swapped every round; None: not pinned
+    (``enabled`` false, or fewer than 2 cores allowed)."""
+    allowed = sorted(os.sched_getaffinity(0))
+    if not enabled or len(allowed) < 2:
+        return [None] * rounds
+    return [(allowed[r % 2], allowed[(r + 1) % 2]) for r in range(rounds)]
+
+
+def placement_text(pairs: list) -> str:
+    return "each arm's PPO process pinned to its own core, the cores swapped every round" if pairs[0] else \
+        "placement left to the scheduler"  # fmt: skip
+
+
 def core_stamps(cfg: PPOConfig) -> list[float]:
     """perf_counter at the end of every PPO update of the core learner."""
     return [time.perf_counter() for _ in train(cfg)]
@@ -188,9 +202,7 @@ def main(argv=None) -> int:
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    allowed = sorted(os.sched_getaffinity(0))
-    pinning = not args.no_pin and len(allowed) >= 2
-    placements = []
+    placements = core_pairs(args.rounds, not args.no_pin)
     domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
     cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates, torch_threads=1)
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE, text=True,
@@ -199,9 +211,8 @@ def main(argv=None) -> int:
     rounds = []
     try:
         for r in range(args.rounds):
-            cpus = (allowed[r % 2], allowed[(r + 1) % 2]) if pinning else None  # swap the cores every round
-            placements.append(cpus)
-            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0, subscriber_pid=sub.pid, cpus=cpus))
+            rounds.append(paired_round(cfg, domain, core_first=r % 2 == 0, subscriber_pid=sub.pid,
+                                       cpus=placements[r]))  # fmt: skip
             c, n = rounds[-1]["core"]["rate"], rounds[-1]["ros"]["rate"]
             print(f"round {r + 1}/{args.rounds}: core {c:.0f}, node {n:.0f} env steps/s (ratio {n / c:.3f})",
                   flush=True)  # fmt: skip
@@ -227,8 +238,7 @@ def main(argv=None) -> int:
                             "node / core"],
                            [[r + 1, where(placements[r]), core[r], ros[r], ros[r] / core[r]]
                             for r in range(args.rounds)])  # fmt: skip
-    placement = ("each arm's PPO process pinned to its own core, the cores swapped every round" if pinning
-                 else "placement left to the scheduler")  # fmt: skip
+    placement = placement_text(placements)
     body = f"""# ROS overhead: the learner with and without publishing
 
 Core PPO ({args.env}, 8 envs x 2048 steps, paper hyperparameters otherwise, one torch thread) in its own

@@ -11,7 +11,7 @@ Settings the paper does not give, and our choices (documented in docs/results/gr
   Q <- Q + eta (T_hat Q - Q) with ``svi_step`` eta = 0.25, pi_k = softmax(Q_k / alpha), Q_1 = 0.
   Why not plain SVI (eta = 1, true model): its policies do not improve monotonically (the score
   climbs to 3.7 after 6 backups, falls to 0.9 after 12, ends at 5.38 after 20), so it is not the
-  "sequence of improving policies" LfL inverts. Every eta from 0.2 to 0.4 improves (on its own
+  "sequence of improving policies" LfL inverts. Every eta from 0.25 to 0.4 improves (on its own
   model, from the second policy on); which of them is a choice, and we calibrate it like SPI's K
   and the random mixtures: eta = 0.25 puts the K = 20 policy at 3.49, the paper's SVI 3.59.
 - qlearning: soft Q-learning from sampled transitions only. pi_k = softmax(Q_k / alpha) acts for
@@ -34,6 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lfl_nodes.core.algorithm1_tabular import counts
 from lfl_nodes.core.gridworld import GridWorld, sample_trajectory
 from lfl_nodes.core.soft_mdp import (
     soft_bellman_backup,
@@ -121,11 +122,10 @@ def run_learner(world: GridWorld, cfg: GridLearnerConfig) -> Iterator[LearnerSte
 def _experience_model(traj: Trajectory, world: GridWorld, C: np.ndarray, reward_sum: np.ndarray):
     """Add the trajectory to the learner's counts (in place); return its (P_hat, r_hat).
     Pairs it never tried: stay in place, reward 0 (what the learner knows: nothing)."""
-    S = world.num_states
+    S, A = world.num_states, world.num_actions
+    C += counts(traj, S, A)[1]
     s = traj.observations[:, 0].astype(np.int64)
     a = traj.actions[:, 0].astype(np.int64)
-    s2 = traj.next_observations[:, 0].astype(np.int64)
-    np.add.at(C, (s, a, s2), 1.0)
     np.add.at(reward_sum, (s, a), world.r[s, a])  # the learner's own reward signal
     n = C.sum(axis=2)
     P = np.where(n[..., None] > 0, C / np.maximum(n, 1.0)[..., None], np.eye(S)[:, None, :])
