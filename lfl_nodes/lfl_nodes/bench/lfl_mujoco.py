@@ -40,6 +40,9 @@ def main(argv=None) -> int:
     ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
     ap.add_argument("--absorbing-quantile", type=float, default=-1.0,
                     help="absorbing state's reward: this quantile of r on the data (-1 = off, the paper)")  # fmt: skip
+    ap.add_argument("--learner-run-updates", type=int, default=ExperimentConfig.learner_run_updates,
+                    help="the learner's planned run (its lr / clip decay span), stopped after the last observed "
+                         "update; 0 = decay to 0 there")  # fmt: skip
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -49,6 +52,7 @@ def main(argv=None) -> int:
     for seed in range(args.seeds):
         cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
                                observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
+                               learner_run_updates=args.learner_run_updates,
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
                                                            state_head=args.state_head,
                                                            absorbing_quantile=args.absorbing_quantile))  # fmt: skip
@@ -88,12 +92,15 @@ def main(argv=None) -> int:
         ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "Alg. 1 s",
          "learner s", "observer s", "total s"], rows)  # fmt: skip
     q = args.absorbing_quantile
+    run = (f"{cfg.learner_run_updates} updates (the authors' 5M env steps at paper size)" if cfg.learner_run_updates
+           else "the observed run only (they reach 0 at the last observed update)")  # fmt: skip
     absorbing = f"the {q:g}-quantile of r on the observed pairs" if q >= 0 else "0 (the paper's; no absorbing state)"
     body = f"""# LfL on {args.env} ({args.size} size), {args.seeds} seeds
 
 True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {cfg.eval_seed}..), the same
 for every policy. Normalised: 0 = the learner's first observed policy (update {min(cfg.observed)}),
-1 = its last (update {max(cfg.observed)}). Observer: PPO for {cfg.observer_updates} updates on the recovered
+1 = its last (update {max(cfg.observed)}). The learner's lr and clip decay span {run}; it is stopped
+after update {max(cfg.observed)}. Observer: PPO for {cfg.observer_updates} updates on the recovered
 reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
 except: the clone / reward initialisation pools the last {args.clone_window or "K + 1 (all)"} observed trajectories
 (the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},

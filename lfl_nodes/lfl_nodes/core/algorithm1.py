@@ -189,7 +189,7 @@ def _fit(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) 
 
 
 def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
-                 should_stop: StopCheck = None) -> BatchedGaussian:  # fmt: skip
+                 should_stop: StopCheck = None, init: BatchedGaussian | None = None) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
@@ -198,6 +198,10 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     """
     n, B, d = obs.shape
     pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
+    if init is not None:  # every member starts from init's member 0
+        with torch.no_grad():
+            for p, q in zip(pol.parameters(), init.parameters(), strict=True):
+                p.copy_(q[:1].expand_as(p))
     steps = cfg.policy_steps
     g = torch.Generator().manual_seed(cfg.seed)
     held = (torch.rand(n, B, generator=g) < cfg.holdout).float() * mask

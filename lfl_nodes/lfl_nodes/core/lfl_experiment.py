@@ -32,6 +32,11 @@ class ExperimentConfig:
     observed: list[int] = field(default_factory=lambda: OBSERVED["HalfCheetah-v5"])
     algorithm1: Algorithm1Config = field(default_factory=Algorithm1Config)
     observer_updates: int = 30  # the observer's PPO updates on the recovered reward
+    # The learner's planned run, which its lr / clip decay spans; it is stopped after the last
+    # observed update. The authors' learner runs 5M env steps (76 updates of 65,536), so the
+    # observed updates sit half-way down the decay. 0 = decay to 0 at the last observed update
+    # (this harness until session 6), which leaves the observed policies nearly identical.
+    learner_run_updates: int = 76
     eval_episodes: int = 10
     eval_seed: int = 10_000
 
@@ -39,7 +44,10 @@ class ExperimentConfig:
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     """One seed. Returns true returns of the learner's first/last observed policy, the observer and
     behaviour cloning, their normalised scores, and wall time per phase."""
-    lc = replace(cfg.learner, num_updates=max(cfg.observed) + 1)
+    n = max(cfg.observed) + 1
+    lc = replace(
+        cfg.learner, num_updates=n, anneal_updates=max(cfg.learner_run_updates, n) if cfg.learner_run_updates else 0
+    )
     env = lc.env_id
     phases, observed, snaps = {}, [], {}
     t0 = time.perf_counter()
@@ -69,7 +77,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
              f"BC {j_bc:.1f}")  # fmt: skip
 
     t0 = time.perf_counter()
-    oc = replace(cfg.learner, num_updates=cfg.observer_updates, seed=cfg.learner.seed + 1)
+    oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1)
     curve = []
     for u in train_observer(model, oc):
         if u.policy_index % 10 == 9:

@@ -42,6 +42,11 @@ class PPOConfig:
     learning_rate: float = 3e-4  # Adam, linearly decayed to 0 when anneal is on
     clip_coef: float = 0.2  # decayed linearly with the learning rate when anneal is on
     anneal: bool = True
+    # Updates the linear decay spans (0 = num_updates). A learner watched for only part of its run
+    # keeps the schedule of its whole run: the authors' learner decays over 5M env steps (76 updates
+    # of 65,536) and is observed at updates 30..40, half-way down; decaying to 0 at the last
+    # observed update leaves consecutive observed policies nearly identical (KL ~5e-4 per update).
+    anneal_updates: int = 0
     gamma: float = 0.99
     gae_lambda: float = 0.95
     vf_coef: float = 0.5
@@ -131,6 +136,9 @@ def train(
     reward_fn(obs_raw, action, next_obs_raw) -> (N,) replaces the env reward for learning.
     init_actor: actor state dict to start from. obs_stats: (mean, var, count) to use, frozen.
     """
+    horizon = cfg.anneal_updates or cfg.num_updates
+    if horizon < cfg.num_updates:
+        raise ValueError(f"anneal_updates ({cfg.anneal_updates}) must be 0 or at least num_updates ({cfg.num_updates})")
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
@@ -159,7 +167,7 @@ def train(
     ep_true = np.zeros(N)
     env_steps = 0
     for k in range(cfg.num_updates):
-        frac = 1.0 - k / cfg.num_updates if cfg.anneal else 1.0
+        frac = 1.0 - k / horizon if cfg.anneal else 1.0
         for g in opt.param_groups:
             g["lr"] = cfg.learning_rate * frac
         clip = cfg.clip_coef * frac
