@@ -36,6 +36,20 @@ def test_ppo_is_deterministic_for_a_seed():
         assert all(torch.equal(x.after.actor[k], y.after.actor[k]) for k in x.after.actor)
 
 
+def test_a_learner_stopped_early_is_the_prefix_of_its_planned_run():
+    """anneal_updates: the decay spans the planned run, so stopping after 2 of 4 planned updates gives
+    exactly the first 2 updates of the 4-update run (and not a run that decays to 0 in 2)."""
+    planned = [u.after.actor for u in train(PPOConfig(env_id="Pendulum-v1", num_updates=4, seed=3, **SMALL))][:2]
+    stopped = [u.after.actor for u in train(PPOConfig(env_id="Pendulum-v1", num_updates=2, anneal_updates=4, seed=3,
+                                                      **SMALL))]  # fmt: skip
+    short = [u.after.actor for u in train(PPOConfig(env_id="Pendulum-v1", num_updates=2, seed=3, **SMALL))]
+    for x, y in zip(planned, stopped, strict=True):
+        assert all(torch.equal(x[k], y[k]) for k in x)
+    assert not all(torch.equal(planned[1][k], short[1][k]) for k in short[1])
+    with pytest.raises(ValueError, match="anneal_updates"):
+        next(train(PPOConfig(env_id="Pendulum-v1", num_updates=3, anneal_updates=2, **SMALL)))
+
+
 def test_evaluating_between_updates_leaves_the_training_run_unchanged():
     """The learner node evaluates each published policy mid-run; that must not change what it learns."""
     cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, **SMALL)

@@ -11,6 +11,7 @@ learner:
     num_envs: 32
     num_steps: 2048
     num_updates: 31      # policies 0..30
+    anneal_updates: 76   # lr / clip decay over the authors' 5M-step run, stopped early
     publish_from: 10     # the observer sees policies 10, 15, .., 30 (env 0 of 32: 2048 pairs each)
     publish_every: 5
     eval_episodes: 10

@@ -8,6 +8,7 @@ learner:
     num_envs: 32
     num_steps: 2048
     num_updates: 21      # policies 0..20
+    anneal_updates: 76   # lr / clip decay over the authors' 5M-step run, stopped early
     publish_from: 10     # the observer sees policies 10..20 (env 0 of 32: 2048 pairs each)
     eval_episodes: 10
     seed: 0
