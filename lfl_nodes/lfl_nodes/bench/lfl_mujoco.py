@@ -37,6 +37,8 @@ def main(argv=None) -> int:
         default=0,
         help="trajectories pooled for the clone / reward init (0 = all; the paper's is 1)",
     )
+    ap.add_argument("--clone-pool-init", action="store_true",
+                    help="fit the clone on all trajectories, then fine-tune it on the last --clone-window")  # fmt: skip
     ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
     ap.add_argument("--absorbing-quantile", type=float, default=-1.0,
                     help="absorbing state's reward: this quantile of r on the data (-1 = off, the paper)")  # fmt: skip
@@ -54,6 +56,7 @@ def main(argv=None) -> int:
                                observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
                                learner_run_updates=args.learner_run_updates,
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
+                                                           clone_pool_init=args.clone_pool_init,
                                                            state_head=args.state_head,
                                                            absorbing_quantile=args.absorbing_quantile))  # fmt: skip
         t0 = time.perf_counter()
@@ -61,7 +64,8 @@ def main(argv=None) -> int:
         r["wall_seconds"] = time.perf_counter() - t0
         results.append(r)
         rows.append([seed, r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
-                     r["bc_normalized"], r["alg1_seconds"], r["phase_seconds"]["learner"],
+                     r["bc_normalized"], f"{np.mean(r['kl_true']):.4f}", f"{np.mean(r['kl_fitted']):.3f}",
+                     r["alg1_seconds"], r["phase_seconds"]["learner"],
                      r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])
@@ -85,13 +89,17 @@ def main(argv=None) -> int:
         },  # fmt: skip
         "alg1_phase_seconds": results[0]["alg1_phase_seconds"],
         "observer_curves": [r["observer_curve"] for r in results],
+        "kl_true": [r["kl_true"] for r in results],
+        "kl_fitted": [r["kl_fitted"] for r in results],
         "config": asdict(cfg),
         "wall_seconds": time.perf_counter() - t_all,
     }
     table = markdown_table(
-        ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "Alg. 1 s",
+        ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "KL true",
+         "KL fitted", "Alg. 1 s",
          "learner s", "observer s", "total s"], rows)  # fmt: skip
     q = args.absorbing_quantile
+    pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
     run = (f"{cfg.learner_run_updates} updates (the authors' 5M env steps at paper size)" if cfg.learner_run_updates
            else "the observed run only (they reach 0 at the last observed update)")  # fmt: skip
     absorbing = f"the {q:g}-quantile of r on the observed pairs" if q >= 0 else "0 (the paper's; no absorbing state)"
@@ -104,7 +112,9 @@ after update {max(cfg.observed)}. Observer: PPO for {cfg.observer_updates} updat
 reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
 except: the clone / reward initialisation pools the last {args.clone_window or "K + 1 (all)"} observed trajectories
 (the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
-absorbing state reward {absorbing}.
+absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
+mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
+(its divergence targets).
 
 {table}
 

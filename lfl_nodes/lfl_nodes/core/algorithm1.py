@@ -51,6 +51,10 @@ class Algorithm1Config:
     # give a clone far below the learner (38 vs 386 true return at paper size), and pooling the 11
     # consecutive policies' data gives 244: they differ by small PPO steps.
     clone_window: int = 1
+    # Start pi_phi from a fit on all K + 1 trajectories, then fine-tune it on the last clone_window
+    # (held-out early stopping as everywhere): the pooled fit is a prior centred on the window's
+    # average policy, and a learner that is still improving is ahead of that average.
+    clone_pool_init: bool = False
     consistency_steps: int = 1000
     policy_hidden: int = 64  # like the PPO actor
     shaping_hidden: int = 128  # one tanh layer, for psi and rho
@@ -142,6 +146,9 @@ class RewardModelResult:
     policy_indices: list[int]
     losses: dict[str, float]
     seconds: dict[str, float] = field(default_factory=dict)
+    # Mean divergence target rho_k over D_k's successor states, per improvement (a diagnostic: it is
+    # what the fitted policies say consecutive policies differ by).
+    kl_per_update: list[float] = field(default_factory=list)
 
 
 def _stats(t: Trajectory) -> RunningMeanStd:
@@ -316,7 +323,12 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     w = K + 1 if cfg.clone_window <= 0 else min(cfg.clone_window, K + 1)
     obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
-    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop)
+    prior = None
+    if cfg.clone_pool_init and w < K + 1:
+        pool = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
+        obs_p, act_p, mask_p = pool
+        prior = fit_policies(obs_p, act_p, mask_p[..., 0], init_cfg, should_stop)
+    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior)
     reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0
@@ -357,6 +369,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         policy_indices=[int(t.policy_index) for t in trajectories],
         losses={"consistency": final / K},
         seconds=seconds,
+        kl_per_update=((rho_next * mk).sum(1) / denom).tolist(),
     )
 
 

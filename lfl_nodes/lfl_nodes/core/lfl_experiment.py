@@ -8,10 +8,14 @@ import logging
 import time
 from dataclasses import dataclass, field, replace
 
+import numpy as np
+import torch
+
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import train_observer
-from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
 
 log = logging.getLogger("lfl.experiment")
 
@@ -69,6 +73,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     j_last = score(last.actor, last.obs_mean, last.obs_var, last.obs_count)
     phases["evaluation"] = time.perf_counter() - t0
 
+    kl_true = [snapshot_kl(snaps[a.policy_index], snaps[b.policy_index], a.next_observations, lc.hidden, lc.clip_obs)
+               for a, b in zip(observed[:-1], observed[1:], strict=True)]  # fmt: skip
     t0 = time.perf_counter()
     model = fit_reward(observed, cfg.algorithm1)
     phases["algorithm1"] = time.perf_counter() - t0
@@ -98,4 +104,20 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "absorbing_reward": model.architecture["absorbing_reward"],
         "phase_seconds": phases,
         "observer_curve": curve,
+        "kl_true": kl_true,  # KL(pi_k || pi_k+1) of the learner's real consecutive observed policies
+        "kl_fitted": model.kl_per_update,  # the same, as Algorithm 1's fitted policies have it
     }
+
+
+def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: int, clip: float) -> float:
+    """Mean over obs of KL(p(.|s) || q(.|s)), each policy with its own normalisation."""
+    dists = []
+    for snap in (p, q):
+        with torch.random.fork_rng(devices=[]):  # as evaluate(): leave the global torch RNG alone
+            actor = GaussianActor(obs.shape[1], snap.actor["log_std"].shape[0], hidden)
+        actor.load_state_dict(snap.actor)
+        norm = RunningMeanStd(obs.shape[1])
+        norm.mean, norm.var = snap.obs_mean, snap.obs_var
+        with torch.no_grad():
+            dists.append(actor.dist(torch.as_tensor(norm.normalize(obs, clip))))
+    return float(torch.distributions.kl_divergence(*dists).sum(-1).mean())
