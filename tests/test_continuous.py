@@ -13,7 +13,8 @@ from lfl_nodes.core.algorithm1 import (
     fit_reward,
 )
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
-from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+from lfl_nodes.core.lfl_experiment import ExperimentConfig, run_experiment
+from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
 from lfl_nodes.core.trajectory import Trajectory
 
 SMALL = dict(num_envs=4, num_steps=512, num_minibatches=8, update_epochs=10)
@@ -209,3 +210,49 @@ def test_a_fit_stops_when_asked_to():
     calls.clear()
     fit_reward(trajs, cfg, lambda: calls.append(1) or False)
     assert len(calls) == 9 + 9 + 8
+
+
+def drifting_policies(means=(0.0, 0.5, 1.0), std=0.5, n=1024):
+    """Consecutive state-independent Gaussian policies whose mean drifts: KL(pi_k || pi_k+1) = 0.5."""
+    rng = np.random.default_rng(4)
+    stats = dict(obs_mean=np.zeros(2), obs_var=np.ones(2), obs_count=1.0)
+    out = []
+    for k, mu in enumerate(means):
+        s = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        a = rng.normal(mu, std, (n, 1)).astype(np.float32)
+        out.append(Trajectory(s, s, a, np.zeros(n, bool), np.zeros(n, bool), policy_index=k, **stats))
+    return out
+
+
+def test_clone_pool_init_follows_the_last_policy_and_kl_targets_are_reported():
+    trajs = drifting_policies()
+    kw = dict(policy_steps=600, reward_init_steps=600, consistency_steps=1, seed=0)
+    clones = {}
+    for name, extra in {
+        "pooled": dict(clone_window=0),
+        "pool_init": dict(clone_window=1, clone_pool_init=True),
+    }.items():
+        model = fit_reward(trajs, Algorithm1Config(**kw, **extra))
+        actor = GaussianActor(2, 1)
+        actor.load_state_dict(model.cloned_policy)
+        with torch.no_grad():
+            clones[name] = (
+                actor.mean(torch.as_tensor(trajs[-1].observations)).mean().item(),
+                actor.log_std.exp().item(),
+            )
+        assert len(model.kl_per_update) == 2 and all(0.3 < kl < 0.8 for kl in model.kl_per_update), model.kl_per_update
+    assert abs(clones["pooled"][0] - 0.5) < 0.15 and clones["pooled"][1] > 0.58, clones  # the window's average
+    assert abs(clones["pool_init"][0] - 1.0) < 0.15 and abs(clones["pool_init"][1] - 0.5) < 0.06, clones
+
+
+def test_table3_harness_scores_and_measures_the_learners_steps():
+    cfg = ExperimentConfig(
+        learner=PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=128, num_minibatches=2, update_epochs=2, seed=0),
+        observed=[1, 2, 3], learner_run_updates=8, observer_updates=1, eval_episodes=1,
+        algorithm1=Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10))  # fmt: skip
+    r = run_experiment(cfg, progress=lambda m: None)
+    assert r["normalized"] == pytest.approx(
+        (r["observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
+    )
+    assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
+    assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
