@@ -254,5 +254,6 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert r["normalized"] == pytest.approx(
         (r["observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
     )
+    assert np.isfinite(r["learner_last_mean_action"])
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}

@@ -63,9 +63,9 @@ def main(argv=None) -> int:
         r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
         r["wall_seconds"] = time.perf_counter() - t0
         results.append(r)
-        rows.append([seed, r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
-                     r["bc_normalized"], f"{np.mean(r['kl_true']):.4f}", f"{np.mean(r['kl_fitted']):.3f}",
-                     r["alg1_seconds"], r["phase_seconds"]["learner"],
+        rows.append([seed, r["learner_first"], r["learner_last"], r["learner_last_mean_action"], r["observer"], r["bc"],
+                     r["normalized"], r["bc_normalized"], f"{np.mean(r['kl_true']):.4f}",
+                     f"{np.mean(r['kl_fitted']):.3f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
                      r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])
@@ -76,7 +76,16 @@ def main(argv=None) -> int:
         "seeds": [
             {
                 k: r[k]
-                for k in ("seed", "learner_first", "learner_last", "observer", "bc", "normalized", "bc_normalized")
+                for k in (
+                    "seed",
+                    "learner_first",
+                    "learner_last",
+                    "learner_last_mean_action",
+                    "observer",
+                    "bc",
+                    "normalized",
+                    "bc_normalized",
+                )
             }
             for r in results
         ],  # fmt: skip
@@ -95,9 +104,8 @@ def main(argv=None) -> int:
         "wall_seconds": time.perf_counter() - t_all,
     }
     table = markdown_table(
-        ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "KL true",
-         "KL fitted", "Alg. 1 s",
-         "learner s", "observer s", "total s"], rows)  # fmt: skip
+        ["seed", "learner first", "learner last", "last, mean action", "observer", "BC", "normalised", "BC normalised",
+         "KL true", "KL fitted", "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
     q = args.absorbing_quantile
     pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
     run = (f"{cfg.learner_run_updates} updates (the authors' 5M env steps at paper size)" if cfg.learner_run_updates
@@ -114,7 +122,8 @@ except: the clone / reward initialisation pools the last {args.clone_window or "
 (the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
 mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
-(its divergence targets).
+(its divergence targets). Last, mean action: the learner's last policy acting on its mean action
+(a reference: PPO on the recovered reward, whose action term is alpha_m ln pi_phi, sharpens the clone).
 
 {table}
 

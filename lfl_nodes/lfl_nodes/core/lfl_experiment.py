@@ -64,13 +64,17 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
                  f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
     phases["learner"] = time.perf_counter() - t0
 
-    def score(actor, mean, var, count):
-        return evaluate(actor, (mean, var, count), env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)[0]
+    def score(actor, mean, var, count, deterministic=False):
+        return evaluate(actor, (mean, var, count), env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
+                        deterministic)[0]  # fmt: skip
 
     t0 = time.perf_counter()
     first, last = snaps[min(snaps)], snaps[max(snaps)]
     j_first = score(first.actor, first.obs_mean, first.obs_var, first.obs_count)
     j_last = score(last.actor, last.obs_mean, last.obs_var, last.obs_count)
+    # A reference, not a competitor: the last policy acting on its mean action. PPO on a reward
+    # whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean.
+    j_last_mean = score(last.actor, last.obs_mean, last.obs_var, last.obs_count, deterministic=True)
     phases["evaluation"] = time.perf_counter() - t0
 
     kl_true = [snapshot_kl(snaps[a.policy_index], snaps[b.policy_index], a.next_observations, lc.hidden, lc.clip_obs)
@@ -95,6 +99,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "seed": cfg.learner.seed,
         "learner_first": j_first,
         "learner_last": j_last,
+        "learner_last_mean_action": j_last_mean,
         "observer": j_obs,
         "bc": j_bc,
         "normalized": normalized_score(j_obs, j_first, j_last),
