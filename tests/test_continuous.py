@@ -1,5 +1,7 @@
 """Continuous-control core on small configs: PPO, recording, neural Algorithm 1, reward model I/O."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -257,3 +259,65 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert np.isfinite(r["learner_last_mean_action"])
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
+    with pytest.raises(ValueError, match="learner_run_updates"):
+        run_experiment(replace(cfg, learner_run_updates=3), progress=lambda m: None)  # observed up to 3: needs 4
+
+
+def test_a_fit_started_from_a_prior_is_that_prior_before_any_step():
+    rng = np.random.default_rng(1)
+    obs, act = torch.as_tensor(rng.standard_normal((1, 256, 3)), dtype=torch.float32), torch.randn(1, 256, 2)
+    prior = fit_policies(obs, act, torch.ones(1, 256), Algorithm1Config(policy_steps=50))
+    start = fit_policies(obs.expand(3, -1, -1), act.expand(3, -1, -1), torch.ones(3, 256),
+                         Algorithm1Config(policy_steps=0), init=prior)  # fmt: skip
+    for k in range(3):
+        assert all(torch.equal(v, prior.member_state(0)[n]) for n, v in start.member_state(k).items())
+
+
+def test_clone_pool_init_stops_its_fine_tune_on_pairs_the_prior_never_fitted(monkeypatch):
+    import lfl_nodes.core.algorithm1 as alg1
+
+    calls = []
+    real = alg1.fit_policies
+
+    def spy(obs, act, mask, cfg, should_stop=None, init=None, held=None):
+        calls.append((obs.shape, held))
+        return real(obs, act, mask, cfg, should_stop, init, held)
+
+    monkeypatch.setattr(alg1, "fit_policies", spy)
+    trajs = drifting_policies(n=200)
+    fit_reward(trajs, Algorithm1Config(policy_steps=5, reward_init_steps=5, consistency_steps=1, clone_window=2,
+                                       clone_pool_init=True))  # fmt: skip
+    (_, _), (pooled_shape, held_prior), (ft_shape, held_ft) = calls  # step 1, the prior, the fine-tune
+    assert pooled_shape[1] == 600 and ft_shape[1] == 400 and held_prior.sum() > 0
+    assert torch.equal(held_ft, held_prior[:, 200:])  # the last two trajectories' rows of the prior's draw
+
+
+def test_snapshot_kl_is_kl_of_the_first_from_the_second_each_on_its_own_normalisation():
+    from lfl_nodes.core.lfl_experiment import snapshot_kl
+    from lfl_nodes.core.ppo import PolicySnapshot
+
+    def snap(bias, log_std, mean, var):
+        a = GaussianActor(2, 1)
+        with torch.no_grad():
+            a.mean[4].weight.zero_()
+            a.mean[4].bias.fill_(bias)
+            a.log_std.fill_(log_std)
+        return PolicySnapshot(a.state_dict(), np.array(mean, float), np.array(var, float), 1.0)
+
+    obs = np.random.default_rng(0).standard_normal((50, 2))
+    p, q = snap(0.0, 0.0, [0, 0], [1, 1]), snap(1.0, np.log(2.0), [5, 5], [4, 4])
+    closed = np.log(2.0) + (1.0 + 1.0) / (2 * 4.0) - 0.5  # KL(N(0, 1) || N(1, 2^2)); means ignore s
+    assert snapshot_kl(p, q, obs, 64, 10.0) == pytest.approx(closed, rel=1e-5)
+    assert snapshot_kl(q, p, obs, 64, 10.0) != pytest.approx(closed, rel=1e-3)
+    assert snapshot_kl(p, p, obs, 64, 10.0) == 0.0
+    # Each policy's own normalisation: the same state-dependent mean sees obs through each snapshot's stats.
+    torch.manual_seed(0)
+    r = snap(0.0, 0.0, [0, 0], [1, 1])
+    r.actor["mean.4.weight"][:] = 1.0
+    moved = PolicySnapshot(r.actor, np.array([100.0, 100.0]), np.ones(2), 1.0)  # every state clipped to -10
+    a = GaussianActor(2, 1)
+    a.load_state_dict(r.actor)
+    with torch.no_grad():
+        gap = a.mean(torch.as_tensor(obs, dtype=torch.float32)) - a.mean(torch.full((50, 2), -10.0))
+    assert snapshot_kl(r, moved, obs, 64, 10.0) == pytest.approx(float((gap**2 / 2).mean()), rel=1e-4)
+    assert float((gap**2).mean()) > 0.1

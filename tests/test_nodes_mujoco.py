@@ -131,3 +131,15 @@ def test_observer_policy_swaps_in_a_newer_model_while_training(graph, capfd):
     assert all(p.reward_model_version == 2 for p in policy.history) and policy.version == 2
     err = capfd.readouterr().err
     assert "switched to reward model v2" in err and "observer update 1/4" in err
+
+
+def test_learner_refuses_a_schedule_shorter_than_its_run(graph):
+    import pytest
+
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.learner import LearnerNode
+
+    for bad in (2, -1):
+        with pytest.raises(ValueError, match="anneal_updates must be 0 or at least num_updates"):
+            LearnerNode(context=graph.context, parameter_overrides=overrides(env_id=ENV, num_updates=3,
+                                                                             anneal_updates=bad))  # fmt: skip

@@ -122,7 +122,7 @@ except: the clone / reward initialisation pools the last {args.clone_window or "
 (the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
 mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
-(its divergence targets). Last, mean action: the learner's last policy acting on its mean action
+(the mean of its rho_k). Last, mean action: the learner's last policy acting on its mean action
 (a reference: PPO on the recovered reward, whose action term is alpha_m ln pi_phi, sharpens the clone).
 
 {table}

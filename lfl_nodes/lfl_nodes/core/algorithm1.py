@@ -146,8 +146,8 @@ class RewardModelResult:
     policy_indices: list[int]
     losses: dict[str, float]
     seconds: dict[str, float] = field(default_factory=dict)
-    # Mean divergence target rho_k over D_k's successor states, per improvement (a diagnostic: it is
-    # what the fitted policies say consecutive policies differ by).
+    # Mean of rho_k over D_k's successor states (terminal ones included), per improvement: what the
+    # fitted policies say consecutive policies differ by (a regression output with one_sample).
     kl_per_update: list[float] = field(default_factory=list)
 
 
@@ -196,7 +196,8 @@ def _fit(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) 
 
 
 def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
-                 should_stop: StopCheck = None, init: BatchedGaussian | None = None) -> BatchedGaussian:  # fmt: skip
+                 should_stop: StopCheck = None, init: BatchedGaussian | None = None,
+                 held: torch.Tensor | None = None) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
@@ -211,7 +212,9 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
                 p.copy_(q[:1].expand_as(p))
     steps = cfg.policy_steps
     g = torch.Generator().manual_seed(cfg.seed)
-    held = (torch.rand(n, B, generator=g) < cfg.holdout).float() * mask
+    if held is None:
+        held = (torch.rand(n, B, generator=g) < cfg.holdout).float()
+    held = held * mask
     train_m = mask - held
     denom, held_denom = train_m.sum(1).clamp(min=1), held.sum(1)
     best = [p.detach().clone() for p in pol.parameters()]
@@ -323,12 +326,14 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     w = K + 1 if cfg.clone_window <= 0 else min(cfg.clone_window, K + 1)
     obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
-    prior = None
+    prior, held_K = None, None
     if cfg.clone_pool_init and w < K + 1:
-        pool = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
-        obs_p, act_p, mask_p = pool
-        prior = fit_policies(obs_p, act_p, mask_p[..., 0], init_cfg, should_stop)
-    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior)
+        # One held-out draw for both fits: the fine-tune must not be stopped on pairs the prior fitted.
+        held = (torch.rand(mask.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.holdout).float()
+        obs_p, act_p = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts))
+        prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1))
+        held_K = held[-w:].reshape(1, -1)
+    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K)
     reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0

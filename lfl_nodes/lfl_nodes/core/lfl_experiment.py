@@ -38,8 +38,9 @@ class ExperimentConfig:
     observer_updates: int = 30  # the observer's PPO updates on the recovered reward
     # The learner's planned run, which its lr / clip decay spans; it is stopped after the last
     # observed update. The authors' learner runs 5M env steps (76 updates of 65,536), so the
-    # observed updates sit half-way down the decay. 0 = decay to 0 at the last observed update
-    # (this harness until session 6), which leaves the observed policies nearly identical.
+    # observed updates sit half-way down the decay. 0 = the decay spans only the run up to the last
+    # observed update (this harness until session 6: the observed improvements then ran at 27 % to
+    # 5 % of the learning rate, and the observed policies were nearly identical).
     learner_run_updates: int = 76
     eval_episodes: int = 10
     eval_seed: int = 10_000
@@ -49,9 +50,10 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     """One seed. Returns true returns of the learner's first/last observed policy, the observer and
     behaviour cloning, their normalised scores, and wall time per phase."""
     n = max(cfg.observed) + 1
-    lc = replace(
-        cfg.learner, num_updates=n, anneal_updates=max(cfg.learner_run_updates, n) if cfg.learner_run_updates else 0
-    )
+    if cfg.learner_run_updates and cfg.learner_run_updates < n:
+        raise ValueError(f"learner_run_updates ({cfg.learner_run_updates}) must be 0 or at least the last observed "
+                         f"update + 1 ({n})")  # fmt: skip
+    lc = replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
     env = lc.env_id
     phases, observed, snaps = {}, [], {}
     t0 = time.perf_counter()

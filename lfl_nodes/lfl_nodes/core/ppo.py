@@ -39,13 +39,13 @@ class PPOConfig:
     num_updates: int = 40  # policy updates (the learner's run length)
     update_epochs: int = 10
     num_minibatches: int = 32
-    learning_rate: float = 3e-4  # Adam, linearly decayed to 0 when anneal is on
+    learning_rate: float = 3e-4  # Adam, decayed linearly towards 0 over anneal_updates when anneal is on
     clip_coef: float = 0.2  # decayed linearly with the learning rate when anneal is on
     anneal: bool = True
     # Updates the linear decay spans (0 = num_updates). A learner watched for only part of its run
     # keeps the schedule of its whole run: the authors' learner decays over 5M env steps (76 updates
     # of 65,536) and is observed at updates 30..40, half-way down; decaying to 0 at the last
-    # observed update leaves consecutive observed policies nearly identical (KL ~5e-4 per update).
+    # observed update leaves consecutive observed policies nearly identical (KL 2-3e-4 per update on HalfCheetah).
     anneal_updates: int = 0
     gamma: float = 0.99
     gae_lambda: float = 0.95

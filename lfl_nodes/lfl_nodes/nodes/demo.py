@@ -34,7 +34,8 @@ from lfl_nodes.nodes.common import (
 # 30..40 of HalfCheetah) and observer PPO for 20 updates (the paper: 30), about 15 minutes here;
 # small: 8 envs, observer 15 updates (its learner is still too poor for LfL to beat); tiny: seconds,
 # for tests. The clone pools all observed trajectories (Algorithm1Config.clone_window). The learner's
-# lr / clip decay spans the authors' 5M-step run (anneal_updates 76) and it stops after update 40.
+# lr / clip decay spans a 76-update run (anneal_updates; the authors' 5M env steps at the demo size) and
+# it stops after update 40.
 MUJOCO_SIZES = {
     "demo": {"ppo": {}, "learner_updates": 41, "anneal_updates": 76, "publish_from": 30, "observer_updates": 20,
              "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},

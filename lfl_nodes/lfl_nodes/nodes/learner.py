@@ -69,6 +69,9 @@ class LearnerNode(Node):
             self.learner_cfg = declare_config(self, PPOConfig)
             if self.cfg.publish_every < 1:
                 raise ValueError(f"publish_every must be >= 1, got {self.cfg.publish_every}")
+            a, n = self.learner_cfg.anneal_updates, self.learner_cfg.num_updates
+            if a < 0 or 0 < a < n:
+                raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
             self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
             name = "ppo"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
