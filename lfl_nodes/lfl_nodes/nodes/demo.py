@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from lfl_msgs.msg import LearnerProgress, ObserverProgress, RewardModel
 from lfl_nodes.core.evaluation import normalized_score
@@ -240,7 +240,9 @@ def main(argv=None) -> int:
                       file=sys.stderr)  # fmt: skip
                 code = 1
                 break
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
+        # rclpy's SIGINT handler shuts the context down first; spin_once can then raise before the
+        # KeyboardInterrupt arrives (seen on a loaded machine).
         print("\ninterrupted: stopping the nodes", file=sys.stderr)
         code = 130
     finally:
