@@ -8,6 +8,7 @@ import torch
 
 from lfl_nodes.core.algorithm1 import (
     Algorithm1Config,
+    DriftGaussian,
     FitCancelled,
     RewardFunction,
     _states_and_successors,
@@ -245,6 +246,42 @@ def test_clone_pool_init_follows_the_last_policy_and_kl_targets_are_reported():
         assert len(model.kl_per_update) == 2 and all(0.3 < kl < 0.8 for kl in model.kl_per_update), model.kl_per_update
     assert abs(clones["pooled"][0] - 0.5) < 0.15 and clones["pooled"][1] > 0.58, clones  # the window's average
     assert abs(clones["pool_init"][0] - 1.0) < 0.15 and abs(clones["pool_init"][1] - 0.5) < 0.06, clones
+
+
+def test_drift_model_resolves_steps_that_independent_fits_cannot():
+    """11 policies whose mean moves 0.08 per step (true KL 0.005 per step): one fit per D_k sees
+    mostly noise, the drift model pi(a | s, t_k) fitted on all of them sees the steps and the last
+    policy (the clone) rather than the window's average."""
+    std, step = 0.8, 0.08
+    trajs = drifting_policies(means=tuple(step * k for k in range(11)), std=std, n=512)
+    kw = dict(policy_steps=600, reward_init_steps=600, consistency_steps=1, seed=0)
+    true_kl = step**2 / (2 * std**2)
+    fits = {m: fit_reward(trajs, Algorithm1Config(policy_model=m, **kw)) for m in ("independent", "drift")}
+    assert np.mean(fits["independent"].kl_per_update) > 3 * true_kl, fits["independent"].kl_per_update
+    drift = np.array(fits["drift"].kl_per_update)
+    assert np.all(drift < 3 * true_kl) and abs(drift.mean() - true_kl) < 0.5 * true_kl, drift
+    actor = GaussianActor(2, 1)
+    actor.load_state_dict(fits["drift"].cloned_policy)
+    with torch.no_grad():
+        mu = actor.mean(torch.as_tensor(trajs[-1].observations)).mean().item()
+    assert abs(mu - 10 * step) < 0.08 and abs(actor.log_std.exp().item() - std) < 0.05, (mu, actor.log_std.exp())
+    assert fits["drift"].seconds["reward_init"] < fits["independent"].seconds["reward_init"]  # no separate fit
+
+
+def test_drift_members_are_the_drift_model_at_their_times():
+    torch.manual_seed(0)
+    model = DriftGaussian(5, 2, 16)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    times = [-0.5, 0.1, 0.5]
+    members = model.members(times)
+    obs, act = torch.randn(3, 7, 5), torch.randn(3, 7, 2)
+    x = torch.cat([obs, torch.tensor(times).view(3, 1, 1).expand(3, 7, 1)], -1)
+    direct = torch.stack([model.log_prob(x[i : i + 1], act[i : i + 1])[0] for i in range(3)])
+    torch.testing.assert_close(members.log_prob(obs, act), direct)
+    with pytest.raises(ValueError, match="policy_model"):
+        fit_reward(drifting_policies(), Algorithm1Config(policy_model="linear"))
 
 
 def test_table3_harness_scores_and_measures_the_learners_steps():

@@ -39,6 +39,8 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--clone-pool-init", action="store_true",
                     help="fit the clone on all trajectories, then fine-tune it on the last --clone-window")  # fmt: skip
+    ap.add_argument("--policy-model", choices=["independent", "drift"], default="independent",
+                    help="step 1's policies: one fit per trajectory (the paper) or one drift fit on all")  # fmt: skip
     ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
     ap.add_argument("--absorbing-quantile", type=float, default=-1.0,
                     help="absorbing state's reward: this quantile of r on the data (-1 = off, the paper)")  # fmt: skip
@@ -57,6 +59,7 @@ def main(argv=None) -> int:
                                learner_run_updates=args.learner_run_updates,
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
                                                            clone_pool_init=args.clone_pool_init,
+                                                           policy_model=args.policy_model,
                                                            state_head=args.state_head,
                                                            absorbing_quantile=args.absorbing_quantile))  # fmt: skip
         t0 = time.perf_counter()
@@ -108,6 +111,10 @@ def main(argv=None) -> int:
          "KL true", "KL fitted", "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
     q = args.absorbing_quantile
     pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
+    clone = f"pools the last {args.clone_window or 'K + 1 (all)'} observed trajectories (the paper: D_K alone)"
+    if args.policy_model == "drift":
+        clone = ("and the K + 1 per-update policies are one drift model pi(a | s, t_k) fitted on all "
+                 "observed trajectories (the paper: one fit per D_k); the clone is its last policy")  # fmt: skip
     run = (f"{cfg.learner_run_updates} updates (the authors' 5M env steps at paper size)" if cfg.learner_run_updates
            else "the observed run only (they reach 0 at the last observed update)")  # fmt: skip
     absorbing = f"the {q:g}-quantile of r on the observed pairs" if q >= 0 else "0 (the paper's; no absorbing state)"
@@ -118,8 +125,8 @@ for every policy. Normalised: 0 = the learner's first observed policy (update {m
 1 = its last (update {max(cfg.observed)}). The learner's lr and clip decay span {run}; it is stopped
 after update {max(cfg.observed)}. Observer: PPO for {cfg.observer_updates} updates on the recovered
 reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
-except: the clone / reward initialisation pools the last {args.clone_window or "K + 1 (all)"} observed trajectories
-(the paper: D_K alone), held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
+except: the clone / reward initialisation {clone},
+held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
 mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
 (the mean of its rho_k). Last, mean action: the learner's last policy acting on its mean action

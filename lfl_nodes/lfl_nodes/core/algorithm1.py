@@ -40,6 +40,13 @@ class Algorithm1Config:
     learning_rate: float = 1e-3  # Adam, full batches
     entropy_coef: float = 0.01  # lambda of the policy fits
     policy_steps: int = 1000  # the paper's text (its code: 3000)
+    # How the K + 1 policies of step 1 are modelled. "independent": one network per D_k (the
+    # paper). "drift": one network pi(a | s, t_k) fitted on all D_k at once, t_k = k / K - 1/2 an
+    # extra input and ln std linear in t_k, so that policy k is that network at t_k. PPO steps
+    # that 2048 pairs cannot tell apart (HalfCheetah: KL 0.0025 per update, independent fits
+    # differ by 0.3) still add up to a drift the pooled data does resolve (KL(pi_30 || pi_40) =
+    # 0.18). The clone (pi_phi) is then the drift model at t_K, and step 3's separate fit is skipped.
+    policy_model: str = "independent"
     holdout: float = 0.1  # fraction of each D_k held out to stop the policy fits early (0 = off)
     eval_every: int = 25  # steps between held-out checks
     patience: int = 10  # stop a fit after this many checks without a better held-out likelihood (0 = never)
@@ -121,6 +128,38 @@ class BatchedGaussian(nn.Module):
         return out
 
 
+class DriftGaussian(BatchedGaussian):
+    """One Gaussian policy conditioned on the time t of its update (the last input column):
+    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__(1, obs_dim + 1, act_dim, hidden)
+        self.log_std_slope = nn.Parameter(torch.zeros(1, 1, act_dim))
+
+    def _log_std(self, x: torch.Tensor) -> torch.Tensor:
+        return self.log_std + x[..., -1:] * self.log_std_slope
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, self.mean(obs), self._log_std(obs))
+
+    def entropy(self) -> torch.Tensor:  # at t = 0, the mean over the centred t_k
+        return super().entropy()
+
+    def members(self, times: list[float]) -> BatchedGaussian:
+        """The policies at ``times`` as independent members: t folds into the first layer's bias."""
+        n, (W0, b0) = len(times), (self.mean.W[0][0], self.mean.b[0][0])  # (d + 1, h), (1, h)
+        out = BatchedGaussian(n, W0.shape[0] - 1, self.log_std.shape[-1], W0.shape[1])
+        t = torch.tensor(times, dtype=torch.float32).view(n, 1, 1)
+        with torch.no_grad():
+            out.mean.W[0].copy_(W0[:-1].expand(n, -1, -1))
+            out.mean.b[0].copy_(b0 + t * W0[-1])
+            for i in range(1, len(self.mean.W)):
+                out.mean.W[i].copy_(self.mean.W[i].expand(n, -1, -1))
+                out.mean.b[i].copy_(self.mean.b[i].expand(n, -1, -1))
+            out.log_std.copy_(self.log_std + t * self.log_std_slope)
+        return out
+
+
 class RewardNet(nn.Module):
     """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members."""
 
@@ -197,15 +236,17 @@ def _fit(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) 
 
 def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
                  should_stop: StopCheck = None, init: BatchedGaussian | None = None,
-                 held: torch.Tensor | None = None) -> BatchedGaussian:  # fmt: skip
+                 held: torch.Tensor | None = None, model: BatchedGaussian | None = None
+                 ) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
+    ``model``: the (untrained) network to fit instead of a new BatchedGaussian.
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
     std then collapses far below the learner's), so ``holdout`` of each batch is kept aside and
     every member keeps the parameters of its best held-out likelihood.
     """
     n, B, d = obs.shape
-    pol = BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
+    pol = model if model is not None else BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden)
     if init is not None:  # every member starts from init's member 0
         with torch.no_grad():
             for p, q in zip(pol.parameters(), init.parameters(), strict=True):
@@ -287,7 +328,18 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     t0 = time.perf_counter()
     own_obs, mask = _stack([nm.normalize(t.observations, clip) for nm, t in zip(norms, trajectories, strict=True)])
     acts, _ = _stack([t.actions for t in trajectories])
-    pols = fit_policies(own_obs, acts, mask, cfg, should_stop)
+    drift = None
+    if cfg.policy_model == "drift":
+        times = [k / K - 0.5 for k in range(K + 1)]
+        t_col = torch.tensor(times).view(-1, 1, 1).expand(-1, own_obs.shape[1], 1)
+        x = torch.cat([own_obs, t_col], -1).reshape(1, -1, d + 1)
+        drift = DriftGaussian(d, a_dim, cfg.policy_hidden)
+        fit_policies(x, acts.reshape(1, -1, a_dim), mask.reshape(1, -1), cfg, should_stop, model=drift)
+        pols = drift.members(times)
+    elif cfg.policy_model == "independent":
+        pols = fit_policies(own_obs, acts, mask, cfg, should_stop)
+    else:
+        raise ValueError(f"policy_model must be independent or drift, got {cfg.policy_model!r}")
     seconds["policies"] = time.perf_counter() - t0
 
     # Targets for improvement k live on D_k: s, a, s' of trajectory k.
@@ -327,13 +379,17 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
     prior, held_K = None, None
-    if cfg.clone_pool_init and w < K + 1:
+    if drift is not None:  # pi_phi is the drift model's policy K
+        density = BatchedGaussian(1, d, a_dim, cfg.policy_hidden)
+        density.load_state_dict({k: v[K:] for k, v in pols.state_dict().items()})
+    elif cfg.clone_pool_init and w < K + 1:
         # One held-out draw for both fits: the fine-tune must not be stopped on pairs the prior fitted.
         held = (torch.rand(mask.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.holdout).float()
         obs_p, act_p = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts))
         prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1))
         held_K = held[-w:].reshape(1, -1)
-    density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K)
+    if drift is None:
+        density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K)
     reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0

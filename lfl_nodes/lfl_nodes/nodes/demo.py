@@ -33,17 +33,20 @@ from lfl_nodes.nodes.common import (
 # MuJoCo demo sizes. demo (the default): the paper's learner (32 envs x 2048 steps, observed updates
 # 30..40 of HalfCheetah) and observer PPO for 20 updates (the paper: 30), about 15 minutes here;
 # small: 8 envs, observer 15 updates (its learner is still too poor for LfL to beat); tiny: seconds,
-# for tests. The clone pools all observed trajectories (Algorithm1Config.clone_window). The learner's
+# for tests. Algorithm 1 models the observed policies as one drift fit (Algorithm1Config.policy_model),
+# whose last policy is the clone. The learner's
 # lr / clip decay spans a 76-update run (anneal_updates; the authors' 5M env steps at the demo size) and
 # it stops after update 40.
 MUJOCO_SIZES = {
     "demo": {"ppo": {}, "learner_updates": 41, "anneal_updates": 76, "publish_from": 30, "observer_updates": 20,
-             "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
+             "eval_episodes": 10, "alg1": {"neural_policy_model": "drift"}},
     "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "learner_updates": 41, "anneal_updates": 76,
-              "publish_from": 30, "observer_updates": 15, "eval_episodes": 10, "alg1": {"neural_clone_window": 0}},
+              "publish_from": 30, "observer_updates": 15, "eval_episodes": 10,
+              "alg1": {"neural_policy_model": "drift"}},
     "tiny": {"ppo": {"num_envs": 2, "num_steps": 256, "num_minibatches": 2}, "learner_updates": 3, "anneal_updates": 0,
              "publish_from": 1, "observer_updates": 2, "eval_episodes": 2,
-             "alg1": {"neural_policy_steps": 30, "neural_reward_init_steps": 30, "neural_consistency_steps": 30}},
+             "alg1": {"neural_policy_steps": 30, "neural_reward_init_steps": 30, "neural_consistency_steps": 30,
+                      "neural_policy_model": "drift"}},
 }  # fmt: skip
 
 
