@@ -249,23 +249,32 @@ def test_clone_pool_init_follows_the_last_policy_and_kl_targets_are_reported():
 
 
 def test_drift_model_resolves_steps_that_independent_fits_cannot():
-    """11 policies whose mean moves 0.08 per step (true KL 0.005 per step): one fit per D_k sees
-    mostly noise, the drift model pi(a | s, t_k) fitted on all of them sees the steps and the last
-    policy (the clone) rather than the window's average."""
-    std, step = 0.8, 0.08
-    trajs = drifting_policies(means=tuple(step * k for k in range(11)), std=std, n=512)
+    """11 policies whose mean moves 0.08 and whose std shrinks 3 % per step (true KL about 0.005 per
+    step): one fit per D_k sees mostly noise, the drift model pi(a | s, t_k) fitted on all of them sees
+    the steps, and its last policy (the clone) is policy K rather than the window's average."""
+    rng = np.random.default_rng(4)
+    stats = dict(obs_mean=np.zeros(2), obs_var=np.ones(2), obs_count=1.0)
+    mus, stds = 0.08 * np.arange(11), 0.8 * np.exp(-0.03 * np.arange(11))
+    trajs = []
+    for k, (mu, sd) in enumerate(zip(mus, stds, strict=True)):
+        obs = rng.uniform(-1, 1, (512, 2)).astype(np.float32)
+        act = rng.normal(mu, sd, (512, 1)).astype(np.float32)
+        trajs.append(Trajectory(obs, obs, act, np.zeros(512, bool), np.zeros(512, bool), policy_index=k, **stats))
+    true_kl = np.log(stds[1:] / stds[:-1]) + (stds[:-1] ** 2 + np.diff(mus) ** 2) / (2 * stds[1:] ** 2) - 0.5
     kw = dict(policy_steps=600, reward_init_steps=600, consistency_steps=1, seed=0)
-    true_kl = step**2 / (2 * std**2)
     fits = {m: fit_reward(trajs, Algorithm1Config(policy_model=m, **kw)) for m in ("independent", "drift")}
-    assert np.mean(fits["independent"].kl_per_update) > 3 * true_kl, fits["independent"].kl_per_update
+    assert np.mean(fits["independent"].kl_per_update) > 3 * true_kl.mean(), fits["independent"].kl_per_update
     drift = np.array(fits["drift"].kl_per_update)
-    assert np.all(drift < 3 * true_kl) and abs(drift.mean() - true_kl) < 0.5 * true_kl, drift
+    assert np.all(drift < 3 * true_kl) and abs(drift.mean() - true_kl.mean()) < 0.5 * true_kl.mean(), (drift, true_kl)
     actor = GaussianActor(2, 1)
     actor.load_state_dict(fits["drift"].cloned_policy)
     with torch.no_grad():
         mu = actor.mean(torch.as_tensor(trajs[-1].observations)).mean().item()
-    assert abs(mu - 10 * step) < 0.08 and abs(actor.log_std.exp().item() - std) < 0.05, (mu, actor.log_std.exp())
+    assert abs(mu - mus[-1]) < 0.08 and abs(actor.log_std.exp().item() - stds[-1]) < 0.05, (mu, actor.log_std.exp())
+    assert fits["drift"].architecture["policy_model"] == "drift"
     assert fits["drift"].seconds["reward_init"] < fits["independent"].seconds["reward_init"]  # no separate fit
+    with pytest.raises(ValueError, match="clone_pool_init"):
+        Algorithm1Config(policy_model="drift", clone_pool_init=True)
 
 
 def test_drift_members_are_the_drift_model_at_their_times():

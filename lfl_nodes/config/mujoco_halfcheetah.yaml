@@ -22,7 +22,7 @@ observer:
     neural_alpha_m: 0.7
     neural_gamma: 0.99
     neural_policy_steps: 1000
-    neural_reward_init_steps: 3000
+    neural_reward_init_steps: 3000   # unused with drift (its clone is its last policy)
     neural_consistency_steps: 1000
     neural_policy_model: drift
 observer_policy:

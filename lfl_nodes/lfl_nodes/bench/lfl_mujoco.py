@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         results.append(r)
         rows.append([seed, r["learner_first"], r["learner_last"], r["learner_last_mean_action"], r["observer"], r["bc"],
                      r["normalized"], r["bc_normalized"], f"{np.mean(r['kl_true']):.4f}",
-                     f"{np.mean(r['kl_fitted']):.3f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
+                     f"{np.mean(r['kl_fitted']):.4f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
                      r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])

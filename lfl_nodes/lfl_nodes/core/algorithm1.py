@@ -5,10 +5,12 @@ a reward model and the cloned last policy out.
    network per k (the learner's own policy class, on observations normalised with the statistics
    that policy ran with). All K + 1 are trained at once as one batched network: each member has
    its own weights (no aliasing: the authors' code saved K references to one tensor set).
+   ``policy_model="drift"``: one network pi(a | s, t) on all D_k instead, policy k = its value at t_k.
 2. divergences rho_k(s') = KL(pi_k(.|s') || pi_{k+1}(.|s')): closed form between the fitted
    Gaussians by default; ``kl_target="one_sample"`` regresses a 128-tanh network on
    ln pi_k(a|s) - ln pi_{k+1}(a|s) over D_k, as the paper does where densities are unknown.
-3. reward initialisation: r_phi(s, a) = ln pi_phi(a|s), pi_phi fitted by likelihood on D_K.
+3. reward initialisation: r_phi(s, a) = ln pi_phi(a|s), pi_phi fitted by likelihood on D_K
+   (or on the last ``clone_window``; with the drift model, pi_phi is its policy K).
 4. consistency: minimise over phi and one shaping network f_psi_k per improvement
      sum_k mean_{(s,a,s') in D_k} (alpha_m [ln pi_{k+1}(a|s) + gamma rho_k(s')] - r_phi(s,a)
                                     - f_k(s) + gamma f_k(s'))^2,
@@ -45,7 +47,8 @@ class Algorithm1Config:
     # extra input and ln std linear in t_k, so that policy k is that network at t_k. PPO steps
     # that 2048 pairs cannot tell apart (HalfCheetah: KL 0.0025 per update, independent fits
     # differ by 0.3) still add up to a drift the pooled data does resolve (KL(pi_30 || pi_40) =
-    # 0.18). The clone (pi_phi) is then the drift model at t_K, and step 3's separate fit is skipped.
+    # 0.18). The clone (pi_phi) is then the drift model at t_K: step 3's separate fit is skipped,
+    # so clone_window, clone_pool_init and reward_init_steps do not apply.
     policy_model: str = "independent"
     holdout: float = 0.1  # fraction of each D_k held out to stop the policy fits early (0 = off)
     eval_every: int = 25  # steps between held-out checks
@@ -77,6 +80,17 @@ class Algorithm1Config:
     absorbing_quantile: float = -1.0
     clip_obs: float = 10.0
     seed: int = 0
+
+    def __post_init__(self):
+        # Checked here, not at fit time: an observer node learns of a bad value when it starts,
+        # not after it has waited for K + 1 policies.
+        if self.kl_target not in ("closed_form", "one_sample"):
+            raise ValueError(f"kl_target must be closed_form or one_sample, got {self.kl_target!r}")
+        if self.policy_model not in ("independent", "drift"):
+            raise ValueError(f"policy_model must be independent or drift, got {self.policy_model!r}")
+        if self.policy_model == "drift" and self.clone_pool_init:
+            raise ValueError("clone_pool_init does not apply to policy_model=drift (its clone is the drift "
+                             "model's last policy)")  # fmt: skip
 
 
 class BatchedMLP(nn.Module):
@@ -144,6 +158,13 @@ class DriftGaussian(BatchedGaussian):
 
     def entropy(self) -> torch.Tensor:  # at t = 0, the mean over the centred t_k
         return super().entropy()
+
+    def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu = self.mean(obs)
+        return mu, self._log_std(obs).exp().expand_as(mu)
+
+    def member_state(self, j: int) -> dict[str, torch.Tensor]:
+        raise NotImplementedError("a drift model is no GaussianActor: export members(times).member_state(j)")
 
     def members(self, times: list[float]) -> BatchedGaussian:
         """The policies at ``times`` as independent members: t folds into the first layer's bias."""
@@ -419,7 +440,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
     arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": cfg.policy_hidden,
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K,
-            "kl_target": cfg.kl_target, "state_head": cfg.state_head, "absorbing_reward": absorbing}  # fmt: skip
+            "kl_target": cfg.kl_target, "policy_model": cfg.policy_model, "state_head": cfg.state_head,
+            "absorbing_reward": absorbing}  # fmt: skip
     return RewardModelResult(
         reward_state={k: v.detach().clone() for k, v in reward.state_dict().items()},
         architecture=arch,
