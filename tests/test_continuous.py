@@ -303,6 +303,9 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
         (r["observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
     )
     assert np.isfinite(r["learner_last_mean_action"])
+    (point,) = r["observer_curve"]  # the last update is always on the curve
+    assert point["update"] == 1 and point["return"] == r["observer"] and np.isfinite(point["mean_action_return"])
+    assert point["mean_action_return"] != point["return"] and np.isfinite(point["ln_std"])
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
     with pytest.raises(ValueError, match="learner_run_updates"):

@@ -109,6 +109,10 @@ def main(argv=None) -> int:
     table = markdown_table(
         ["seed", "learner first", "learner last", "last, mean action", "observer", "BC", "normalised", "BC normalised",
          "KL true", "KL fitted", "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
+    at = ", ".join(str(c["update"]) for c in results[0]["observer_curve"])
+    curves = "\n".join(f"- seed {r['seed']}: " + "; ".join(
+        f"{c['return']:.1f} / {c['mean_action_return']:.1f} / {c['ln_std']:.2f}" for c in r["observer_curve"])
+        for r in results)  # fmt: skip
     q = args.absorbing_quantile
     pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
     clone = f"pools the last {args.clone_window or 'K + 1 (all)'} observed trajectories (the paper: D_K alone)"
@@ -136,6 +140,10 @@ mean over the observed improvements, of the learner's real policies and of Algor
 
 Observer normalised score: **{norm.mean():.2f} +- {norm.std():.2f}** (paper: {PAPER_TABLE3[args.env]}); behaviour
 cloning: {bc.mean():.2f} +- {bc.std():.2f}.
+
+Observer per seed, at updates {at}: sampled return / mean-action return / mean ln std
+(PPO on the recovered reward narrows the clone's std; this says whether its mean action improves too):
+{curves}
 
 Algorithm 1 phases (seed 0, seconds): {", ".join(f"{k} {v:.1f}" for k, v in results[0]["alg1_phase_seconds"].items())}.
 """

@@ -92,11 +92,17 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1)
     curve = []
     for u in train_observer(model, oc):
-        if u.policy_index % 10 == 9:
-            curve.append((u.policy_index + 1, score(u.after.actor, model.obs_mean, model.obs_var, model.obs_count)))
-        progress(f"observer update {u.policy_index + 1}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+        n = u.policy_index + 1
+        if n % 10 == 0 or n == oc.num_updates:
+            # Sampled and mean-action returns with the std: tells narrowing onto the clone's mean
+            # apart from a mean action that gets better.
+            st = (model.obs_mean, model.obs_var, model.obs_count)
+            curve.append({"update": n, "return": score(u.after.actor, *st),
+                          "mean_action_return": score(u.after.actor, *st, deterministic=True),
+                          "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
+        progress(f"observer update {n}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
     phases["observer"] = time.perf_counter() - t0
-    j_obs = score(u.after.actor, model.obs_mean, model.obs_var, model.obs_count)
+    j_obs = curve[-1]["return"]
     return {
         "seed": cfg.learner.seed,
         "learner_first": j_first,
