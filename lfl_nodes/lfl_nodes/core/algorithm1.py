@@ -144,7 +144,8 @@ class BatchedGaussian(nn.Module):
 
 class DriftGaussian(BatchedGaussian):
     """One Gaussian policy conditioned on the time t of its update (the last input column):
-    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope."""
+    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope. The inherited entropy() is
+    the one at t = 0, which is the mean over the centred t_k (entropy is linear in ln std)."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden: int):
         super().__init__(1, obs_dim + 1, act_dim, hidden)
@@ -155,9 +156,6 @@ class DriftGaussian(BatchedGaussian):
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         return gaussian_log_prob(act, self.mean(obs), self._log_std(obs))
-
-    def entropy(self) -> torch.Tensor:  # at t = 0, the mean over the centred t_k
-        return super().entropy()
 
     def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         mu = self.mean(obs)
