@@ -66,6 +66,22 @@ def test_evaluating_between_updates_leaves_the_training_run_unchanged():
         assert all(torch.equal(x[k], y[k]) for k in x)
 
 
+def test_soft_objective_pays_entropy_and_a_frozen_std_stays_put():
+    """soft_alpha: learning from r - alpha ln pi. On a zero reward that leaves only the entropy to
+    gain, so ln std must rise; without it nothing drives ln std. learn_std=False keeps ln std exact."""
+    zero = lambda o, a, o2: np.zeros(len(o), np.float32)  # noqa: E731
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, **SMALL)
+
+    def log_std(c):
+        return float([u.after.actor["log_std"] for u in train(c, reward_fn=zero)][-1].mean())
+
+    soft, plain = log_std(replace(cfg, soft_alpha=1.0)), log_std(cfg)
+    assert soft > 0.02 and soft > plain + 0.02, (soft, plain)
+    frozen = [u.after.actor for u in train(replace(cfg, learn_std=False, soft_alpha=1.0), reward_fn=zero)]
+    assert torch.equal(frozen[-1]["log_std"], torch.zeros(1))
+    assert not torch.equal(frozen[-1]["mean.0.weight"], frozen[0]["mean.0.weight"])  # the mean still learns
+
+
 def test_recording_keeps_true_next_state_and_splits_termination_from_truncation():
     # Pendulum never terminates and is truncated at 200 steps.
     u = next(train(PPOConfig(env_id="Pendulum-v1", num_updates=1, seed=0, **SMALL)))
@@ -302,7 +318,9 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert r["normalized"] == pytest.approx(
         (r["observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
     )
-    assert np.isfinite(r["learner_last_mean_action"])
+    assert r["normalized_mean_action"] == pytest.approx((r["observer_mean_action"] - r["learner_first_mean_action"]) / (
+        r["learner_last_mean_action"] - r["learner_first_mean_action"]))  # fmt: skip
+    assert r["bc_mean_action"] != r["bc"] and np.isfinite(r["bc_normalized_mean_action"])
     (point,) = r["observer_curve"]  # the last update is always on the curve
     assert point["update"] == 1 and point["return"] == r["observer"] and np.isfinite(point["mean_action_return"])
     assert point["mean_action_return"] != point["return"] and np.isfinite(point["ln_std"])

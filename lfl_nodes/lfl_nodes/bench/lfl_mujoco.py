@@ -66,13 +66,17 @@ def main(argv=None) -> int:
         r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
         r["wall_seconds"] = time.perf_counter() - t0
         results.append(r)
-        rows.append([seed, r["learner_first"], r["learner_last"], r["learner_last_mean_action"], r["observer"], r["bc"],
-                     r["normalized"], r["bc_normalized"], f"{np.mean(r['kl_true']):.4f}",
+        rows.append([seed, r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
+                     r["bc_normalized"], r["learner_first_mean_action"], r["learner_last_mean_action"],
+                     r["observer_mean_action"], r["bc_mean_action"], r["normalized_mean_action"],
+                     r["bc_normalized_mean_action"], f"{np.mean(r['kl_true']):.4f}",
                      f"{np.mean(r['kl_fitted']):.4f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
                      r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])
     bc = np.array([r["bc_normalized"] for r in results])
+    norm_m = np.array([r["normalized_mean_action"] for r in results])
+    bc_m = np.array([r["bc_normalized_mean_action"] for r in results])
     data = {
         "env": args.env,
         "size": args.size,
@@ -83,11 +87,16 @@ def main(argv=None) -> int:
                     "seed",
                     "learner_first",
                     "learner_last",
-                    "learner_last_mean_action",
                     "observer",
                     "bc",
                     "normalized",
                     "bc_normalized",
+                    "learner_first_mean_action",
+                    "learner_last_mean_action",
+                    "observer_mean_action",
+                    "bc_mean_action",
+                    "normalized_mean_action",
+                    "bc_normalized_mean_action",
                 )
             }
             for r in results
@@ -95,6 +104,9 @@ def main(argv=None) -> int:
         "normalized_mean": float(norm.mean()),
         "normalized_std": float(norm.std()),
         "bc_normalized_mean": float(bc.mean()),
+        "normalized_mean_action_mean": float(norm_m.mean()),
+        "normalized_mean_action_std": float(norm_m.std()),
+        "bc_normalized_mean_action_mean": float(bc_m.mean()),
         "alg1_seconds": float(np.mean([r["alg1_seconds"] for r in results])),
         "phase_seconds": {
             k: float(np.mean([r["phase_seconds"][k] for r in results])) for k in results[0]["phase_seconds"]
@@ -107,8 +119,9 @@ def main(argv=None) -> int:
         "wall_seconds": time.perf_counter() - t_all,
     }
     table = markdown_table(
-        ["seed", "learner first", "learner last", "last, mean action", "observer", "BC", "normalised", "BC normalised",
-         "KL true", "KL fitted", "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
+        ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "first (m)",
+         "last (m)", "observer (m)", "BC (m)", "normalised (m)", "BC normalised (m)", "KL true", "KL fitted",
+         "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
     at = ", ".join(str(c["update"]) for c in results[0]["observer_curve"])
     curves = "\n".join(f"- seed {r['seed']}: " + "; ".join(
         f"{c['return']:.1f} / {c['mean_action_return']:.1f} / {c['ln_std']:.2f}" for c in r["observer_curve"])
@@ -133,13 +146,16 @@ except: the clone / reward initialisation {clone},
 held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
 mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
-(the mean of its rho_k). Last, mean action: the learner's last policy acting on its mean action
-(a reference: PPO on the recovered reward, whose action term is alpha_m ln pi_phi, sharpens the clone).
+(the mean of its rho_k). (m): the same policies acting on their mean action, scored and normalised
+the same way (a second score, not the headline: PPO on the recovered reward, whose action term is
+alpha_m ln pi_phi, sharpens the clone, so the sampled score alone cannot tell a better mean action from
+a narrower std).
 
 {table}
 
 Observer normalised score: **{norm.mean():.2f} +- {norm.std():.2f}** (paper: {PAPER_TABLE3[args.env]}); behaviour
-cloning: {bc.mean():.2f} +- {bc.std():.2f}.
+cloning: {bc.mean():.2f} +- {bc.std():.2f}. On the mean action: observer {norm_m.mean():.2f} +- {norm_m.std():.2f},
+behaviour cloning {bc_m.mean():.2f} +- {bc_m.std():.2f}.
 
 Observer per seed, at updates {at}: sampled return / mean-action return / mean ln std
 (PPO on the recovered reward narrows the clone's std; this says whether its mean action improves too):

@@ -74,8 +74,10 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     first, last = snaps[min(snaps)], snaps[max(snaps)]
     j_first = score(first.actor, first.obs_mean, first.obs_var, first.obs_count)
     j_last = score(last.actor, last.obs_mean, last.obs_var, last.obs_count)
-    # A reference, not a competitor: the last policy acting on its mean action. PPO on a reward
-    # whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean.
+    # The second score, every policy acting on its mean action (SB3's evaluate_policy default). PPO
+    # on a reward whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean,
+    # so the sampled score alone cannot tell a better mean action from a narrower std.
+    j_first_mean = score(first.actor, first.obs_mean, first.obs_var, first.obs_count, deterministic=True)
     j_last_mean = score(last.actor, last.obs_mean, last.obs_var, last.obs_count, deterministic=True)
     phases["evaluation"] = time.perf_counter() - t0
 
@@ -85,6 +87,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     model = fit_reward(observed, cfg.algorithm1)
     phases["algorithm1"] = time.perf_counter() - t0
     j_bc = score(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
+    j_bc_mean = score(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count, deterministic=True)
     progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
              f"BC {j_bc:.1f}")  # fmt: skip
 
@@ -107,11 +110,16 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "seed": cfg.learner.seed,
         "learner_first": j_first,
         "learner_last": j_last,
+        "learner_first_mean_action": j_first_mean,
         "learner_last_mean_action": j_last_mean,
         "observer": j_obs,
+        "observer_mean_action": curve[-1]["mean_action_return"],
         "bc": j_bc,
+        "bc_mean_action": j_bc_mean,
         "normalized": normalized_score(j_obs, j_first, j_last),
         "bc_normalized": normalized_score(j_bc, j_first, j_last),
+        "normalized_mean_action": normalized_score(curve[-1]["mean_action_return"], j_first_mean, j_last_mean),
+        "bc_normalized_mean_action": normalized_score(j_bc_mean, j_first_mean, j_last_mean),
         "alg1_seconds": phases["algorithm1"],
         "alg1_phase_seconds": model.seconds,
         "absorbing_reward": model.architecture["absorbing_reward"],

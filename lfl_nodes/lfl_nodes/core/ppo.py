@@ -51,6 +51,10 @@ class PPOConfig:
     gae_lambda: float = 0.95
     vf_coef: float = 0.5
     ent_coef: float = 0.0
+    # Temperature of the soft (entropy-regularised) objective: PPO learns from r - soft_alpha ln pi(a|s),
+    # the objective the recovered reward is defined under (spec sec. 2). 0 = the paper's PPO.
+    soft_alpha: float = 0.0
+    learn_std: bool = True  # False freezes ln std at its initial (e.g. the cloned) value
     max_grad_norm: float = 0.5
     hidden: int = 64  # two tanh layers, actor and critic
     norm_obs: bool = True  # running observation normalisation
@@ -150,6 +154,7 @@ def train(
     agent = Agent(obs_dim, act_dim, cfg.hidden)
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
+    agent.actor.log_std.requires_grad_(cfg.learn_std)
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
     norm = RunningMeanStd(obs_dim)
     frozen = obs_stats is not None
@@ -197,6 +202,8 @@ def train(
                 real_next[done] = np.stack(info["final_obs"][done])
             S[t], S2[t], A[t], TERM[t], TRUNC[t] = obs_raw, real_next, a, term, trunc
             R[t] = r if reward_fn is None else reward_fn(obs_raw, a, real_next)
+            if cfg.soft_alpha:
+                R[t] -= cfg.soft_alpha * LOGP[t]
             ep_true += r
             for i in np.flatnonzero(done):
                 finished.append(float(ep_true[i]))
