@@ -3,8 +3,9 @@
 # Not the paper's: neural_clone_window 0 pools the 5 observed trajectories for the clone / reward
 # initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_HalfCheetah-v5.md);
 # Ant terminates like Hopper, so termination leads to an absorbing state paid the minimum of the
-# recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). Measured on
-# Hopper only; no Ant run has been made.
+# recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). One bench run
+# (docs/results/mujoco_Ant-v5.md, these settings, with the reward state term 128 as on Hopper):
+# normalised -3.78 sampled; the observer's mean action scores 1124 against the learner's 72.
 learner:
   ros__parameters:
     env_id: Ant-v5
@@ -28,6 +29,7 @@ observer:
     neural_reward_init_steps: 3000
     neural_consistency_steps: 1000
     neural_clone_window: 0
+    neural_state_head: 128
     neural_absorbing_quantile: 0.0
 observer_policy:
   ros__parameters:
