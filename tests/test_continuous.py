@@ -68,18 +68,20 @@ def test_evaluating_between_updates_leaves_the_training_run_unchanged():
 
 def test_soft_objective_pays_entropy_and_a_frozen_std_stays_put():
     """soft_alpha: learning from r - alpha ln pi. On a zero reward that leaves only the entropy to
-    gain, so ln std must rise; without it nothing drives ln std. learn_std=False keeps ln std exact."""
+    gain, so ln std must rise; without it nothing drives ln std. learn_std=False keeps ln std exact.
+    Neither changes the true return the first policy collects."""
     zero = lambda o, a, o2: np.zeros(len(o), np.float32)  # noqa: E731
-    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, **SMALL)
-
-    def log_std(c):
-        return float([u.after.actor["log_std"] for u in train(c, reward_fn=zero)][-1].mean())
-
-    soft, plain = log_std(replace(cfg, soft_alpha=1.0)), log_std(cfg)
-    assert soft > 0.02 and soft > plain + 0.02, (soft, plain)
-    frozen = [u.after.actor for u in train(replace(cfg, learn_std=False, soft_alpha=1.0), reward_fn=zero)]
-    assert torch.equal(frozen[-1]["log_std"], torch.zeros(1))
-    assert not torch.equal(frozen[-1]["mean.0.weight"], frozen[0]["mean.0.weight"])  # the mean still learns
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, anneal=False, learning_rate=1e-3, **SMALL)
+    soft, plain = (list(train(c, reward_fn=zero)) for c in (replace(cfg, soft_alpha=1.0), cfg))
+    ln_std = [float(run[-1].after.actor["log_std"].mean()) for run in (soft, plain)]
+    assert ln_std[0] > 0.05 and ln_std[0] > ln_std[1] + 0.05, ln_std
+    assert soft[0].episode_returns and soft[0].episode_returns == plain[0].episode_returns
+    frozen = list(train(replace(cfg, learn_std=False, soft_alpha=1.0), reward_fn=zero))
+    start, end = frozen[0].policy.actor, frozen[-1].after.actor
+    assert torch.equal(end["log_std"], start["log_std"])
+    assert not torch.equal(end["mean.0.weight"], start["mean.0.weight"])  # the mean still learns
+    with pytest.raises(ValueError, match="soft_alpha"):
+        PPOConfig(soft_alpha=-0.1)
 
 
 def test_recording_keeps_true_next_state_and_splits_termination_from_truncation():
@@ -321,11 +323,20 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert r["normalized_mean_action"] == pytest.approx((r["observer_mean_action"] - r["learner_first_mean_action"]) / (
         r["learner_last_mean_action"] - r["learner_first_mean_action"]))  # fmt: skip
     assert r["bc_mean_action"] != r["bc"] and np.isfinite(r["bc_normalized_mean_action"])
+    assert r["observer_mean_action"] == r["observer_curve"][-1]["mean_action_return"]
     (point,) = r["observer_curve"]  # the last update is always on the curve
     assert point["update"] == 1 and point["return"] == r["observer"] and np.isfinite(point["mean_action_return"])
     assert point["mean_action_return"] != point["return"] and np.isfinite(point["ln_std"])
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
+    # Observer-only PPO settings leave the learner (and so the observed data) alone.
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}), progress=lambda m: None)
+    assert (frozen["learner_first"], frozen["learner_last"], frozen["bc"]) == (
+        r["learner_first"],
+        r["learner_last"],
+        r["bc"],
+    )
+    assert frozen["observer_curve"][-1]["ln_std"] != point["ln_std"]
     with pytest.raises(ValueError, match="learner_run_updates"):
         run_experiment(replace(cfg, learner_run_updates=3), progress=lambda m: None)  # observed up to 3: needs 4
 

@@ -5,7 +5,7 @@
 # Ant terminates like Hopper, so termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). One bench run
 # (docs/results/mujoco_Ant-v5.md, these settings, with the reward state term 128 as on Hopper):
-# normalised -3.78 sampled; the observer's mean action scores 1124 against the learner's 72.
+# normalised -3.78 sampled; the learner (2M env steps) is far below the zero action (994.8).
 learner:
   ros__parameters:
     env_id: Ant-v5

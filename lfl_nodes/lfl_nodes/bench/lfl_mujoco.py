@@ -47,16 +47,20 @@ def main(argv=None) -> int:
     ap.add_argument("--learner-run-updates", type=int, default=ExperimentConfig.learner_run_updates,
                     help="the learner's planned run (its lr / clip decay span), stopped after the last observed "
                          "update; 0 = decay to 0 there")  # fmt: skip
+    ap.add_argument("--observer-soft-alpha", type=float, default=0.0,
+                    help="the observer's PPO learns from r - this * ln pi (0 = the paper's PPO)")  # fmt: skip
+    ap.add_argument("--observer-fixed-std", action="store_true", help="freeze the observer's ln std at the clone's")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     size = SIZES[args.size]
     rows, results = [], []
+    observer_ppo = {"soft_alpha": args.observer_soft_alpha, "learn_std": not args.observer_fixed_std}
     t_all = time.perf_counter()
     for seed in range(args.seeds):
         cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
                                observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
-                               learner_run_updates=args.learner_run_updates,
+                               learner_run_updates=args.learner_run_updates, observer_ppo=observer_ppo,
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
                                                            clone_pool_init=args.clone_pool_init,
                                                            policy_model=args.policy_model,
@@ -128,6 +132,8 @@ def main(argv=None) -> int:
         for r in results)  # fmt: skip
     q = args.absorbing_quantile
     pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
+    soft = f", learning from r - {args.observer_soft_alpha:g} ln pi" if args.observer_soft_alpha else ""
+    soft += ", its ln std frozen at the clone's" if args.observer_fixed_std else ""
     clone = f"pools the last {args.clone_window or 'K + 1 (all)'} observed trajectories (the paper: D_K alone)"
     if args.policy_model == "drift":
         clone = ("and the K + 1 per-update policies are one drift model pi(a | s, t_k) fitted on all "
@@ -141,7 +147,7 @@ True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {c
 for every policy. Normalised: 0 = the learner's first observed policy (update {min(cfg.observed)}),
 1 = its last (update {max(cfg.observed)}). The learner's lr and clip decay span {run}; it is stopped
 after update {max(cfg.observed)}. Observer: PPO for {cfg.observer_updates} updates on the recovered
-reward from the cloned last policy. BC: the cloned last policy itself. Algorithm 1 as in the paper
+reward from the cloned last policy{soft}. BC: the cloned last policy itself. Algorithm 1 as in the paper
 except: the clone / reward initialisation {clone},
 held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,

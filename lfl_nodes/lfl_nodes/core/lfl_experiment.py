@@ -44,6 +44,9 @@ class ExperimentConfig:
     learner_run_updates: int = 76
     eval_episodes: int = 10
     eval_seed: int = 10_000
+    # PPOConfig fields the observer's PPO sets apart from the learner's (e.g. soft_alpha, learn_std):
+    # the learner's settings must stay the paper's, or the observed data changes with them.
+    observer_ppo: dict = field(default_factory=dict)
 
 
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
@@ -92,7 +95,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
              f"BC {j_bc:.1f}")  # fmt: skip
 
     t0 = time.perf_counter()
-    oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1)
+    oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
+                 **cfg.observer_ppo)  # fmt: skip
     curve = []
     for u in train_observer(model, oc):
         n = u.policy_index + 1

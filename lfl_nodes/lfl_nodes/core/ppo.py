@@ -52,7 +52,9 @@ class PPOConfig:
     vf_coef: float = 0.5
     ent_coef: float = 0.0
     # Temperature of the soft (entropy-regularised) objective: PPO learns from r - soft_alpha ln pi(a|s),
-    # the objective the recovered reward is defined under (spec sec. 2). 0 = the paper's PPO.
+    # the objective the recovered reward is defined under (spec sec. 2). 0 = the paper's PPO. On tasks
+    # that terminate, the term is also a per-step bonus for staying alive (it is not in the absorbing
+    # state's reward).
     soft_alpha: float = 0.0
     learn_std: bool = True  # False freezes ln std at its initial (e.g. the cloned) value
     max_grad_norm: float = 0.5
@@ -62,6 +64,10 @@ class PPOConfig:
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
     seed: int = 0
     torch_threads: int = 0  # 0 = torch's default
+
+    def __post_init__(self):
+        if self.soft_alpha < 0:
+            raise ValueError(f"soft_alpha must be >= 0, got {self.soft_alpha}")
 
 
 def layer(i: int, o: int, std: float = np.sqrt(2)) -> nn.Linear:
