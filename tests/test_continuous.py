@@ -337,6 +337,8 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
         r["bc"],
     )
     assert frozen["observer_curve"][-1]["ln_std"] != point["ln_std"]
+    assert (r["learner_ppo"]["num_updates"], r["learner_ppo"]["anneal_updates"]) == (4, 8)
+    assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
     with pytest.raises(ValueError, match="learner_run_updates"):
         run_experiment(replace(cfg, learner_run_updates=3), progress=lambda m: None)  # observed up to 3: needs 4
 

@@ -120,6 +120,7 @@ def main(argv=None) -> int:
         "kl_true": [r["kl_true"] for r in results],
         "kl_fitted": [r["kl_fitted"] for r in results],
         "config": asdict(cfg),
+        "ppo_as_run": {"learner": results[-1]["learner_ppo"], "observer": results[-1]["observer_ppo"]},  # last seed's
         "wall_seconds": time.perf_counter() - t_all,
     }
     table = markdown_table(

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -131,6 +131,10 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "observer_curve": curve,
         "kl_true": kl_true,  # KL(pi_k || pi_k+1) of the learner's real consecutive observed policies
         "kl_fitted": model.kl_per_update,  # the same, as Algorithm 1's fitted policies have it
+        # The PPO settings as run (cfg.learner is the base both derive from: its num_updates and
+        # anneal_updates are replaced by the observed window and learner_run_updates).
+        "learner_ppo": asdict(lc),
+        "observer_ppo": asdict(oc),
     }
 
 
