@@ -89,8 +89,9 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     t0 = time.perf_counter()
     model = fit_reward(observed, cfg.algorithm1)
     phases["algorithm1"] = time.perf_counter() - t0
-    j_bc = score(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
-    j_bc_mean = score(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count, deterministic=True)
+    st = (model.obs_mean, model.obs_var, model.obs_count)  # the clone's and so the observer's normalisation
+    j_bc = score(model.cloned_policy, *st)
+    j_bc_mean = score(model.cloned_policy, *st, deterministic=True)
     progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
              f"BC {j_bc:.1f}")  # fmt: skip
 
@@ -103,13 +104,12 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         if n % 10 == 0 or n == oc.num_updates:
             # Sampled and mean-action returns with the std: tells narrowing onto the clone's mean
             # apart from a mean action that gets better.
-            st = (model.obs_mean, model.obs_var, model.obs_count)
             curve.append({"update": n, "return": score(u.after.actor, *st),
                           "mean_action_return": score(u.after.actor, *st, deterministic=True),
                           "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
         progress(f"observer update {n}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
     phases["observer"] = time.perf_counter() - t0
-    j_obs = curve[-1]["return"]
+    j_obs, j_obs_mean = curve[-1]["return"], curve[-1]["mean_action_return"]
     return {
         "seed": cfg.learner.seed,
         "learner_first": j_first,
@@ -117,12 +117,12 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         "learner_first_mean_action": j_first_mean,
         "learner_last_mean_action": j_last_mean,
         "observer": j_obs,
-        "observer_mean_action": curve[-1]["mean_action_return"],
+        "observer_mean_action": j_obs_mean,
         "bc": j_bc,
         "bc_mean_action": j_bc_mean,
         "normalized": normalized_score(j_obs, j_first, j_last),
         "bc_normalized": normalized_score(j_bc, j_first, j_last),
-        "normalized_mean_action": normalized_score(curve[-1]["mean_action_return"], j_first_mean, j_last_mean),
+        "normalized_mean_action": normalized_score(j_obs_mean, j_first_mean, j_last_mean),
         "bc_normalized_mean_action": normalized_score(j_bc_mean, j_first_mean, j_last_mean),
         "alg1_seconds": phases["algorithm1"],
         "alg1_phase_seconds": model.seconds,

@@ -208,14 +208,14 @@ def train(
                 real_next[done] = np.stack(info["final_obs"][done])
             S[t], S2[t], A[t], TERM[t], TRUNC[t] = obs_raw, real_next, a, term, trunc
             R[t] = r if reward_fn is None else reward_fn(obs_raw, a, real_next)
-            if cfg.soft_alpha:
-                R[t] -= cfg.soft_alpha * LOGP[t]
             ep_true += r
             for i in np.flatnonzero(done):
                 finished.append(float(ep_true[i]))
                 ep_true[i] = 0.0
             obs_raw = next_raw
         env_steps += T * N
+        if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
+            R -= cfg.soft_alpha * LOGP
         rollout_s = time.perf_counter() - t0
 
         traj = None
