@@ -295,6 +295,35 @@ def test_drift_model_resolves_steps_that_independent_fits_cannot():
         Algorithm1Config(policy_model="drift", clone_pool_init=True)
 
 
+def constant_actor(mu: float, std: float, obs_dim: int = 2, hidden: int = 16) -> dict[str, torch.Tensor]:
+    """A GaussianActor state dict of N(mu, std^2) in every state."""
+    actor = GaussianActor(obs_dim, 1, hidden)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.zero_()
+        actor.mean[4].bias.fill_(mu)
+        actor.log_std.fill_(np.log(std))
+    return {k: v.clone() for k, v in actor.state_dict().items()}
+
+
+def test_algorithm1_on_given_policies_uses_them_as_step_1_and_the_clone():
+    """The oracle: the learner's real policies in place of step 1's fits (means 0, 0.5, 1, std 0.5:
+    KL(pi_k || pi_k+1) = 0.5 exactly), the last of them as pi_phi, whatever their hidden size."""
+    trajs = drifting_policies()
+    given = {k: constant_actor(mu, 0.5) for k, mu in enumerate((0.0, 0.5, 1.0))}
+    model = fit_reward(trajs, Algorithm1Config(consistency_steps=50, seed=0), policies=given)
+    assert all(torch.equal(model.cloned_policy[k], given[2][k]) for k in given[2])
+    assert model.kl_per_update == pytest.approx([0.5, 0.5], abs=1e-5)
+    assert model.architecture["policy_model"] == "given" and model.architecture["hidden"] == 16
+    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    out = r(trajs[0].observations[:5], trajs[0].actions[:5])
+    assert out.shape == (5,) and np.all(np.isfinite(out))
+    with pytest.raises(ValueError, match=r"no policy for trajectories \[1\]"):
+        fit_reward(trajs, Algorithm1Config(), policies={0: given[0], 2: given[2]})
+    with pytest.raises(ValueError, match="obs_dim 3"):
+        fit_reward(trajs, Algorithm1Config(), policies={k: constant_actor(0.0, 0.5, obs_dim=3) for k in given})
+
+
 def test_drift_members_are_the_drift_model_at_their_times():
     torch.manual_seed(0)
     model = DriftGaussian(5, 2, 16)
@@ -330,13 +359,22 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
     # Observer-only PPO settings leave the learner (and so the observed data) alone.
-    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}), progress=lambda m: None)
+    assert "oracle_observer" not in r
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, oracle=True), progress=lambda m: None)
     assert (frozen["learner_first"], frozen["learner_last"], frozen["bc"]) == (
         r["learner_first"],
         r["learner_last"],
         r["bc"],
     )
     assert frozen["observer_curve"][-1]["ln_std"] != point["ln_std"]
+    # The oracle: Algorithm 1 on the real policies measures the learner's own KL (the harness
+    # computes it apart, with torch.distributions), and is scored like the observer.
+    assert frozen["oracle_kl"] == pytest.approx(frozen["kl_true"], rel=1e-2)  # float32 at KL ~ 1e-5
+    assert frozen["oracle_normalized"] == pytest.approx(
+        (frozen["oracle_observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
+    )
+    assert frozen["oracle_observer"] == frozen["oracle_curve"][-1]["return"] != frozen["observer"]
+    assert set(frozen["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer", "oracle"}
     assert (r["learner_ppo"]["num_updates"], r["learner_ppo"]["anneal_updates"]) == (4, 8)
     assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
     with pytest.raises(ValueError, match="learner_run_updates"):

@@ -20,10 +20,17 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config
 from lfl_nodes.core.lfl_experiment import OBSERVED, PAPER_TABLE3, ExperimentConfig, run_experiment
 from lfl_nodes.core.ppo import PPOConfig
 
+ORACLE_KEYS = ("oracle_observer", "oracle_observer_mean_action", "oracle_normalized", "oracle_normalized_mean_action")
 SIZES = {
     "paper": {"ppo": {}, "observer_updates": 30},
     "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "observer_updates": 15},
 }
+
+
+def curve_lines(results: list[dict], key: str) -> str:
+    return "\n".join(f"- seed {r['seed']}: " + "; ".join(
+        f"{c['return']:.1f} / {c['mean_action_return']:.1f} / {c['ln_std']:.2f}" for c in r[key])
+        for r in results)  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -50,6 +57,8 @@ def main(argv=None) -> int:
     ap.add_argument("--observer-soft-alpha", type=float, default=0.0,
                     help="the observer's PPO learns from r - this * ln pi (0 = the paper's PPO)")  # fmt: skip
     ap.add_argument("--observer-fixed-std", action="store_true", help="freeze the observer's ln std at the clone's")
+    ap.add_argument("--oracle", action="store_true",
+                    help="also Algorithm 1 + an observer on the learner's real policies (an upper bound)")  # fmt: skip
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -61,6 +70,7 @@ def main(argv=None) -> int:
         cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
                                observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
                                learner_run_updates=args.learner_run_updates, observer_ppo=observer_ppo,
+                               oracle=args.oracle,
                                algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
                                                            clone_pool_init=args.clone_pool_init,
                                                            policy_model=args.policy_model,
@@ -75,7 +85,9 @@ def main(argv=None) -> int:
                      r["observer_mean_action"], r["bc_mean_action"], r["normalized_mean_action"],
                      r["bc_normalized_mean_action"], f"{np.mean(r['kl_true']):.4f}",
                      f"{np.mean(r['kl_fitted']):.4f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
-                     r["phase_seconds"]["observer"], r["wall_seconds"]])  # fmt: skip
+                     r["phase_seconds"]["observer"], r["wall_seconds"]]
+                    + ([r["oracle_observer"], r["oracle_normalized"], r["oracle_normalized_mean_action"]]
+                       if args.oracle else []))  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])
     bc = np.array([r["bc_normalized"] for r in results])
@@ -101,7 +113,9 @@ def main(argv=None) -> int:
                     "bc_mean_action",
                     "normalized_mean_action",
                     "bc_normalized_mean_action",
+                    *ORACLE_KEYS,
                 )
+                if k in r
             }
             for r in results
         ],  # fmt: skip
@@ -123,14 +137,26 @@ def main(argv=None) -> int:
         "ppo_as_run": {"learner": results[-1]["learner_ppo"], "observer": results[-1]["observer_ppo"]},  # last seed's
         "wall_seconds": time.perf_counter() - t_all,
     }
+    oracle_md = ""
+    if args.oracle:
+        o, o_m = (np.array([r[k] for r in results]) for k in ("oracle_normalized", "oracle_normalized_mean_action"))
+        data.update(
+            oracle_normalized_mean=float(o.mean()),
+            oracle_normalized_std=float(o.std()),
+            oracle_curves=[r["oracle_curve"] for r in results],
+            oracle_kl=[r["oracle_kl"] for r in results],
+        )
+        oracle_md = (f"\nOracle (Algorithm 1 and the observer's start on the learner's real policies, which no "
+                     f"observer has: what estimating them from 2048 pairs each costs): **{o.mean():.2f} +- "
+                     f"{o.std():.2f}**, on the mean action {o_m.mean():.2f} +- {o_m.std():.2f}. Per seed, at the "
+                     f"same updates:\n{curve_lines(results, 'oracle_curve')}\n")  # fmt: skip
     table = markdown_table(
         ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "first (m)",
          "last (m)", "observer (m)", "BC (m)", "normalised (m)", "BC normalised (m)", "KL true", "KL fitted",
-         "Alg. 1 s", "learner s", "observer s", "total s"], rows)  # fmt: skip
+         "Alg. 1 s", "learner s", "observer s", "total s"]
+        + (["oracle", "oracle normalised", "oracle normalised (m)"] if args.oracle else []), rows)  # fmt: skip
     at = ", ".join(str(c["update"]) for c in results[0]["observer_curve"])
-    curves = "\n".join(f"- seed {r['seed']}: " + "; ".join(
-        f"{c['return']:.1f} / {c['mean_action_return']:.1f} / {c['ln_std']:.2f}" for c in r["observer_curve"])
-        for r in results)  # fmt: skip
+    curves = curve_lines(results, "observer_curve")
     q = args.absorbing_quantile
     pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
     soft = f", learning from r - {args.observer_soft_alpha:g} ln pi" if args.observer_soft_alpha else ""
@@ -167,7 +193,7 @@ behaviour cloning {bc_m.mean():.2f} +- {bc_m.std():.2f}.
 Observer per seed, at updates {at}: sampled return / mean-action return / mean ln std
 (PPO on the recovered reward narrows the clone's std; this says whether its mean action improves too):
 {curves}
-
+{oracle_md}
 Algorithm 1 phases (seed 0, seconds): {", ".join(f"{k} {v:.1f}" for k, v in results[0]["alg1_phase_seconds"].items())}.
 """
     md = write_results(f"mujoco_{args.env}", data, body, Path(args.results_dir) if args.results_dir else None)

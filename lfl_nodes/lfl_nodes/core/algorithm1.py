@@ -132,6 +132,19 @@ class BatchedGaussian(nn.Module):
         mu = self.mean(obs)
         return mu, self.log_std.exp().expand_as(mu)
 
+    @classmethod
+    def from_actors(cls, states: list[dict[str, torch.Tensor]]) -> BatchedGaussian:
+        """The inverse of member_state: one member per ``ppo.GaussianActor`` state dict."""
+        W0 = states[0]["mean.0.weight"]
+        out = cls(len(states), W0.shape[1], states[0]["log_std"].shape[0], W0.shape[0])
+        with torch.no_grad():
+            for j, sd in enumerate(states):
+                for i in range(len(out.mean.W)):
+                    out.mean.W[i][j].copy_(sd[f"mean.{2 * i}.weight"].T)
+                    out.mean.b[i][j, 0].copy_(sd[f"mean.{2 * i}.bias"])
+                out.log_std[j, 0].copy_(sd["log_std"])
+        return out
+
     def member_state(self, j: int) -> dict[str, torch.Tensor]:
         """Member j as a ``ppo.GaussianActor`` state dict (nn.Linear stores weights (out, in))."""
         out = {}
@@ -323,11 +336,14 @@ def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
     return (torch.log(std_q / std_p) + (std_p**2 + (mu_p - mu_q) ** 2) / (2 * std_q**2) - 0.5).sum(-1)
 
 
-def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None
-               ) -> RewardModelResult:  # fmt: skip
+def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
+               policies: dict[int, dict[str, torch.Tensor]] | None = None) -> RewardModelResult:  # fmt: skip
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
     ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
-    fits (not the short one-sample KL regression); True raises FitCancelled."""
+    fits (not the short one-sample KL regression); True raises FitCancelled.
+    ``policies``: the learner's real policies (``ppo.GaussianActor`` state dicts by policy index, one
+    per trajectory) in place of step 1's fits, and the last of them as pi_phi: an oracle that says
+    what the estimation of the policies from 2048 pairs each costs. Not available to an observer."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -347,8 +363,17 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     t0 = time.perf_counter()
     own_obs, mask = _stack([nm.normalize(t.observations, clip) for nm, t in zip(norms, trajectories, strict=True)])
     acts, _ = _stack([t.actions for t in trajectories])
-    drift = None
-    if cfg.policy_model == "drift":
+    drift, hidden = None, cfg.policy_hidden
+    if policies is not None:
+        missing = [t.policy_index for t in trajectories if t.policy_index not in policies]
+        if missing:
+            raise ValueError(f"policies has no policy for trajectories {missing}")
+        pols = BatchedGaussian.from_actors([policies[t.policy_index] for t in trajectories])
+        if (pols.mean.W[0].shape[1], pols.log_std.shape[-1]) != (d, a_dim):
+            raise ValueError(f"policies are for obs_dim {pols.mean.W[0].shape[1]}, act_dim {pols.log_std.shape[-1]}; "
+                             f"the trajectories have {d}, {a_dim}")  # fmt: skip
+        hidden = pols.mean.W[0].shape[2]
+    elif cfg.policy_model == "drift":
         times = [k / K - 0.5 for k in range(K + 1)]
         t_col = torch.tensor(times).view(-1, 1, 1).expand(-1, own_obs.shape[1], 1)
         x = torch.cat([own_obs, t_col], -1).reshape(1, -1, d + 1)
@@ -398,18 +423,18 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     obs_K, act_K, mask_K = (x[-w:].reshape(1, -1, x.shape[-1]) for x in (own_obs, acts, mask[..., None]))
     init_cfg = Algorithm1Config(**{**cfg.__dict__, "policy_steps": cfg.reward_init_steps})
     prior, held_K = None, None
-    if drift is not None:  # pi_phi is the drift model's policy K
-        density = BatchedGaussian(1, d, a_dim, cfg.policy_hidden)
+    if drift is not None or policies is not None:  # pi_phi is step 1's policy K
+        density = BatchedGaussian(1, d, a_dim, hidden)
         density.load_state_dict({k: v[K:] for k, v in pols.state_dict().items()})
-    elif cfg.clone_pool_init and w < K + 1:
-        # One held-out draw for both fits: the fine-tune must not be stopped on pairs the prior fitted.
-        held = (torch.rand(mask.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.holdout).float()
-        obs_p, act_p = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts))
-        prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1))
-        held_K = held[-w:].reshape(1, -1)
-    if drift is None:
+    else:
+        if cfg.clone_pool_init and w < K + 1:
+            # One held-out draw for both fits: the fine-tune must not be stopped on pairs the prior fitted.
+            held = (torch.rand(mask.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.holdout).float()
+            obs_p, act_p = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts))
+            prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1))
+            held_K = held[-w:].reshape(1, -1)
         density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K)
-    reward = RewardNet(1, d, a_dim, cfg.policy_hidden, cfg.state_head, density)
+    reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0
 
@@ -436,9 +461,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         with torch.no_grad():
             r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
         absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
-    arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": cfg.policy_hidden,
-            "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K,
-            "kl_target": cfg.kl_target, "policy_model": cfg.policy_model, "state_head": cfg.state_head,
+    arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": hidden,
+            "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": clip, "improvements": K, "kl_target": cfg.kl_target,
+            "policy_model": "given" if policies is not None else cfg.policy_model, "state_head": cfg.state_head,
             "absorbing_reward": absorbing}  # fmt: skip
     return RewardModelResult(
         reward_state={k: v.detach().clone() for k, v in reward.state_dict().items()},

@@ -47,6 +47,9 @@ class ExperimentConfig:
     # PPOConfig fields the observer's PPO sets apart from the learner's (e.g. soft_alpha, learn_std):
     # the learner's settings must stay the paper's, or the observed data changes with them.
     observer_ppo: dict = field(default_factory=dict)
+    # Also run Algorithm 1 on the learner's real policies (no estimation from 2048 pairs each) and an
+    # observer on that reward, from the real last policy: an upper bound for what the fits can give.
+    oracle: bool = False
 
 
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
@@ -95,21 +98,38 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
              f"BC {j_bc:.1f}")  # fmt: skip
 
-    t0 = time.perf_counter()
     oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
                  **cfg.observer_ppo)  # fmt: skip
-    curve = []
-    for u in train_observer(model, oc):
-        n = u.policy_index + 1
-        if n % 10 == 0 or n == oc.num_updates:
-            # Sampled and mean-action returns with the std: tells narrowing onto the clone's mean
-            # apart from a mean action that gets better.
-            curve.append({"update": n, "return": score(u.after.actor, *st),
-                          "mean_action_return": score(u.after.actor, *st, deterministic=True),
-                          "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
-        progress(f"observer update {n}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+
+    def observe(reward_model, name):
+        st = (reward_model.obs_mean, reward_model.obs_var, reward_model.obs_count)
+        curve = []
+        for u in train_observer(reward_model, oc):
+            n = u.policy_index + 1
+            if n % 10 == 0 or n == oc.num_updates:
+                # Sampled and mean-action returns with the std: tells narrowing onto the clone's mean
+                # apart from a mean action that gets better.
+                curve.append({"update": n, "return": score(u.after.actor, *st),
+                              "mean_action_return": score(u.after.actor, *st, deterministic=True),
+                              "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
+            progress(f"{name} update {n}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+        return curve
+
+    t0 = time.perf_counter()
+    curve = observe(model, "observer")
     phases["observer"] = time.perf_counter() - t0
     j_obs, j_obs_mean = curve[-1]["return"], curve[-1]["mean_action_return"]
+    oracle = {}
+    if cfg.oracle:
+        t0 = time.perf_counter()
+        true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()})
+        o_curve = observe(true_model, "oracle observer")
+        phases["oracle"] = time.perf_counter() - t0
+        o, o_mean = o_curve[-1]["return"], o_curve[-1]["mean_action_return"]
+        oracle = {"oracle_observer": o, "oracle_observer_mean_action": o_mean,
+                  "oracle_normalized": normalized_score(o, j_first, j_last),
+                  "oracle_normalized_mean_action": normalized_score(o_mean, j_first_mean, j_last_mean),
+                  "oracle_curve": o_curve, "oracle_kl": true_model.kl_per_update}  # fmt: skip
     return {
         "seed": cfg.learner.seed,
         "learner_first": j_first,
@@ -135,6 +155,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         # anneal_updates are replaced by the observed window and learner_run_updates).
         "learner_ppo": asdict(lc),
         "observer_ppo": asdict(oc),
+        **oracle,
     }
 
 
