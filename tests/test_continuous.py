@@ -320,6 +320,8 @@ def test_algorithm1_on_given_policies_uses_them_as_step_1_and_the_clone():
     assert out.shape == (5,) and np.all(np.isfinite(out))
     with pytest.raises(ValueError, match=r"no policy for trajectories \[1\]"):
         fit_reward(trajs, Algorithm1Config(), policies={0: given[0], 2: given[2]})
+    with pytest.raises(ValueError, match="policy 2 is not a GaussianActor state dict of the shape of policy 0"):
+        fit_reward(trajs, Algorithm1Config(), policies={**given, 2: constant_actor(1.0, 0.5, hidden=8)})
     with pytest.raises(ValueError, match="obs_dim 3"):
         fit_reward(trajs, Algorithm1Config(), policies={k: constant_actor(0.0, 0.5, obs_dim=3) for k in given})
 
@@ -360,7 +362,7 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
     # Observer-only PPO settings leave the learner (and so the observed data) alone.
     assert "oracle_observer" not in r
-    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, oracle=True), progress=lambda m: None)
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}), progress=lambda m: None)
     assert (frozen["learner_first"], frozen["learner_last"], frozen["bc"]) == (
         r["learner_first"],
         r["learner_last"],
@@ -368,17 +370,23 @@ def test_table3_harness_scores_and_measures_the_learners_steps():
     )
     assert frozen["observer_curve"][-1]["ln_std"] != point["ln_std"]
     # The oracle: Algorithm 1 on the real policies measures the learner's own KL (the harness
-    # computes it apart, with torch.distributions), and is scored like the observer.
-    assert frozen["oracle_kl"] == pytest.approx(frozen["kl_true"], rel=1e-2)  # float32 at KL ~ 1e-5
-    assert frozen["oracle_normalized"] == pytest.approx(
-        (frozen["oracle_observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
+    # computes it apart, with torch.distributions), is scored like the observer and runs after it.
+    o = run_experiment(replace(cfg, oracle=True), progress=lambda m: None)
+    assert o["observer_curve"] == r["observer_curve"] and o["kl_fitted"] == r["kl_fitted"]
+    assert o["oracle_kl"] == pytest.approx(o["kl_true"], rel=1e-2, abs=1e-7)  # float32 at KL ~ 1e-5
+    assert o["oracle_normalized"] == pytest.approx(
+        (o["oracle_observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
     )
-    assert frozen["oracle_observer"] == frozen["oracle_curve"][-1]["return"] != frozen["observer"]
-    assert set(frozen["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer", "oracle"}
+    assert o["oracle_observer"] == o["oracle_curve"][-1]["return"] != o["observer"]
+    assert set(o["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer", "oracle"}
+    assert 0 < o["oracle_alg1_seconds"] < o["phase_seconds"]["oracle"]
     assert (r["learner_ppo"]["num_updates"], r["learner_ppo"]["anneal_updates"]) == (4, 8)
     assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
     with pytest.raises(ValueError, match="learner_run_updates"):
         run_experiment(replace(cfg, learner_run_updates=3), progress=lambda m: None)  # observed up to 3: needs 4
+    with pytest.raises(ValueError, match="clip_obs"):
+        run_experiment(replace(cfg, oracle=True, algorithm1=replace(cfg.algorithm1, clip_obs=5.0)),
+                       progress=lambda m: None)  # fmt: skip
 
 
 def test_a_fit_started_from_a_prior_is_that_prior_before_any_step():

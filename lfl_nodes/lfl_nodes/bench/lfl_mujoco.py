@@ -20,7 +20,8 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config
 from lfl_nodes.core.lfl_experiment import OBSERVED, PAPER_TABLE3, ExperimentConfig, run_experiment
 from lfl_nodes.core.ppo import PPOConfig
 
-ORACLE_KEYS = ("oracle_observer", "oracle_observer_mean_action", "oracle_normalized", "oracle_normalized_mean_action")
+ORACLE_KEYS = ("oracle_observer", "oracle_observer_mean_action", "oracle_normalized", "oracle_normalized_mean_action",
+               "oracle_alg1_seconds")  # fmt: skip
 SIZES = {
     "paper": {"ppo": {}, "observer_updates": 30},
     "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "observer_updates": 15},
@@ -58,7 +59,7 @@ def main(argv=None) -> int:
                     help="the observer's PPO learns from r - this * ln pi (0 = the paper's PPO)")  # fmt: skip
     ap.add_argument("--observer-fixed-std", action="store_true", help="freeze the observer's ln std at the clone's")
     ap.add_argument("--oracle", action="store_true",
-                    help="also Algorithm 1 + an observer on the learner's real policies (an upper bound)")  # fmt: skip
+                    help="also Algorithm 1 + an observer on the learner's real policies (a reference)")  # fmt: skip
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
@@ -86,8 +87,8 @@ def main(argv=None) -> int:
                      r["bc_normalized_mean_action"], f"{np.mean(r['kl_true']):.4f}",
                      f"{np.mean(r['kl_fitted']):.4f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
                      r["phase_seconds"]["observer"], r["wall_seconds"]]
-                    + ([r["oracle_observer"], r["oracle_normalized"], r["oracle_normalized_mean_action"]]
-                       if args.oracle else []))  # fmt: skip
+                    + ([r["oracle_observer"], r["oracle_normalized"], r["oracle_observer_mean_action"],
+                        r["oracle_normalized_mean_action"]] if args.oracle else []))  # fmt: skip
         logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
     norm = np.array([r["normalized"] for r in results])
     bc = np.array([r["bc_normalized"] for r in results])
@@ -113,9 +114,8 @@ def main(argv=None) -> int:
                     "bc_mean_action",
                     "normalized_mean_action",
                     "bc_normalized_mean_action",
-                    *ORACLE_KEYS,
+                    *(ORACLE_KEYS if args.oracle else ()),
                 )
-                if k in r
             }
             for r in results
         ],  # fmt: skip
@@ -143,18 +143,22 @@ def main(argv=None) -> int:
         data.update(
             oracle_normalized_mean=float(o.mean()),
             oracle_normalized_std=float(o.std()),
+            oracle_normalized_mean_action_mean=float(o_m.mean()),
+            oracle_normalized_mean_action_std=float(o_m.std()),
             oracle_curves=[r["oracle_curve"] for r in results],
             oracle_kl=[r["oracle_kl"] for r in results],
         )
-        oracle_md = (f"\nOracle (Algorithm 1 and the observer's start on the learner's real policies, which no "
-                     f"observer has: what estimating them from 2048 pairs each costs): **{o.mean():.2f} +- "
+        oracle_md = (f"\nOracle (Algorithm 1's policies and the observer's start replaced by the learner's real "
+                     f"policies, which no observer has: a reference for what estimating both costs; Algorithm 1 "
+                     f"{np.mean([r['oracle_alg1_seconds'] for r in results]):.1f} s): **{o.mean():.2f} +- "
                      f"{o.std():.2f}**, on the mean action {o_m.mean():.2f} +- {o_m.std():.2f}. Per seed, at the "
                      f"same updates:\n{curve_lines(results, 'oracle_curve')}\n")  # fmt: skip
     table = markdown_table(
         ["seed", "learner first", "learner last", "observer", "BC", "normalised", "BC normalised", "first (m)",
          "last (m)", "observer (m)", "BC (m)", "normalised (m)", "BC normalised (m)", "KL true", "KL fitted",
          "Alg. 1 s", "learner s", "observer s", "total s"]
-        + (["oracle", "oracle normalised", "oracle normalised (m)"] if args.oracle else []), rows)  # fmt: skip
+        + (["oracle", "oracle normalised", "oracle (m)", "oracle normalised (m)"] if args.oracle else []),
+        rows)  # fmt: skip
     at = ", ".join(str(c["update"]) for c in results[0]["observer_curve"])
     curves = curve_lines(results, "observer_curve")
     q = args.absorbing_quantile

@@ -6,6 +6,7 @@ a reward model and the cloned last policy out.
    that policy ran with). All K + 1 are trained at once as one batched network: each member has
    its own weights (no aliasing: the authors' code saved K references to one tensor set).
    ``policy_model="drift"``: one network pi(a | s, t) on all D_k instead, policy k = its value at t_k.
+   ``fit_reward(policies=...)``: the learner's real policies instead (a reference, not an observer).
 2. divergences rho_k(s') = KL(pi_k(.|s') || pi_{k+1}(.|s')): closed form between the fitted
    Gaussians by default; ``kl_target="one_sample"`` regresses a 128-tanh network on
    ln pi_k(a|s) - ln pi_{k+1}(a|s) over D_k, as the paper does where densities are unknown.
@@ -133,8 +134,16 @@ class BatchedGaussian(nn.Module):
         return mu, self.log_std.exp().expand_as(mu)
 
     @classmethod
-    def from_actors(cls, states: list[dict[str, torch.Tensor]]) -> BatchedGaussian:
-        """The inverse of member_state: one member per ``ppo.GaussianActor`` state dict."""
+    def from_actors(cls, states: list[dict[str, torch.Tensor]], names: list | None = None) -> BatchedGaussian:
+        """The inverse of member_state: one member per ``ppo.GaussianActor`` state dict, all of one shape
+        (``names`` label them in the error)."""
+        names = names if names is not None else list(range(len(states)))
+        shapes = [{k: tuple(v.shape) for k, v in sd.items()} for sd in states]
+        want = {"log_std", *(f"mean.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias"))}
+        for name, shape in zip(names, shapes, strict=True):
+            if set(shape) != want or shape != shapes[0]:
+                raise ValueError(f"policy {name} is not a GaussianActor state dict of the shape of policy "
+                                 f"{names[0]}: {shape}")  # fmt: skip
         W0 = states[0]["mean.0.weight"]
         out = cls(len(states), W0.shape[1], states[0]["log_std"].shape[0], W0.shape[0])
         with torch.no_grad():
@@ -342,8 +351,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
     fits (not the short one-sample KL regression); True raises FitCancelled.
     ``policies``: the learner's real policies (``ppo.GaussianActor`` state dicts by policy index, one
-    per trajectory) in place of step 1's fits, and the last of them as pi_phi: an oracle that says
-    what the estimation of the policies from 2048 pairs each costs. Not available to an observer."""
+    per trajectory) in place of step 1's fits, and the last of them as pi_phi: a reference that says
+    what estimating both from one trajectory per policy costs. No observer has them. They must have
+    run on observations clipped at ``cfg.clip_obs``, as the trajectories' statistics are applied here."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -368,7 +378,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         missing = [t.policy_index for t in trajectories if t.policy_index not in policies]
         if missing:
             raise ValueError(f"policies has no policy for trajectories {missing}")
-        pols = BatchedGaussian.from_actors([policies[t.policy_index] for t in trajectories])
+        index = [t.policy_index for t in trajectories]
+        pols = BatchedGaussian.from_actors([policies[k] for k in index], names=index)
         if (pols.mean.W[0].shape[1], pols.log_std.shape[-1]) != (d, a_dim):
             raise ValueError(f"policies are for obs_dim {pols.mean.W[0].shape[1]}, act_dim {pols.log_std.shape[-1]}; "
                              f"the trajectories have {d}, {a_dim}")  # fmt: skip

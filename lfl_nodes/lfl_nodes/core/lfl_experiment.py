@@ -47,14 +47,18 @@ class ExperimentConfig:
     # PPOConfig fields the observer's PPO sets apart from the learner's (e.g. soft_alpha, learn_std):
     # the learner's settings must stay the paper's, or the observed data changes with them.
     observer_ppo: dict = field(default_factory=dict)
-    # Also run Algorithm 1 on the learner's real policies (no estimation from 2048 pairs each) and an
-    # observer on that reward, from the real last policy: an upper bound for what the fits can give.
+    # Also run Algorithm 1 on the learner's real policies (step 1 and pi_phi exact, nothing estimated
+    # from the observed pairs) and an observer on that reward from the real last policy: a reference
+    # for what estimating both costs (not a bound: PPO on the reward is itself noisy).
     oracle: bool = False
 
 
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     """One seed. Returns true returns of the learner's first/last observed policy, the observer and
     behaviour cloning, their normalised scores, and wall time per phase."""
+    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
+        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
+                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
     n = max(cfg.observed) + 1
     if cfg.learner_run_updates and cfg.learner_run_updates < n:
         raise ValueError(f"learner_run_updates ({cfg.learner_run_updates}) must be 0 or at least the last observed "
@@ -127,6 +131,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         phases["oracle"] = time.perf_counter() - t0
         o, o_mean = o_curve[-1]["return"], o_curve[-1]["mean_action_return"]
         oracle = {"oracle_observer": o, "oracle_observer_mean_action": o_mean,
+                  "oracle_alg1_seconds": sum(true_model.seconds.values()),
                   "oracle_normalized": normalized_score(o, j_first, j_last),
                   "oracle_normalized_mean_action": normalized_score(o_mean, j_first_mean, j_last_mean),
                   "oracle_curve": o_curve, "oracle_kl": true_model.kl_per_update}  # fmt: skip
