@@ -1,7 +1,8 @@
 # Paper sec. 6.2, Table 3, Reacher: PPO 32 envs x 2048 steps, observed updates 10..20, observer PPO
 # for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
-# Not the paper's: neural_clone_window 0 pools the 11 observed trajectories for the clone / reward
-# initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_Reacher-v5.md).
+# Not the paper's: neural_policy_model drift fits the 11 observed policies as one time-conditioned
+# network and clones its last policy (the paper: one fit per trajectory; here those fits see a KL of
+# 3.57 per improvement against the true 0.011). See docs/results/mujoco_Reacher-v5.md.
 learner:
   ros__parameters:
     env_id: Reacher-v5
@@ -24,6 +25,7 @@ observer:
     neural_reward_init_steps: 3000
     neural_consistency_steps: 1000
     neural_clone_window: 0
+    neural_policy_model: drift
 observer_policy:
   ros__parameters:
     env_id: Reacher-v5
