@@ -405,9 +405,9 @@ def test_clone_pool_init_stops_its_fine_tune_on_pairs_the_prior_never_fitted(mon
     calls = []
     real = alg1.fit_policies
 
-    def spy(obs, act, mask, cfg, should_stop=None, init=None, held=None):
+    def spy(obs, act, mask, cfg, should_stop=None, init=None, held=None, **kw):
         calls.append((obs.shape, held))
-        return real(obs, act, mask, cfg, should_stop, init, held)
+        return real(obs, act, mask, cfg, should_stop, init, held, **kw)
 
     monkeypatch.setattr(alg1, "fit_policies", spy)
     trajs = drifting_policies(n=200)
@@ -447,3 +447,26 @@ def test_snapshot_kl_is_kl_of_the_first_from_the_second_each_on_its_own_normalis
         gap = a.mean(torch.as_tensor(obs, dtype=torch.float32)) - a.mean(torch.full((50, 2), -10.0))
     assert snapshot_kl(r, moved, obs, 64, 10.0) == pytest.approx(float((gap**2 / 2).mean()), rel=1e-4)
     assert float((gap**2).mean()) > 0.1
+
+
+def _reward_corr(model, m, c):
+    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    grid = np.linspace(-1.5, 1.5, 61).astype(np.float32)
+    corrs = []
+    for si in np.repeat(np.linspace(-1.2, 1.2, 9)[:, None], 2, axis=1).astype(np.float32):
+        true = -c / 2 * (grid - m(si[None])[0, 0]) ** 2
+        corrs.append(np.corrcoef(r(np.repeat(si[None], 61, 0), grid[:, None]), true)[0, 1])
+    return float(np.median(corrs))
+
+
+def test_minibatches_are_the_full_batch_when_they_cover_the_data_and_still_recover_the_reward():
+    trajs, m, c = quadratic_bandit(0)
+    cfg = Algorithm1Config(gamma=0.0, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, seed=0)
+    full = fit_reward(trajs, cfg)
+    covered = fit_reward(trajs, replace(cfg, batch_pairs=4096))  # 2048 pairs per policy: the full batch
+    assert all(torch.equal(full.reward_state[k], covered.reward_state[k]) for k in full.reward_state)
+    mini = fit_reward(trajs, replace(cfg, batch_pairs=256))
+    assert not all(torch.equal(full.reward_state[k], mini.reward_state[k]) for k in full.reward_state)
+    assert _reward_corr(mini, m, c) > 0.98
+    with pytest.raises(ValueError, match="batch_pairs"):
+        Algorithm1Config(batch_pairs=-1)

@@ -1,24 +1,36 @@
-"""Our PPO vs Stable-Baselines3 PPO, identical hyperparameters, same env, same run
--> docs/results/ppo_throughput.{md,json}. SB3 is a bench-only extra (requirements-bench.txt)."""
+"""Our PPO vs Stable-Baselines3 PPO, identical hyperparameters, same env, same run, alternating
+rounds -> docs/results/ppo_throughput.{md,json}: the ratio (median over rounds), where our time
+goes per update, and the bare env-stepping limits on one core and on two. SB3 is a bench-only
+extra (requirements-bench.txt)."""
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+import statistics
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.vector_env import available_cores, make_sync_envs
+
+PHASES = ("env", "policy", "reward", "gae", "update", "other")
 
 
-def ours(cfg: PPOConfig) -> float:
+def ours(cfg: PPOConfig) -> tuple[float, dict[str, float]]:
+    """Env steps/s over the whole run, and the mean seconds per update of each phase."""
     t0 = time.perf_counter()
-    steps = 0
+    steps, timings = 0, []
     for u in train(cfg):
         steps = u.env_steps
-    return steps / (time.perf_counter() - t0)
+        timings.append(u.timings)
+    rate = steps / (time.perf_counter() - t0)
+    return rate, {p: float(np.mean([t.get(p, 0.0) for t in timings])) for p in PHASES}
 
 
 def sb3(cfg: PPOConfig) -> float:
@@ -40,41 +52,131 @@ def sb3(cfg: PPOConfig) -> float:
     total = cfg.num_updates * cfg.num_envs * cfg.num_steps
     t0 = time.perf_counter()
     model.learn(total_timesteps=total)
+    envs.close()
     return total / (time.perf_counter() - t0)
+
+
+def _step_envs(env_id: str, lo: int, hi: int, steps: int, barrier, out) -> None:
+    """Step envs lo..hi-1 (seeds lo.., uniform random actions) and report the seconds it took."""
+    envs = make_sync_envs(env_id, hi - lo)
+    envs.reset(seed=list(range(lo, hi)))
+    rng = np.random.default_rng(lo)
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    acts = rng.uniform(low, high, (steps, hi - lo, low.shape[0])).astype(np.float32)
+    if barrier is not None:
+        barrier.wait()
+    t0 = time.perf_counter()
+    for t in range(steps):
+        envs.step(acts[t])
+    out.put(time.perf_counter() - t0)
+    envs.close()
+
+
+def env_limit(env_id: str, num_envs: int, cores: int, steps: int) -> float:
+    """Bare SyncVectorEnv steps/s: ``cores`` processes each step their share of ``num_envs``
+    independently (no policy, no lockstep); the rate is all steps over the slowest share's time."""
+    ctx = mp.get_context("spawn")
+    barrier, out = ctx.Barrier(cores), ctx.Queue()
+    bounds = np.linspace(0, num_envs, cores + 1).round().astype(int)
+    procs = [ctx.Process(target=_step_envs, args=(env_id, int(lo), int(hi), steps, barrier, out))
+             for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]  # fmt: skip
+    for p in procs:
+        p.start()
+    seconds = [out.get() for _ in procs]
+    for p in procs:
+        p.join()
+    return num_envs * steps / max(seconds)
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--env", default="HalfCheetah-v5")
-    ap.add_argument("--updates", type=int, default=2)
+    ap.add_argument("--updates", type=int, default=2, help="PPO updates per implementation per round")
+    ap.add_argument(
+        "--rounds", type=int, default=3, help="alternating rounds (ours, sync ours, SB3); the median is kept"
+    )
     ap.add_argument("--num-envs", type=int, default=32)
+    ap.add_argument("--limit-steps", type=int, default=2048, help="steps per env for the bare env-stepping limits")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     cfg = PPOConfig(env_id=args.env, num_envs=args.num_envs, num_updates=args.updates, record_env=-1)
     threads = torch.get_num_threads()
-    print(f"ours: {args.updates} updates of {cfg.num_envs} x {cfg.num_steps} steps on {args.env} ...", flush=True)
-    a = ours(cfg)
-    torch.set_num_threads(threads)
-    print(f"  {a:.0f} env steps/s\nstable-baselines3: the same ...", flush=True)
-    b = sb3(cfg)
-    print(f"  {b:.0f} env steps/s", flush=True)
+    steps_per_update = cfg.num_envs * cfg.num_steps
+    print(f"{args.rounds} rounds of {args.updates} updates of {cfg.num_envs} x {cfg.num_steps} steps on {args.env}",
+          flush=True)  # fmt: skip
+    rounds, breakdowns = [], []
+    t_start = time.monotonic()
+    for r in range(args.rounds):
+        a, bd = ours(cfg)
+        torch.set_num_threads(threads)
+        a1, _ = ours(replace(cfg, env_workers=1))
+        torch.set_num_threads(threads)
+        b = sb3(cfg)
+        torch.set_num_threads(threads)
+        rounds.append({"ours_steps_per_s": a, "ours_sync_env_steps_per_s": a1, "sb3_steps_per_s": b, "ratio": a / b})
+        breakdowns.append(bd)
+        done = r + 1
+        eta = (args.rounds - done) * (time.monotonic() - t_start) / done
+        print(f"round {done}/{args.rounds}: ours {a:.0f}, ours on one core's envs {a1:.0f}, SB3 {b:.0f} steps/s, "
+              f"ratio {a / b:.2f}  (ETA {eta:.0f} s)", flush=True)  # fmt: skip
+    med = lambda key: statistics.median(x[key] for x in rounds)  # noqa: E731
+    breakdown = {p: statistics.median(bd[p] for bd in breakdowns) for p in PHASES}
+    print("bare env stepping ...", flush=True)
+    lim1 = env_limit(args.env, cfg.num_envs, 1, args.limit_steps)
+    cores = available_cores()
+    lim2 = env_limit(args.env, cfg.num_envs, 2, args.limit_steps) if cores >= 2 else float("nan")
+    # What two cores allow: env stepping at the two-core limit plus everything else at our measured cost.
+    rest = sum(v for p, v in breakdown.items() if p != "env")
+    bound = steps_per_update / (steps_per_update / lim2 + rest)
+    a, b = med("ours_steps_per_s"), med("sb3_steps_per_s")
+    ratio = med("ratio")
     hp = {k: v for k, v in asdict(cfg).items() if k not in ("record_env", "torch_threads")}
-    data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": b, "ratio": a / b, "hyperparameters": hp,
-            "torch_threads": threads}  # fmt: skip
+    data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": b, "ratio": ratio, "rounds": rounds,
+            "breakdown": breakdown, "env_limit_1core": lim1, "env_limit_2core": lim2, "two_core_bound": bound,
+            "ours_vs_bound": a / bound, "hyperparameters": hp, "torch_threads_default": threads,
+            "updates_per_round": args.updates}  # fmt: skip
     import stable_baselines3
 
+    total = sum(breakdown.values())
+    bd_rows = [[p, breakdown[p], f"{100 * breakdown[p] / total:.0f} %"] for p in PHASES]
+    round_rows = [[i + 1, x["ours_steps_per_s"], x["ours_sync_env_steps_per_s"], x["sb3_steps_per_s"], x["ratio"]]
+                  for i, x in enumerate(rounds)]  # fmt: skip
     body = f"""# PPO throughput: ours vs Stable-Baselines3 {stable_baselines3.__version__}
 
 Same env ({args.env}), same hyperparameters (the paper's: {cfg.num_envs} envs x {cfg.num_steps} steps,
 {cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches, 64-64 tanh, observation normalisation), same
-machine, same run, {args.updates} updates each, torch threads {threads}. Env steps per second including updates.
+machine, same run, {args.updates} updates each per round, rounds alternating. Env steps per second including
+the updates. Ours steps the envs in {cfg.env_workers or "auto (one per core)"} worker processes
+(`PPOConfig.env_workers`); "one core's envs" is ours with one in-process SyncVectorEnv (`env_workers=1`).
+SB3 runs its own defaults otherwise (DummyVecEnv, torch threads {threads}).
 
-{markdown_table(["implementation", "env steps/s"], [["lfl core PPO", a], ["Stable-Baselines3 PPO", b]])}
+{markdown_table(["round", "ours", "ours, one core's envs", "SB3", "ours / SB3"], round_rows)}
 
-Ratio ours / SB3: **{a / b:.2f}**.
+Ratio ours / SB3 (median of {args.rounds} rounds): **{ratio:.2f}** (ours {a:.0f}, SB3 {b:.0f} env steps/s).
+
+## Where our time goes (seconds per update of {steps_per_update} steps, median over rounds)
+
+{markdown_table(["phase", "seconds", "share"], bd_rows)}
+
+env: the vector env's step; policy: the rollout's forward and sampling; reward: a learned reward_fn
+(none here); gae: the value passes and GAE; update: {cfg.update_epochs} x {cfg.num_minibatches} minibatch steps.
+
+## Limits of this machine ({cores} cores)
+
+{
+        markdown_table(
+            ["bare vector env, random actions", "env steps/s"],
+            [
+                ["one core (SyncVectorEnv, all envs)", lim1],
+                ["two cores (two processes, half the envs each, no lockstep)", lim2],
+            ],
+        )
+    }
+
+Two-core bound for our PPO (env stepping at the two-core limit, every other phase at its measured
+cost): {bound:.0f} env steps/s; ours reaches {100 * a / bound:.0f} % of it. The update phase runs on one
+core (one torch thread was faster than two for 2048-row minibatches here).
 """
-    from pathlib import Path
-
     md = write_results("ppo_throughput", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())
     return 0

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from lfl_nodes.core.gaussian import gaussian_kl, gaussian_log_prob
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -81,8 +82,15 @@ class Algorithm1Config:
     absorbing_quantile: float = -1.0
     clip_obs: float = 10.0
     seed: int = 0
+    # Pairs per observed policy in one Adam step (0 = every pair). The paper: full batches of 2048.
+    # Data beyond it is sampled (with replacement) each step, so a fit's time stops growing with the
+    # pairs per policy (all 32 of the learner's envs: 65,536); at or above the data size, the full
+    # batch is used exactly as with 0.
+    batch_pairs: int = 2048
 
     def __post_init__(self):
+        if self.batch_pairs < 0:
+            raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
         # not after it has waited for K + 1 policies.
         if self.kl_target not in ("closed_form", "one_sample"):
@@ -275,12 +283,26 @@ def _fit(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) 
     return float(loss.detach())
 
 
+class _Sampler:
+    """Row indices of one step: all rows when ``batch`` is 0 or covers them, else ``batch`` drawn
+    uniformly with replacement (randint, not a permutation of up to 1.4M rows per step)."""
+
+    def __init__(self, rows: int, batch: int, seed: int):
+        self.rows, self.batch = rows, batch
+        self.full = batch <= 0 or batch >= rows
+        self.gen = torch.Generator().manual_seed(seed + 1)
+
+    def __call__(self) -> torch.Tensor:
+        return torch.randint(self.rows, (self.batch,), generator=self.gen)
+
+
 def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
                  should_stop: StopCheck = None, init: BatchedGaussian | None = None,
-                 held: torch.Tensor | None = None, model: BatchedGaussian | None = None
+                 held: torch.Tensor | None = None, model: BatchedGaussian | None = None, batch: int = 0
                  ) -> BatchedGaussian:  # fmt: skip
     """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
-    ``model``: the (untrained) network to fit instead of a new BatchedGaussian.
+    ``model``: the (untrained) network to fit instead of a new BatchedGaussian. ``batch``: rows per
+    member in one step (0 or >= B: all of them), drawn with replacement; the held-out checks see all.
 
     A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
     std then collapses far below the learner's), so ``holdout`` of each batch is kept aside and
@@ -303,13 +325,16 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     best_nll = torch.full((n,), float("inf"))
     stale = 0
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
+    sample = _Sampler(B, batch, cfg.seed)
     for step in range(steps + 1):
         _check(should_stop, step)
-        lp = pol.log_prob(obs, act)
-        assert lp.shape == mask.shape
-        if cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps):
+        check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
+        lp = pol.log_prob(obs, act) if sample.full else None
+        if check:
             with torch.no_grad():
-                nll = -(lp * held).sum(1) / held_denom.clamp(min=1)
+                lp_all = lp if lp is not None else pol.log_prob(obs, act)
+                assert lp_all.shape == mask.shape
+                nll = -(lp_all * held).sum(1) / held_denom.clamp(min=1)
                 better = (nll < best_nll) & (held_denom > 0)
                 best_nll = torch.where(better, nll, best_nll)
                 for keep, p in zip(best, pol.parameters(), strict=True):
@@ -319,7 +344,13 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
                     break
         if step == steps:
             break
-        loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+        if sample.full:
+            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+        else:
+            idx = sample()
+            m = train_m[:, idx]
+            lp = pol.log_prob(obs[:, idx], act[:, idx])
+            loss = -((lp * m).sum(1) / m.sum(1).clamp(min=1) + cfg.entropy_coef * pol.entropy()).sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -328,21 +359,6 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
             for keep, p in zip(best, pol.parameters(), strict=True):
                 p.copy_(torch.where(torch.isfinite(best_nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
     return pol
-
-
-_HALF_LOG_2PI = 0.5 * math.log(2 * math.pi)
-
-
-def gaussian_log_prob(act: torch.Tensor, mu: torch.Tensor, log_std: torch.Tensor) -> torch.Tensor:
-    """Diagonal Gaussian log-density summed over the last axis (torch.distributions is ~2x
-    slower here, and this runs thousands of times per fit)."""
-    z = (act - mu) * torch.exp(-log_std)
-    return (-0.5 * z * z - log_std - _HALF_LOG_2PI).sum(-1)
-
-
-def gaussian_kl(mu_p, std_p, mu_q, std_q) -> torch.Tensor:
-    """KL(N_p || N_q) for diagonal Gaussians, summed over the last axis."""
-    return (torch.log(std_q / std_p) + (std_p**2 + (mu_p - mu_q) ** 2) / (2 * std_q**2) - 0.5).sum(-1)
 
 
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
@@ -389,10 +405,11 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         t_col = torch.tensor(times).view(-1, 1, 1).expand(-1, own_obs.shape[1], 1)
         x = torch.cat([own_obs, t_col], -1).reshape(1, -1, d + 1)
         drift = DriftGaussian(d, a_dim, cfg.policy_hidden)
-        fit_policies(x, acts.reshape(1, -1, a_dim), mask.reshape(1, -1), cfg, should_stop, model=drift)
+        fit_policies(x, acts.reshape(1, -1, a_dim), mask.reshape(1, -1), cfg, should_stop, model=drift,
+                     batch=cfg.batch_pairs * (K + 1))  # fmt: skip
         pols = drift.members(times)
     elif cfg.policy_model == "independent":
-        pols = fit_policies(own_obs, acts, mask, cfg, should_stop)
+        pols = fit_policies(own_obs, acts, mask, cfg, should_stop, batch=cfg.batch_pairs)
     else:
         raise ValueError(f"policy_model must be independent or drift, got {cfg.policy_model!r}")
     seconds["policies"] = time.perf_counter() - t0
@@ -442,9 +459,11 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
             # One held-out draw for both fits: the fine-tune must not be stopped on pairs the prior fitted.
             held = (torch.rand(mask.shape, generator=torch.Generator().manual_seed(cfg.seed)) < cfg.holdout).float()
             obs_p, act_p = (x.reshape(1, -1, x.shape[-1]) for x in (own_obs, acts))
-            prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1))
+            prior = fit_policies(obs_p, act_p, mask.reshape(1, -1), init_cfg, should_stop, held=held.reshape(1, -1),
+                                 batch=cfg.batch_pairs * (K + 1))  # fmt: skip
             held_K = held[-w:].reshape(1, -1)
-        density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K)
+        density = fit_policies(obs_K, act_K, mask_K[..., 0], init_cfg, should_stop, init=prior, held=held_K,
+                               batch=cfg.batch_pairs * w)  # fmt: skip
     reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     seconds["reward_init"] = time.perf_counter() - t0
@@ -456,13 +475,22 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     denom = mk.sum(1)
     B = s_last.shape[1]
 
+    sample = _Sampler(B, cfg.batch_pairs, cfg.seed + 2)
+    s2_states = None if sample.full else s_both.gather(1, s2_index[..., None].expand(-1, -1, d))  # (K, B, d)
+
     def consistency():
-        r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
-        f = shaping(s_both)[..., 0]
-        f_s, f_s2 = f[:, :B], f.gather(1, s2_index)
-        resid = target - r - f_s + cfg.gamma * live * f_s2
-        assert resid.shape == mk.shape, resid.shape
-        return ((resid**2 * mk).sum(1) / denom).sum()
+        if sample.full:
+            r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
+            f = shaping(s_both)[..., 0]
+            f_s, f_s2 = f[:, :B], f.gather(1, s2_index)
+            resid = target - r - f_s + cfg.gamma * live * f_s2
+            assert resid.shape == mk.shape, resid.shape
+            return ((resid**2 * mk).sum(1) / denom).sum()
+        i = sample()
+        s, m = s_last[:, i], mk[:, i]
+        r = reward(s.reshape(1, -1, d), acts_K[:, i].reshape(1, -1, a_dim)).reshape(K, -1)
+        resid = target[:, i] - r - shaping(s)[..., 0] + cfg.gamma * live[:, i] * shaping(s2_states[:, i])[..., 0]
+        return ((resid**2 * m).sum(1) / m.sum(1).clamp(min=1)).sum()
 
     final = _fit(list(reward.parameters()) + list(shaping.parameters()), consistency, cfg.consistency_steps,
                  cfg.learning_rate, should_stop)  # fmt: skip

@@ -43,4 +43,6 @@ def train_observer(model: RewardModelResult, cfg: PPOConfig, reward: SwappableRe
     """PPO on the recovered reward from the cloned policy; yields after each update."""
     reward = reward or SwappableReward(reward_function(model))
     stats = (model.obs_mean, model.obs_var, model.obs_count)
-    yield from train(replace(cfg, record_env=-1), reward_fn=reward, init_actor=model.cloned_policy, obs_stats=stats)
+    yield from train(
+        replace(cfg, record_env=-1, publish_envs=""), reward_fn=reward, init_actor=model.cloned_policy, obs_stats=stats
+    )

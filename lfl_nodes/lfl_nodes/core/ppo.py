@@ -9,7 +9,10 @@ epochs. Differences from CleanRL, each for LfL:
 - After each update the steps policy k produced on one designated env are yielded as a
   ``Trajectory`` (raw s, true s', the policy's sampled a): what the learner node publishes.
 - ``reward_fn`` replaces the environment reward for learning (the observer trains on its
-  recovered reward); the true return is still tracked, for evaluation only.
+  recovered reward); the true return is still tracked, for evaluation only. It is called once per
+  rollout on all its steps (one batched forward instead of num_steps small ones).
+- Env stepping runs in ``env_workers`` processes (core/vector_env.py); the results are the same as
+  with one in-process SyncVectorEnv. Each update's time is broken down in ``UpdateResult.timings``.
 """
 
 from __future__ import annotations
@@ -19,14 +22,14 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-import gymnasium as gym
 import numpy as np
 import torch
-from gymnasium.vector import AutoresetMode
 from torch import nn
 
+from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.vector_env import ParallelVectorEnv, auto_workers, make_envs
 
 
 @dataclass
@@ -62,12 +65,54 @@ class PPOConfig:
     norm_obs: bool = True  # running observation normalisation
     clip_obs: float = 10.0
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
+    # The envs whose steps are recorded for publishing: "all", or indices such as "0,3,5"
+    # ("" = record_env alone). All 32 give the observer 32x the pairs per policy.
+    publish_envs: str = ""
     seed: int = 0
     torch_threads: int = 0  # 0 = torch's default
+    # Processes that step the envs (0 = one per core, at least 4 envs each; 1 = in this process).
+    # Results do not depend on it.
+    env_workers: int = 0
+    # Where the minibatch updates run: cpu | cuda | auto (cuda when available). The rollout's
+    # per-step forward stays on the CPU (32 rows: a GPU round trip costs more than the matmul).
+    device: str = "cpu"
 
     def __post_init__(self):
         if self.soft_alpha < 0:
             raise ValueError(f"soft_alpha must be >= 0, got {self.soft_alpha}")
+        if self.env_workers < 0:
+            raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
+        resolve_device(self.device)  # validates the name
+        recorded_envs(self)  # validates publish_envs
+
+
+def recorded_envs(cfg: PPOConfig) -> list[int]:
+    """The env indices whose steps each update records, from publish_envs / record_env."""
+    spec = cfg.publish_envs.strip()
+    if not spec:
+        return [cfg.record_env] if 0 <= cfg.record_env < cfg.num_envs else []
+    if spec == "all":
+        return list(range(cfg.num_envs))
+    try:
+        out = sorted({int(x) for x in spec.split(",")})
+    except ValueError:
+        raise ValueError(f"publish_envs must be all or comma-separated env indices, got {spec!r}") from None
+    if out[0] < 0 or out[-1] >= cfg.num_envs:
+        raise ValueError(f"publish_envs {spec!r}: indices must be in 0..{cfg.num_envs - 1}")
+    return out
+
+
+def resolve_device(name: str) -> torch.device:
+    """auto | cpu | cuda -> a torch device; cuda on a machine without one is an error, not a fallback."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("device cuda requested but torch sees no CUDA device (use cpu or auto)")
+        return torch.device("cuda")
+    raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
 
 
 def layer(i: int, o: int, std: float = np.sqrt(2)) -> nn.Linear:
@@ -91,7 +136,7 @@ class GaussianActor(nn.Module):
         return torch.distributions.Normal(mu, self.log_std.expand_as(mu).exp())
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.dist(obs).log_prob(act).sum(-1)
+        return gaussian_log_prob(act, self.mean(obs), self.log_std)
 
 
 class Agent(nn.Module):
@@ -118,7 +163,7 @@ class PolicySnapshot:
 @dataclass
 class UpdateResult:
     policy_index: int  # the policy that produced this rollout (0 = initial)
-    trajectory: Trajectory | None  # its steps on ``record_env``
+    trajectory: Trajectory | None  # its steps on the first recorded env
     policy: PolicySnapshot
     env_steps: int  # all envs, including this rollout
     episode_returns: list[float]  # true returns of episodes that ended in this rollout
@@ -127,12 +172,10 @@ class UpdateResult:
     update_seconds: float
     after: PolicySnapshot | None = None  # policy k + 1: the weights and statistics this update produced
     losses: dict[str, float] = field(default_factory=dict)
-
-
-def make_envs(env_id: str, n: int) -> gym.vector.VectorEnv:
-    # Same-step autoreset: the step that ends an episode returns the true s' in info["final_obs"].
-    return gym.make_vec(env_id, num_envs=n, vectorization_mode="sync",
-                        vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})  # fmt: skip
+    # Seconds of this update by phase: env (stepping), policy (forward + sampling in the rollout),
+    # reward (reward_fn), gae, update (minibatch epochs), other (copies, bookkeeping).
+    timings: dict[str, float] = field(default_factory=dict)
+    trajectories: list[Trajectory] = field(default_factory=list)  # one per recorded env (recorded_envs)
 
 
 def train(
@@ -143,17 +186,30 @@ def train(
 ) -> Iterator[UpdateResult]:
     """Run PPO for ``cfg.num_updates`` updates, yielding after each.
 
-    reward_fn(obs_raw, action, next_obs_raw) -> (N,) replaces the env reward for learning.
+    reward_fn(obs_raw (B, d), action (B, a), next_obs_raw (B, d)) -> (B,) replaces the env reward
+    for learning; it is called once per rollout with its T * N steps.
     init_actor: actor state dict to start from. obs_stats: (mean, var, count) to use, frozen.
     """
     horizon = cfg.anneal_updates or cfg.num_updates
     if horizon < cfg.num_updates:
         raise ValueError(f"anneal_updates ({cfg.anneal_updates}) must be 0 or at least num_updates ({cfg.num_updates})")
+    # The caller's thread count is restored at the end. Results are reproducible for a seed and a
+    # thread count; the orthogonal initialisation (a QR) differs in the last bits between counts.
+    threads = torch.get_num_threads()
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    envs = make_envs(cfg.env_id, cfg.num_envs)
+    envs = make_envs(cfg.env_id, cfg.num_envs, cfg.env_workers or auto_workers(cfg.num_envs))
+    try:
+        yield from _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_stats)
+    finally:
+        envs.close()
+        torch.set_num_threads(threads)
+
+
+def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_stats) -> Iterator[UpdateResult]:
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -161,7 +217,13 @@ def train(
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
     agent.actor.log_std.requires_grad_(cfg.learn_std)
-    opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    # The rollout's actor: the agent's own on CPU, else a CPU copy refreshed after each update.
+    actor = agent.actor
+    if device.type != "cpu":
+        actor = copy.deepcopy(agent.actor)
+        agent.to(device)
+    # fused: one kernel for all parameters (about 5 % of the update phase here); the same maths.
+    opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
     norm = RunningMeanStd(obs_dim)
     frozen = obs_stats is not None
     if frozen:
@@ -173,7 +235,12 @@ def train(
             x = norm.normalize(x, cfg.clip_obs)
         return torch.as_tensor(x, dtype=torch.float32)
 
+    record = recorded_envs(cfg)
+    parallel = isinstance(envs, ParallelVectorEnv)
+    # One thread was faster than two for the 2048-row minibatches here (4.3 vs 4.9 ms each).
+    update_threads = cfg.torch_threads or 1
     T, N = cfg.num_steps, cfg.num_envs
+    flat = lambda x: x.reshape(T * N, -1)  # noqa: E731
     obs_raw, _ = envs.reset(seed=[cfg.seed * 1000 + i for i in range(N)])
     ep_true = np.zeros(N)
     env_steps = 0
@@ -182,11 +249,14 @@ def train(
         for g in opt.param_groups:
             g["lr"] = cfg.learning_rate * frac
         clip = cfg.clip_coef * frac
-        snapshot = PolicySnapshot(copy.deepcopy(agent.actor.state_dict()), norm.mean.copy(), norm.var.copy(),
+        snapshot = PolicySnapshot(copy.deepcopy(actor.state_dict()), norm.mean.copy(), norm.var.copy(),
                                   float(norm.count))  # fmt: skip
 
         # ---- rollout with policy k ------------------------------------------------------------
         t0 = time.perf_counter()
+        if parallel:  # torch's idle threads spin and take the env workers' cores (4x slower rollout)
+            torch.set_num_threads(1)
+        timings = {"env": 0.0, "policy": 0.0, "reward": 0.0}
         S = np.zeros((T, N, obs_dim), np.float32)
         S2 = np.zeros((T, N, obs_dim), np.float32)
         A = np.zeros((T, N, act_dim), np.float32)
@@ -195,88 +265,108 @@ def train(
         TRUNC = np.zeros((T, N), bool)
         LOGP = np.zeros((T, N), np.float32)
         finished: list[float] = []
+        std = actor.log_std.detach().exp()
         for t in range(T):
+            ta = time.perf_counter()
             with torch.no_grad():
-                dist = agent.actor.dist(normalize(obs_raw))
-                a = dist.sample()
-                LOGP[t] = dist.log_prob(a).sum(-1).numpy()
+                mu = actor.mean(normalize(obs_raw))
+                a = torch.normal(mu, std.expand_as(mu))  # what torch.distributions.Normal.sample draws
+                LOGP[t] = gaussian_log_prob(a, mu, actor.log_std).numpy()
             a = a.numpy()
+            tb = time.perf_counter()
             next_raw, r, term, trunc, info = envs.step(np.clip(a, low, high))
+            tc = time.perf_counter()
             done = term | trunc
-            real_next = next_raw.copy()
+            S[t], S2[t], A[t], TERM[t], TRUNC[t], R[t] = obs_raw, next_raw, a, term, trunc, r
             if done.any():
-                real_next[done] = np.stack(info["final_obs"][done])
-            S[t], S2[t], A[t], TERM[t], TRUNC[t] = obs_raw, real_next, a, term, trunc
-            R[t] = r if reward_fn is None else reward_fn(obs_raw, a, real_next)
+                S2[t, done] = np.stack(info["final_obs"][done])
             ep_true += r
             for i in np.flatnonzero(done):
                 finished.append(float(ep_true[i]))
                 ep_true[i] = 0.0
             obs_raw = next_raw
+            timings["policy"] += tb - ta
+            timings["env"] += tc - tb
         env_steps += T * N
+        if reward_fn is not None:
+            tr = time.perf_counter()
+            R = np.asarray(reward_fn(flat(S), flat(A), flat(S2)), np.float32).reshape(T, N)
+            timings["reward"] = time.perf_counter() - tr
         if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
             R -= cfg.soft_alpha * LOGP
         rollout_s = time.perf_counter() - t0
 
-        traj = None
-        if 0 <= cfg.record_env < N:
-            e = cfg.record_env
-            traj = Trajectory(S[:, e].copy(), S2[:, e].copy(), A[:, e].copy(), TERM[:, e].copy(), TRUNC[:, e].copy(),
-                              policy_index=k, env_index=e, obs_mean=snapshot.obs_mean, obs_var=snapshot.obs_var,
-                              obs_count=snapshot.obs_count)  # fmt: skip
+        trajs = [Trajectory(S[:, e].copy(), S2[:, e].copy(), A[:, e].copy(), TERM[:, e].copy(), TRUNC[:, e].copy(),
+                            policy_index=k, env_index=e, obs_mean=snapshot.obs_mean, obs_var=snapshot.obs_var,
+                            obs_count=snapshot.obs_count) for e in record]  # fmt: skip
 
         # ---- GAE: bootstrap through truncation, never through termination --------------------
         t1 = time.perf_counter()
+        if parallel:
+            torch.set_num_threads(update_threads)
+        b_obs = normalize(flat(S)).to(device)
         with torch.no_grad():
-            flat = lambda x: x.reshape(T * N, -1)  # noqa: E731
-            V = agent.value(normalize(flat(S))).numpy().reshape(T, N)
-            V2 = agent.value(normalize(flat(S2))).numpy().reshape(T, N)
+            V = agent.value(b_obs).cpu().numpy().reshape(T, N)
+            V2 = agent.value(normalize(flat(S2)).to(device)).cpu().numpy().reshape(T, N)
         delta = R + cfg.gamma * V2 * (~TERM) - V
         adv = np.zeros((T, N), np.float32)
         last = np.zeros(N, np.float32)
+        carry = cfg.gamma * cfg.gae_lambda * ~(TERM | TRUNC)
         for t in reversed(range(T)):
-            last = delta[t] + cfg.gamma * cfg.gae_lambda * (~(TERM[t] | TRUNC[t])) * last
+            last = delta[t] + carry[t] * last
             adv[t] = last
         ret = adv + V
+        t2 = time.perf_counter()
+        timings["gae"] = t2 - t1
 
         # ---- minibatch epochs ----------------------------------------------------------------
-        b_obs = normalize(flat(S))
-        b_act = torch.as_tensor(flat(A))
-        b_logp, b_adv, b_ret = (torch.as_tensor(x.reshape(-1)) for x in (LOGP, adv, ret))
+        b_act = torch.as_tensor(flat(A)).to(device)
+        b_logp, b_adv, b_ret = (torch.as_tensor(x.reshape(-1)).to(device) for x in (LOGP, adv, ret))
         batch = T * N
         mb = batch // cfg.num_minibatches
-        stats = {"policy_loss": 0.0, "value_loss": 0.0, "approx_kl": 0.0}
+        stats = {}
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
+        params = list(agent.parameters())
         for _ in range(cfg.update_epochs):
-            perm = torch.randperm(batch, generator=gen)
+            perm = torch.randperm(batch, generator=gen).to(device)
             for start in range(0, batch, mb):
                 idx = perm[start : start + mb]
-                dist = agent.actor.dist(b_obs[idx])
-                logp = dist.log_prob(b_act[idx]).sum(-1)
-                ratio = (logp - b_logp[idx]).exp()
+                mu = agent.actor.mean(b_obs[idx])
+                logp = gaussian_log_prob(b_act[idx], mu, agent.actor.log_std)
+                log_ratio = logp - b_logp[idx]
+                ratio = log_ratio.exp()
                 a_mb = b_adv[idx]
                 a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
                 pg = torch.max(-a_mb * ratio, -a_mb * ratio.clamp(1 - clip, 1 + clip)).mean()
                 v_loss = 0.5 * ((agent.value(b_obs[idx]) - b_ret[idx]) ** 2).mean()
-                ent = dist.entropy().sum(-1).mean()
-                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                opt.zero_grad()
+                loss = pg + cfg.vf_coef * v_loss
+                if cfg.ent_coef:  # state-independent std: the entropy does not depend on the batch
+                    loss = loss - cfg.ent_coef * gaussian_entropy(agent.actor.log_std)
+                opt.zero_grad(set_to_none=True)
                 loss.backward()
-                nn.utils.clip_grad_norm_(agent.parameters(), cfg.max_grad_norm)
+                nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
                 opt.step()
-            stats["policy_loss"], stats["value_loss"] = pg.item(), v_loss.item()
-            stats["approx_kl"] = ((ratio - 1) - (logp - b_logp[idx])).mean().item()
+            with torch.no_grad():
+                stats = {"policy_loss": pg.item(), "value_loss": v_loss.item(),
+                         "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
+                         "clip_fraction": ((ratio - 1).abs() > clip).float().mean().item()}  # fmt: skip
+        stats["entropy"] = float(gaussian_entropy(agent.actor.log_std.detach()))
+        if device.type != "cpu":
+            actor.load_state_dict({k: v.cpu() for k, v in agent.actor.state_dict().items()})
+        t3 = time.perf_counter()
+        timings["update"] = t3 - t2
         if cfg.norm_obs and not frozen:
             norm.update(flat(S))
         update_s = time.perf_counter() - t1
-        after = PolicySnapshot(copy.deepcopy(agent.actor.state_dict()), norm.mean.copy(), norm.var.copy(),
+        after = PolicySnapshot(copy.deepcopy(actor.state_dict()), norm.mean.copy(), norm.var.copy(),
                                float(norm.count))  # fmt: skip
+        timings["other"] = rollout_s + update_s - sum(timings.values())
         yield UpdateResult(
-            policy_index=k, trajectory=traj, policy=snapshot, env_steps=env_steps, episode_returns=finished,
+            policy_index=k, trajectory=trajs[0] if trajs else None, trajectories=trajs, policy=snapshot,
+            env_steps=env_steps, episode_returns=finished,
             steps_per_second=T * N / (rollout_s + update_s), rollout_seconds=rollout_s, update_seconds=update_s,
-            after=after, losses=stats,
+            after=after, losses=stats, timings=timings,
         )  # fmt: skip
-    envs.close()
 
 
 def evaluate(
@@ -291,7 +381,7 @@ def evaluate(
 ) -> tuple[float, float]:
     """Mean and std of the TRUE episodic return over ``episodes`` episodes with seeds
     seed, seed + 1, ... (the same set for every policy compared)."""
-    envs = make_envs(env_id, episodes)
+    envs = make_envs(env_id, episodes, 1)
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high

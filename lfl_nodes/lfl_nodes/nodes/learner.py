@@ -160,8 +160,10 @@ class LearnerNode(Node):
 
     def _publish(self, step) -> None:
         stamp = self.get_clock().now().to_msg()
-        for m in trajectory_to_chunks(step.trajectory, self.run_id, self.cfg.chunk_steps, stamp):
-            self.pub.publish(m)
+        trajs = step.trajectories if not self.grid else [step.trajectory]
+        for traj in trajs:  # MuJoCo: every env of PPOConfig.publish_envs
+            for m in trajectory_to_chunks(traj, self.run_id, self.cfg.chunk_steps, stamp):
+                self.pub.publish(m)
         if self.grid:
             self.env_steps += step.trajectory.num_steps
             score, std, episodes = grid_score(self.world, step.policy), 0.0, 0
@@ -183,7 +185,7 @@ class LearnerNode(Node):
         eta = (total - self.published) * (time.monotonic() - self.t0) / self.published
         self.get_logger().info(
             f"policy {step.policy_index} ({self.published}/{total}): score {score:.3f}, "
-            f"{step.trajectory.num_steps} steps published "
+            f"{sum(t.num_steps for t in trajs)} steps published "
             f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
         )
 

@@ -155,7 +155,7 @@ class ObserverPolicyNode(Node):
         self.run_id = header.run_id
         stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
         evaluation = (self.cfg.eval_every, self.cfg.eval_episodes, self.cfg.eval_seed)
-        cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1)
+        cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1, publish_envs="")
         ctx = multiprocessing.get_context("spawn")
         self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
         args = (cfg, policy, stats, model, evaluation, self.updates, self.models, self.stop)
