@@ -58,6 +58,14 @@ def executable(name: str) -> str:
     raise FileNotFoundError(f"executable {name} not found: source scripts/env.sh first")
 
 
+def _commit() -> str:
+    """The checkout's commit, -dirty with uncommitted changes ("unknown" outside a git clone)."""
+    root = Path(__file__).resolve().parents[2]
+    run = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=root).stdout.strip()  # noqa: E731
+    head = run("rev-parse", "--short", "HEAD")
+    return (head + ("-dirty" if run("status", "--porcelain", "--untracked-files=no") else "")) if head else "unknown"
+
+
 def ros_params(**kv) -> list[str]:
     out = []
     for k, v in kv.items():
@@ -297,6 +305,10 @@ def main(argv=None) -> int:
         "reward_model_version": final.reward_model_version,
         "observed_policies": len(ks),
         "wall_seconds": wall,
+        "seed": args.seed,
+        "size": None if grid else args.size,
+        "config": None if grid else m,
+        "commit": _commit(),
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner if grid else 'PPO'} learner)", grid)
