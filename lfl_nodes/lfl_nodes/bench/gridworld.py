@@ -234,7 +234,7 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   {args.trajectory_length} (first {q_more["seeds"]} seeds), the observer scores {q_more["observer_more_data_mean"]:.3f}
   against {q_more["observer_mean"]:.3f} (largest change in one seed {q_more["max_abs_change"]:.3f}; learner
   {q_more["learner_mean"]:.3f}): the shortfall is not sampling noise.
-- qlearning, other settings (measured in earlier sessions, outside this bench; numbers from
+- qlearning, other settings (measured outside this bench; numbers from
   those runs): inverting only the first 3, 5, 10 or 20 improvements (10 seeds: observer 3.62,
   3.86, 3.89, 3.91 against all 50's 3.91; learner 4.31); steps 0.05 to 0.5 with one sweep (the
   learner ends at -0.1 to 1.7 and the observer far below it, -2 to -79; 10-20 seeds each); steps

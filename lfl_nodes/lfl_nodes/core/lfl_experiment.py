@@ -39,7 +39,7 @@ class ExperimentConfig:
     # The learner's planned run, which its lr / clip decay spans; it is stopped after the last
     # observed update. The authors' learner runs 5M env steps (76 updates of 65,536), so the
     # observed updates sit half-way down the decay. 0 = the decay spans only the run up to the last
-    # observed update (this harness until session 6: the observed improvements then ran at 27 % to
+    # observed update (this harness before f141571: the observed improvements then ran at 27 % to
     # 5 % of the learning rate, and the observed policies were nearly identical).
     learner_run_updates: int = 76
     eval_episodes: int = 10
