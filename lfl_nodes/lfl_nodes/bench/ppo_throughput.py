@@ -23,14 +23,14 @@ PHASES = ("env", "policy", "reward", "gae", "update", "other")
 
 
 def ours(cfg: PPOConfig) -> tuple[float, dict[str, float]]:
-    """Env steps/s over the whole run, and the mean seconds per update of each phase."""
-    t0 = time.perf_counter()
-    steps, timings = 0, []
+    """Env steps/s of the updates (rollouts and minibatch epochs; like SB3's learn(), not the
+    construction of the envs and their worker processes), and the mean seconds of each phase."""
+    steps, seconds, timings = 0, 0.0, []
     for u in train(cfg):
         steps = u.env_steps
+        seconds += u.rollout_seconds + u.update_seconds
         timings.append(u.timings)
-    rate = steps / (time.perf_counter() - t0)
-    return rate, {p: float(np.mean([t.get(p, 0.0) for t in timings])) for p in PHASES}
+    return steps / seconds, {p: float(np.mean([t.get(p, 0.0) for t in timings])) for p in PHASES}
 
 
 def sb3(cfg: PPOConfig) -> float:
@@ -91,7 +91,7 @@ def env_limit(env_id: str, num_envs: int, cores: int, steps: int) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--env", default="HalfCheetah-v5")
-    ap.add_argument("--updates", type=int, default=2, help="PPO updates per implementation per round")
+    ap.add_argument("--updates", type=int, default=3, help="PPO updates per implementation per round")
     ap.add_argument(
         "--rounds", type=int, default=3, help="alternating rounds (ours, sync ours, SB3); the median is kept"
     )
@@ -145,8 +145,9 @@ def main(argv=None) -> int:
 
 Same env ({args.env}), same hyperparameters (the paper's: {cfg.num_envs} envs x {cfg.num_steps} steps,
 {cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches, 64-64 tanh, observation normalisation), same
-machine, same run, {args.updates} updates each per round, rounds alternating. Env steps per second including
-the updates. Ours steps the envs in {cfg.env_workers or "auto (one per core)"} worker processes
+machine, same run, {args.updates} updates each per round, rounds alternating. Env steps per second of the
+training loop, rollouts and updates included (SB3: `learn()`; ours: the updates' rollout and update seconds),
+construction of envs and worker processes excluded in both. Ours steps the envs in {cfg.env_workers or "auto (one per core)"} worker processes
 (`PPOConfig.env_workers`); "one core's envs" is ours with one in-process SyncVectorEnv (`env_workers=1`).
 SB3 runs its own defaults otherwise (DummyVecEnv, torch threads {threads}).
 
