@@ -143,3 +143,18 @@ def test_learner_refuses_a_schedule_shorter_than_its_run(graph):
         with pytest.raises(ValueError, match="anneal_updates must be 0 or at least num_updates"):
             LearnerNode(context=graph.context, parameter_overrides=overrides(env_id=ENV, num_updates=3,
                                                                              anneal_updates=bad))  # fmt: skip
+
+
+def test_learner_publishes_the_envs_of_publish_envs_and_the_observer_pools_them(graph, tmp_path):
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.learner import LearnerNode
+    from lfl_nodes.nodes.observer import ObserverNode
+
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0)))  # fmt: skip
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, num_envs=4, num_steps=64, num_minibatches=2, num_updates=2, publish_envs="1,3")))  # fmt: skip
+    graph.wait_for(lambda: learner.done, 240, "learner")
+    graph.wait_for(lambda: len(obs.buffer.complete) == 4, 30, "2 policies x 2 envs")
+    assert sorted(obs.buffer.complete) == [(0, 1), (0, 3), (1, 1), (1, 3)]
+    assert [t.num_steps for t in obs.buffer.trajectories()] == [128, 128]  # both envs' 64 steps per policy

@@ -17,7 +17,7 @@ import torch
 
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
-from lfl_nodes.core.vector_env import available_cores, make_sync_envs
+from lfl_nodes.core.vector_env import auto_workers, available_cores, make_sync_envs
 
 PHASES = ("env", "policy", "reward", "gae", "update", "other")
 
@@ -141,13 +141,14 @@ def main(argv=None) -> int:
     bd_rows = [[p, breakdown[p], f"{100 * breakdown[p] / total:.0f} %"] for p in PHASES]
     round_rows = [[i + 1, x["ours_steps_per_s"], x["ours_sync_env_steps_per_s"], x["sb3_steps_per_s"], x["ratio"]]
                   for i, x in enumerate(rounds)]  # fmt: skip
+    workers = cfg.env_workers or auto_workers(cfg.num_envs)
     body = f"""# PPO throughput: ours vs Stable-Baselines3 {stable_baselines3.__version__}
 
 Same env ({args.env}), same hyperparameters (the paper's: {cfg.num_envs} envs x {cfg.num_steps} steps,
 {cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches, 64-64 tanh, observation normalisation), same
 machine, same run, {args.updates} updates each per round, rounds alternating. Env steps per second of the
 training loop, rollouts and updates included (SB3: `learn()`; ours: the updates' rollout and update seconds),
-construction of envs and worker processes excluded in both. Ours steps the envs in {cfg.env_workers or "auto (one per core)"} worker processes
+construction of envs and worker processes excluded in both. Ours steps the envs in {workers} worker processes
 (`PPOConfig.env_workers`); "one core's envs" is ours with one in-process SyncVectorEnv (`env_workers=1`).
 SB3 runs its own defaults otherwise (DummyVecEnv, torch threads {threads}).
 
