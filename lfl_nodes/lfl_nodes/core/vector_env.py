@@ -65,6 +65,13 @@ class _Shared:
             setattr(self, name, np.frombuffer(self._map, dtype, count, offset).reshape(shape))
             offset += np.dtype(dtype).itemsize * count
 
+    def step(self, envs, lo: int, hi: int) -> None:
+        """Step envs lo..hi-1 with their actions from here and write what they return here."""
+        obs, r, term, trunc, info = envs.step(self.act[lo:hi].astype(envs.single_action_space.dtype))
+        self.obs[lo:hi], self.rew[lo:hi], self.term[lo:hi], self.trunc[lo:hi] = obs, r, term, trunc
+        for i in np.flatnonzero(term | trunc):
+            self.final[lo + i] = info["final_obs"][i]
+
 
 # Waits spin this long before blocking. A core that blocks between steps is halted by the
 # hypervisor here and comes back slow: lockstep stepping of two halves through blocking pipes
@@ -95,10 +102,7 @@ def _worker_main(argv: list[str]) -> None:
             _await(cmd)
             op, arg = cmd.recv()
             if op == "step":
-                obs, r, term, trunc, info = envs.step(sh.act[lo:hi].astype(envs.single_action_space.dtype))
-                sh.obs[lo:hi], sh.rew[lo:hi], sh.term[lo:hi], sh.trunc[lo:hi] = obs, r, term, trunc
-                for i in np.flatnonzero(term | trunc):
-                    sh.final[lo + i] = info["final_obs"][i]
+                sh.step(envs, lo, hi)
                 reply.send(None)
             elif op == "reset":
                 obs, _ = envs.reset(seed=arg)
@@ -192,10 +196,7 @@ class ParallelVectorEnv:
         for c, _ in self._conns:
             c.send(("step", None))
         lo, hi = self._slices[0]
-        obs, r, term, trunc, info = self._local.step(self._sh.act[lo:hi].astype(self.single_action_space.dtype))
-        self._sh.obs[lo:hi], self._sh.rew[lo:hi], self._sh.term[lo:hi], self._sh.trunc[lo:hi] = obs, r, term, trunc
-        for i in np.flatnonzero(term | trunc):
-            self._sh.final[lo + i] = info["final_obs"][i]
+        self._sh.step(self._local, lo, hi)
         self._wait()
         term, trunc = self._sh.term.astype(bool), self._sh.trunc.astype(bool)
         info = {}
