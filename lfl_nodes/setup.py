@@ -28,7 +28,7 @@ setup(
             "bag_record = lfl_nodes.nodes.bag_tools:record_main",
             "bag_replay = lfl_nodes.nodes.bag_tools:replay_main",
             "bag_info = lfl_nodes.nodes.bag_tools:info_main",
-            "bag_observer = lfl_nodes.nodes.bag_tools:observer_main",
+            "bag_observer = lfl_nodes.nodes.bag_observer:main",
             "bag_recover = lfl_nodes.nodes.bag_tools:recover_main",
         ],
     },

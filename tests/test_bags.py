@@ -12,7 +12,8 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from lfl_nodes.core.checkpoint import latest_checkpoint, load_checkpoint
 from lfl_nodes.nodes.bag_io import BagError, lfl_typestore, read_bag
-from lfl_nodes.nodes.bag_tools import BagRecorder, BagReplay, bag_summary, offline_observer
+from lfl_nodes.nodes.bag_observer import offline_observer
+from lfl_nodes.nodes.bag_tools import BagRecorder, BagReplay, bag_summary
 from lfl_nodes.nodes.common import TRAJECTORY_TOPIC, overrides
 from lfl_nodes.nodes.learner import LearnerNode
 from lfl_nodes.nodes.observer import ObserverNode
@@ -63,7 +64,7 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
     """--params-file reads the observer section (node-only keys ignored), flags override it, and an
     unknown key is refused with the file's name."""
     from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
-    from lfl_nodes.nodes.bag_tools import observer_main
+    from lfl_nodes.nodes.bag_observer import main as observer_main
 
     params = tmp_path / "params.yaml"
     params.write_text("observer:\n  ros__parameters:\n    env_id: gridworld\n    output_dir: out/x\n"
@@ -84,7 +85,7 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
     assert overridden.sha256 == default.sha256 != from_file.sha256
 
     params.write_text("observer:\n  ros__parameters:\n    min_policies: 5\n")  # the bag has 4
-    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()",
                         bag, "--out", str(tmp_path / "few"), "--params-file", str(params)], capture_output=True,
                        text=True)  # fmt: skip
     assert r.returncode == 1 and "at least 5 policies, found 4" in r.stderr and not (tmp_path / "few").exists()
@@ -95,7 +96,7 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
            "learner:\n  ros__parameters:\n    seed: 1\n": "no 'observer'",  # another node's file
            "observer:\n  ros__parameters:\n    window: 2.5\n": "window must be a int",  # ROS refuses it too
            "observer: [1\n": "cannot read"}  # fmt: skip
-    main = "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()"
+    main = "from lfl_nodes.nodes.bag_observer import main; main()"
     for text, problem in bad.items():
         params.write_text(text)
         r = subprocess.run([sys.executable, "-c", main, bag, "--out", str(tmp_path / "bad"), "--params-file",
@@ -212,7 +213,7 @@ def _expect_refusal(bag, tmp_path, problem, names_storage_file=True):
     named = next(bag.glob("*.mcap")) if names_storage_file else bag
     assert str(e.value).startswith(f"{named}: ")
     assert not out.exists() and not list(tmp_path.glob(".bag_observer*"))  # no partial output
-    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import observer_main; observer_main()",
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()",
                         str(bag), "--out", str(out)], capture_output=True, text=True)  # fmt: skip
     assert r.returncode != 0 and f"error: {named}: " in r.stderr and not out.exists()
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from lfl_nodes.bench.experiment import ExperimentConfig, run_experiment
 from lfl_nodes.core.algorithm1 import (
     Algorithm1Config,
     DriftGaussian,
@@ -16,7 +17,6 @@ from lfl_nodes.core.algorithm1 import (
     fit_reward,
 )
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
-from lfl_nodes.core.lfl_experiment import ExperimentConfig, run_experiment
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -419,7 +419,7 @@ def test_clone_pool_init_stops_its_fine_tune_on_pairs_the_prior_never_fitted(mon
 
 
 def test_snapshot_kl_is_kl_of_the_first_from_the_second_each_on_its_own_normalisation():
-    from lfl_nodes.core.lfl_experiment import snapshot_kl
+    from lfl_nodes.bench.experiment import snapshot_kl
     from lfl_nodes.core.ppo import PolicySnapshot
 
     def snap(bias, log_std, mean, var):

@@ -4,17 +4,20 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
+CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
 KEYS = {"env", "learner_first", "learner_last", "observer", "bc", "normalized", "wall_seconds"}
 
 
 @pytest.mark.parametrize("learner", ["spi", "random"])
 def test_demo_gridworld_processes(processes, tmp_path, learner):
     out = tmp_path / "demo"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "gridworld", "--learner", learner,
-                         "--out", str(out), "--timeout", "120"], "demo")  # fmt: skip
+    params = str(CONFIG / f"gridworld_{learner}.yaml")
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", params, "--out", str(out),
+                         "--timeout", "120"], "demo")  # fmt: skip
     assert processes.wait(p, timeout=180) == 0, processes.log(p)
     results = json.loads((out / "results.json").read_text())
     assert KEYS <= set(results) and results["env"] == "gridworld"
@@ -39,7 +42,8 @@ def test_demo_gridworld_record(processes, tmp_path):
     from lfl_nodes.nodes.bag_tools import bag_summary
 
     bag = tmp_path / "bag"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "gridworld", "--out",
+    grid = str(CONFIG / "gridworld_spi.yaml")
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", grid, "--out",
                          str(tmp_path / "demo"), "--record", str(bag), "--timeout", "120"], "demo")  # fmt: skip
     assert processes.wait(p, timeout=180) == 0, processes.log(p)
     assert (bag / "metadata.yaml").exists() and len(list(bag.glob("*.mcap"))) == 1
@@ -49,8 +53,8 @@ def test_demo_gridworld_record(processes, tmp_path):
 
 def test_demo_mujoco_tiny_processes(processes, tmp_path):
     out = tmp_path / "demo"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "InvertedPendulum-v5", "--size", "tiny",
-                         "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file",
+                         str(CONFIG / "demo_tiny.yaml"), "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
     assert processes.wait(p, timeout=300) == 0, processes.log(p)
     results = json.loads((out / "results.json").read_text())
     assert KEYS <= set(results) and results["env"] == "InvertedPendulum-v5" and results["learner"] == "ppo"
@@ -64,8 +68,8 @@ def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
     import time
 
     out = tmp_path / "demo"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--env", "InvertedPendulum-v5", "--size", "tiny",
-                         "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file",
+                         str(CONFIG / "demo_tiny.yaml"), "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
     processes.wait_for_line(p, "started learner", timeout=120)
     end = time.monotonic() + 120
     while "run InvertedPendulum" not in (out / "learner.log").read_text():  # mid-run: the learner node is up

@@ -2,7 +2,7 @@
 # for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
 # Not the paper's: neural_policy_model drift fits the 11 observed policies as one time-conditioned
 # network (the paper: one fit per trajectory, whose differences are fit noise here) and clones its
-# last policy (see docs/ARCHITECTURE.md and docs/results/mujoco_HalfCheetah-v5.md).
+# last policy (see docs/results/analysis_HalfCheetah-v5.md).
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5

@@ -4,7 +4,7 @@
 # initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_Hopper-v5.md); a reward
 # state term (neural_state_head 128); termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0; the paper: 0), without which
-# the observer learned to fall (normalised -2.17, with it 2.01 on seed 0; docs/ARCHITECTURE.md).
+# the observer learned to fall (normalised -2.17, with it 2.01 on seed 0; docs/results/analysis_Hopper-v5.md).
 learner:
   ros__parameters:
     env_id: Hopper-v5

@@ -1,31 +1,29 @@
 """Table 3 (paper sec. 6.2) on MuJoCo -> docs/results/mujoco_<env>.{md,json}.
 
---size paper: the paper's PPO (32 envs x 2048 steps, 10 epochs, 32 minibatches), observed
-updates per env as in the paper, observer PPO for 30 updates. --size small: 8 envs (minibatch
-size kept at 2048), observer for 15 updates: the same pipeline in a fraction of the time.
+The experiment is the params file's, the one the three nodes run with
+(``--params-file lfl_nodes/config/mujoco_halfcheetah.yaml``): the learner's PPO and observed
+window, Algorithm 1's settings, the observer's PPO. ``--set observer.neural_state_head=128``
+changes one parameter as if it were written in the file. Each seed's result is saved as it
+finishes (``<results-dir>/mujoco_<env>_seeds/``); a rerun with the same experiment resumes.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.core.algorithm1 import Algorithm1Config
-from lfl_nodes.core.lfl_experiment import OBSERVED, PAPER_TABLE3, ExperimentConfig, run_experiment
-from lfl_nodes.core.ppo import PPOConfig
+from lfl_nodes.bench.experiment import PAPER_TABLE3, ExperimentConfig, experiment_from_params, run_experiment
+from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 
 ORACLE_KEYS = ("oracle_observer", "oracle_observer_mean_action", "oracle_normalized", "oracle_normalized_mean_action",
                "oracle_alg1_seconds")  # fmt: skip
-SIZES = {
-    "paper": {"ppo": {}, "observer_updates": 30},
-    "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "observer_updates": 15},
-}
 
 
 def curve_lines(results: list[dict], key: str) -> str:
@@ -34,69 +32,81 @@ def curve_lines(results: list[dict], key: str) -> str:
         for r in results)  # fmt: skip
 
 
+def parse_sets(items: list[str]) -> dict:
+    """["observer.neural_state_head=128", ...] -> {"observer.neural_state_head": 128} (YAML-typed values)."""
+    out = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or "." not in key:
+            raise SystemExit(f"error: --set {item!r}: expected SECTION.KEY=VALUE")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path) -> list[dict]:
+    """Run (or load, when saved for the same config) one experiment per seed, saving each as it ends."""
+    seed_dir.mkdir(parents=True, exist_ok=True)
+    results, t_run, ran = [], time.perf_counter(), 0
+    for i, cfg in enumerate(cfgs):
+        seed = cfg.learner.seed
+        path = seed_dir / f"seed_{seed}.json"
+        config = json.loads(json.dumps(asdict(cfg)))
+        if path.exists():
+            saved = json.loads(path.read_text())
+            if saved.get("config") == config:
+                logging.info(f"[seed {seed}] loaded from {path} (same experiment)")
+                results.append(saved["result"])
+                continue
+            logging.info(f"[seed {seed}] {path} is from another experiment: rerunning")
+        t0 = time.perf_counter()
+        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
+        r["wall_seconds"] = time.perf_counter() - t0
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"config": config, "result": r}))
+        tmp.replace(path)
+        results.append(r)
+        ran += 1
+        left = len(cfgs) - i - 1
+        eta = (time.perf_counter() - t_run) / ran * left
+        logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f} "
+                     f"({i + 1}/{len(cfgs)} seeds, ETA {eta / 60:.0f} min)")  # fmt: skip
+    return results
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="HalfCheetah-v5", choices=sorted(OBSERVED))
-    ap.add_argument("--seeds", type=int, default=3)
-    ap.add_argument("--size", choices=sorted(SIZES), default="paper")
-    ap.add_argument(
-        "--clone-window",
-        type=int,
-        default=0,
-        help="trajectories pooled for the clone / reward init (0 = all; the paper's is 1)",
-    )
-    ap.add_argument("--clone-pool-init", action="store_true",
-                    help="fit the clone on all trajectories, then fine-tune it on the last --clone-window")  # fmt: skip
-    ap.add_argument("--policy-model", choices=["independent", "drift"], default="independent",
-                    help="step 1's policies: one fit per trajectory (the paper) or one drift fit on all")  # fmt: skip
-    ap.add_argument("--state-head", type=int, default=0, help="hidden units of the reward's state term (0 = off)")
-    ap.add_argument("--absorbing-quantile", type=float, default=-1.0,
-                    help="absorbing state's reward: this quantile of r on the data (-1 = off, the paper)")  # fmt: skip
-    ap.add_argument("--learner-run-updates", type=int, default=ExperimentConfig.learner_run_updates,
-                    help="the learner's planned run (its lr / clip decay span), stopped after the last observed "
-                         "update; 0 = decay to 0 there")  # fmt: skip
-    ap.add_argument("--observer-soft-alpha", type=float, default=0.0,
-                    help="the observer's PPO learns from r - this * ln pi (0 = the paper's PPO)")  # fmt: skip
-    ap.add_argument("--observer-fixed-std", action="store_true", help="freeze the observer's ln std at the clone's")
+    ap.add_argument("--params-file", required=True,
+                    help="the nodes' params file, e.g. lfl_nodes/config/mujoco_hopper.yaml")  # fmt: skip
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (shifting every seed of the file)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="override one parameter of the file (repeatable)")  # fmt: skip
     ap.add_argument("--oracle", action="store_true",
                     help="also Algorithm 1 + an observer on the learner's real policies (a reference)")  # fmt: skip
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    size = SIZES[args.size]
-    rows, results = [], []
-    observer_ppo = {"soft_alpha": args.observer_soft_alpha, "learn_std": not args.observer_fixed_std}
+    overrides = parse_sets(args.set)
+    cfgs = [experiment_from_params(args.params_file, seed, overrides, args.oracle) for seed in range(args.seeds)]
+    cfg = cfgs[0]
+    env = cfg.learner.env_id
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
     t_all = time.perf_counter()
-    for seed in range(args.seeds):
-        cfg = ExperimentConfig(learner=replace(PPOConfig(env_id=args.env, seed=seed), **size["ppo"]),
-                               observed=OBSERVED[args.env], observer_updates=size["observer_updates"],
-                               learner_run_updates=args.learner_run_updates, observer_ppo=observer_ppo,
-                               oracle=args.oracle,
-                               algorithm1=Algorithm1Config(seed=seed, clone_window=args.clone_window,
-                                                           clone_pool_init=args.clone_pool_init,
-                                                           policy_model=args.policy_model,
-                                                           state_head=args.state_head,
-                                                           absorbing_quantile=args.absorbing_quantile))  # fmt: skip
-        t0 = time.perf_counter()
-        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
-        r["wall_seconds"] = time.perf_counter() - t0
-        results.append(r)
-        rows.append([seed, r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
-                     r["bc_normalized"], r["learner_first_mean_action"], r["learner_last_mean_action"],
-                     r["observer_mean_action"], r["bc_mean_action"], r["normalized_mean_action"],
-                     r["bc_normalized_mean_action"], f"{np.mean(r['kl_true']):.4f}",
-                     f"{np.mean(r['kl_fitted']):.4f}", r["alg1_seconds"], r["phase_seconds"]["learner"],
-                     r["phase_seconds"]["observer"], r["wall_seconds"]]
-                    + ([r["oracle_observer"], r["oracle_normalized"], r["oracle_observer_mean_action"],
-                        r["oracle_normalized_mean_action"]] if args.oracle else []))  # fmt: skip
-        logging.info(f"[seed {seed}] normalised observer {r['normalized']:.2f}, BC {r['bc_normalized']:.2f}")
+    results = run_seeds(cfgs, out_dir / f"mujoco_{env}_seeds")
+    rows = [[r["seed"], r["learner_first"], r["learner_last"], r["observer"], r["bc"], r["normalized"],
+             r["bc_normalized"], r["learner_first_mean_action"], r["learner_last_mean_action"],
+             r["observer_mean_action"], r["bc_mean_action"], r["normalized_mean_action"],
+             r["bc_normalized_mean_action"], f"{np.mean(r['kl_true']):.4f}", f"{np.mean(r['kl_fitted']):.4f}",
+             r["alg1_seconds"], r["phase_seconds"]["learner"], r["phase_seconds"]["observer"], r["wall_seconds"]]
+            + ([r["oracle_observer"], r["oracle_normalized"], r["oracle_observer_mean_action"],
+                r["oracle_normalized_mean_action"]] if args.oracle else []) for r in results]  # fmt: skip
     norm = np.array([r["normalized"] for r in results])
     bc = np.array([r["bc_normalized"] for r in results])
     norm_m = np.array([r["normalized_mean_action"] for r in results])
     bc_m = np.array([r["bc_normalized_mean_action"] for r in results])
     data = {
-        "env": args.env,
-        "size": args.size,
+        "env": env,
+        "params_file": args.params_file,
+        "overrides": overrides,
         "seeds": [
             {
                 k: r[k]
@@ -135,7 +145,7 @@ def main(argv=None) -> int:
         "kl_fitted": [r["kl_fitted"] for r in results],
         "config": asdict(cfg),
         "ppo_as_run": {"learner": results[-1]["learner_ppo"], "observer": results[-1]["observer_ppo"]},  # last seed's
-        "wall_seconds": time.perf_counter() - t_all,
+        "wall_seconds": time.perf_counter() - t_all,  # this invocation (resumed seeds cost nothing)
     }
     oracle_md = ""
     if args.oracle:
@@ -161,18 +171,23 @@ def main(argv=None) -> int:
         rows)  # fmt: skip
     at = ", ".join(str(c["update"]) for c in results[0]["observer_curve"])
     curves = curve_lines(results, "observer_curve")
-    q = args.absorbing_quantile
-    pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if args.clone_pool_init else ""
-    soft = f", learning from r - {args.observer_soft_alpha:g} ln pi" if args.observer_soft_alpha else ""
-    soft += ", its ln std frozen at the clone's" if args.observer_fixed_std else ""
-    clone = f"pools the last {args.clone_window or 'K + 1 (all)'} observed trajectories (the paper: D_K alone)"
-    if args.policy_model == "drift":
+    a1, oc = cfg.algorithm1, cfg.observer
+    q = a1.absorbing_quantile
+    pool_init = ", the clone fine-tuned from a fit on all observed trajectories" if a1.clone_pool_init else ""
+    soft = f", learning from r - {oc.soft_alpha:g} ln pi" if oc.soft_alpha else ""
+    soft += ", its ln std frozen at the clone's" if not oc.learn_std else ""
+    clone = f"pools the last {a1.clone_window or 'K + 1 (all)'} observed trajectories (the paper: D_K alone)"
+    if a1.policy_model == "drift":
         clone = ("and the K + 1 per-update policies are one drift model pi(a | s, t_k) fitted on all "
                  "observed trajectories (the paper: one fit per D_k); the clone is its last policy")  # fmt: skip
     run = (f"{cfg.learner_run_updates} updates (the authors' 5M env steps at paper size)" if cfg.learner_run_updates
            else "the observed run only (they reach 0 at the last observed update)")  # fmt: skip
     absorbing = f"the {q:g}-quantile of r on the observed pairs" if q >= 0 else "0 (the paper's; no absorbing state)"
-    body = f"""# LfL on {args.env} ({args.size} size), {args.seeds} seeds
+    sets = "".join(f" --set {k}={v}" for k, v in overrides.items())
+    body = f"""# LfL on {env}, {args.seeds} seeds
+
+Experiment: `{args.params_file}`{sets}.
+
 
 True mean episodic return over {cfg.eval_episodes} evaluation episodes (seeds {cfg.eval_seed}..), the same
 for every policy. Normalised: 0 = the learner's first observed policy (update {min(cfg.observed)}),
@@ -180,7 +195,7 @@ for every policy. Normalised: 0 = the learner's first observed policy (update {m
 after update {max(cfg.observed)}. Observer: PPO for {cfg.observer_updates} updates on the recovered
 reward from the cloned last policy{soft}. BC: the cloned last policy itself. Algorithm 1 as in the paper
 except: the clone / reward initialisation {clone},
-held-out early stopping of the likelihood fits, reward state term {args.state_head or "off"},
+held-out early stopping of the likelihood fits, reward state term {a1.state_head or "off"},
 absorbing state reward {absorbing}{pool_init}. KL true / fitted: KL(pi_k || pi_k+1) on D_k's successor states,
 mean over the observed improvements, of the learner's real policies and of Algorithm 1's fitted ones
 (the mean of its rho_k). (m): the same policies acting on their mean action, scored and normalised
@@ -190,7 +205,7 @@ a narrower std).
 
 {table}
 
-Observer normalised score: **{norm.mean():.2f} +- {norm.std():.2f}** (paper: {PAPER_TABLE3[args.env]}); behaviour
+Observer normalised score: **{norm.mean():.2f} +- {norm.std():.2f}** (paper: {PAPER_TABLE3.get(env, "n/a")}); behaviour
 cloning: {bc.mean():.2f} +- {bc.std():.2f}. On the mean action: observer {norm_m.mean():.2f} +- {norm_m.std():.2f},
 behaviour cloning {bc_m.mean():.2f} +- {bc_m.std():.2f}.
 
@@ -200,7 +215,7 @@ Observer per seed, at updates {at}: sampled return / mean-action return / mean l
 {oracle_md}
 Algorithm 1 phases (seed 0, seconds): {", ".join(f"{k} {v:.1f}" for k, v in results[0]["alg1_phase_seconds"].items())}.
 """
-    md = write_results(f"mujoco_{args.env}", data, body, Path(args.results_dir) if args.results_dir else None)
+    md = write_results(f"mujoco_{env}", data, body, out_dir)
     print(md.read_text())
     return 0
 

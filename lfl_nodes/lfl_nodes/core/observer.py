@@ -13,8 +13,8 @@ from dataclasses import replace
 
 import numpy as np
 
-from lfl_nodes.core.algorithm1 import RewardFunction, RewardModelResult
 from lfl_nodes.core.ppo import PPOConfig, UpdateResult, train
+from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult
 
 
 class SwappableReward:

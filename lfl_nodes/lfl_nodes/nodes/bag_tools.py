@@ -4,20 +4,18 @@ bag_record   node: writes every lfl topic to a rosbag2 bag (MCAP by default)
 bag_replay   node: publishes a bag's messages into the graph (ROS remapping with -r works)
 bag_info     prints topics, counts, run ids, and steps per policy
 bag_recover  rebuilds a complete bag from what a killed recording left (no metadata.yaml/summary)
-bag_observer runs the observer's Algorithm 1 on a bag directly (no DDS) and writes the checkpoint
+(bag_observer, Algorithm 1 on a bag with no DDS, is nodes/bag_observer.py)
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import queue
 import sys
 import threading
 import time
 from collections import Counter, defaultdict
 from dataclasses import dataclass
-from pathlib import Path
 
 from rclpy.duration import Duration
 from rclpy.node import Node
@@ -25,13 +23,7 @@ from rclpy.serialization import deserialize_message
 
 import lfl_msgs.msg
 from lfl_msgs.msg import TrajectoryChunk
-from lfl_nodes.core.algorithm1 import Algorithm1Config
-from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
-from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
-from lfl_nodes.core.checkpoint import save_checkpoint
-from lfl_nodes.core.reward_fitting import fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError
-from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, built_atomically, read_bag, recover_bag
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     PROGRESS_QOS,
@@ -41,8 +33,6 @@ from lfl_nodes.nodes.common import (
     declare_config,
     spin_node,
 )
-from lfl_nodes.nodes.conversions import chunk_to_trajectory
-from lfl_nodes.nodes.observer import ObserverNodeConfig
 
 
 def _qos(topic: str):
@@ -270,130 +260,3 @@ def recover_main(args=None):
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
     print(f"recovered {n} messages from {ns.bag} into {out}")
-
-
-def offline_observer(
-    bag: str,
-    out: str,
-    run_id: str = "",
-    env_index: int = -1,
-    window: int = 0,
-    env_id: str = "",
-    tabular: TabularAlgorithm1Config | None = None,
-    neural: Algorithm1Config | None = None,
-    min_policies: int = 2,
-) -> Path:
-    """Algorithm 1 on a bag's trajectory chunks, validated exactly as the live observer does.
-    Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error.
-    Like the live observer, it fits only on at least max(2, min_policies) complete policies."""
-    out_dir = Path(out)
-    if out_dir.exists():
-        raise BagError(out, "output directory exists")
-    buffer = TrajectoryBuffer(run_id, env_index)
-    rejected = 0
-    for m in read_bag(bag, [TRAJECTORY_TOPIC]):
-        msg = m.decode(bag)
-        try:
-            buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
-        except (TrajectoryError, ChunkRejected) as e:
-            rejected += 1
-            print(f"dropped chunk: {e}", file=sys.stderr)
-    trajectories = buffer.trajectories(window)
-    need = max(2, min_policies)
-    if len(trajectories) < need:
-        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
-    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural)
-    header.version = 1
-    with built_atomically(out_dir, ".bag_observer.") as tmp:
-        save_checkpoint(tmp / "checkpoints", header, weights, policy)
-    return out_dir / "checkpoints" / "reward_v0001.json"
-
-
-def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> None:
-    for f in dataclasses.fields(cls):
-        default = f.default
-        kind = type(default) if not isinstance(default, bool) else (lambda s: s.lower() in ("1", "true", "yes"))
-        ap.add_argument(f"--{prefix}{f.name.replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind, default=default)
-
-
-# Observer node parameters that mean nothing offline (DDS timing, the live node's own output):
-# every ObserverNodeConfig field bag_observer has no flag for, so the set follows the dataclass.
-_OFFLINE = {"env_id", "run_id", "env_index", "window", "min_policies"}
-_LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE | {"use_sim_time"}
-
-
-def params_file_defaults(path: str, node: str, known: set[str]) -> dict:
-    """The ``node`` section of a ROS 2 params file (``node`` or ``/**``: ros__parameters), restricted
-    to ``known`` names; an unknown name or a malformed file is an error naming the file."""
-    import yaml
-
-    try:
-        doc = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise BagError(path, f"cannot read params file: {e}") from None
-    if not isinstance(doc, dict):
-        raise BagError(path, "params file: expected a mapping of node names")
-    values = {}
-    names = [n for n in ("/**", "/*", node, "/" + node) if n in doc]  # later sections override wildcards
-    if not names:
-        raise BagError(path, f"params file: no {node!r} (or '/**') section; sections: {sorted(doc)}")
-    for name in names:
-        params = doc[name].get("ros__parameters") if isinstance(doc[name], dict) else None
-        if not isinstance(params, dict):
-            raise BagError(path, f"params file: section {name!r} has no ros__parameters mapping")
-        values.update(params)
-    unknown = sorted(set(values) - known - _LIVE_ONLY)
-    if unknown:
-        raise BagError(path, f"params file: unknown {node} parameter(s) {', '.join(unknown)}")
-    return {k: v for k, v in values.items() if k in known}
-
-
-def _param_value(v, kind: type, name: str):
-    """A params-file value as the field's type, refusing what ROS would (2.5 for an int, 1 for a bool)."""
-    number = isinstance(v, int | float) and not isinstance(v, bool)
-    ok = {bool: isinstance(v, bool), int: number and isinstance(v, int), float: number,
-          str: isinstance(v, str)}.get(kind, False)  # fmt: skip
-    if not ok:
-        raise ValueError(f"{name} must be a {kind.__name__}, got {v!r}")
-    return kind(v)
-
-
-def observer_main(args=None):
-    ap = argparse.ArgumentParser(prog="bag_observer", description="Run the observer's Algorithm 1 on a bag.")
-    ap.add_argument("bag")
-    ap.add_argument("--params-file", default="",
-                    help="ROS 2 params file: its observer section sets the defaults (the live observer's file works); "
-                         "flags override it")  # fmt: skip
-    ap.add_argument("--out", required=True, help="output directory (must not exist)")
-    ap.add_argument("--run-id", default="")
-    ap.add_argument("--env-index", type=int, default=-1)
-    ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
-    ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
-    ap.add_argument("--env-id", default="gridworld")
-    _add_dataclass_args(ap, TabularAlgorithm1Config)
-    _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
-    argv = args if args is not None else sys.argv[1:]
-    params_file = ap.parse_known_args(argv)[0].params_file
-    if params_file:
-        known = {a.dest for a in ap._actions} - {"help", "bag", "out", "params_file"}
-        try:
-            defaults = params_file_defaults(params_file, "observer", known)
-        except BagError as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
-        kinds = {a.dest: type(a.default) for a in ap._actions if a.dest in defaults}
-        try:
-            ap.set_defaults(**{k: _param_value(v, kinds[k], k) for k, v in defaults.items()})
-        except ValueError as e:
-            print(f"error: {params_file}: params file: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
-    ns = vars(ap.parse_args(argv))
-    tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
-    neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
-    try:
-        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu, ns["min_policies"])  # fmt: skip
-    except BagError as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
-    print(f"reward model written: {path}")

@@ -30,24 +30,9 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
 )
 
-# MuJoCo demo sizes. demo (the default): the paper's learner (32 envs x 2048 steps, observed updates
-# 30..40 of HalfCheetah) and observer PPO for 20 updates (the paper: 30), about 15 minutes here;
-# small: 8 envs, observer 15 updates (its learner is still too poor for LfL to beat); tiny: seconds,
-# for tests. Algorithm 1 models the observed policies as one drift fit (Algorithm1Config.policy_model),
-# whose last policy is the clone. The learner's
-# lr / clip decay spans a 76-update run (anneal_updates; the authors' 5M env steps at the demo size) and
-# it stops after update 40.
-MUJOCO_SIZES = {
-    "demo": {"ppo": {}, "learner_updates": 41, "anneal_updates": 76, "publish_from": 30, "observer_updates": 20,
-             "eval_episodes": 10, "alg1": {"neural_policy_model": "drift"}},
-    "small": {"ppo": {"num_envs": 8, "num_minibatches": 8}, "learner_updates": 41, "anneal_updates": 76,
-              "publish_from": 30, "observer_updates": 15, "eval_episodes": 10,
-              "alg1": {"neural_policy_model": "drift"}},
-    "tiny": {"ppo": {"num_envs": 2, "num_steps": 256, "num_minibatches": 2}, "learner_updates": 3, "anneal_updates": 0,
-             "publish_from": 1, "observer_updates": 2, "eval_episodes": 2,
-             "alg1": {"neural_policy_steps": 30, "neural_reward_init_steps": 30, "neural_consistency_steps": 30,
-                      "neural_policy_model": "drift"}},
-}  # fmt: skip
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+DEFAULT_PARAMS = CONFIG_DIR / "demo_halfcheetah.yaml"
+NODES = ("learner", "observer", "observer_policy")
 
 
 def executable(name: str) -> str:
@@ -70,6 +55,38 @@ def ros_params(**kv) -> list[str]:
     out = []
     for k, v in kv.items():
         out += ["-p", f"{k}:={str(v).lower() if isinstance(v, bool) else v}"]
+    return out
+
+
+def experiment(params_file: Path, sets: dict[str, dict]) -> dict:
+    """What the demo needs to know of the run the params file defines (with ``sets`` applied, as the
+    nodes will see them): env, observed policies, observer updates."""
+    from lfl_nodes.nodes.params import params_section
+
+    sec = {n: {**params_section(params_file, n), **sets.get(n, {})} for n in NODES}
+    env = sec["learner"].get("env_id", "gridworld")
+    if env == "gridworld":
+        return {"env": env, "grid": True, "learner": sec["learner"].get("learner", "spi"), "sections": sec}
+    n, start, every = (int(sec["learner"].get(k, d)) for k, d in (("num_updates", 1), ("publish_from", 0),
+                                                                   ("publish_every", 1)))  # fmt: skip
+    observed = list(range(start, n, every))
+    if not observed:
+        raise ValueError(f"{params_file}: the learner publishes no policy (num_updates {n}, publish_from {start})")
+    return {"env": env, "grid": False, "learner": "ppo", "observed": observed,
+            "observer_updates": int(sec["observer_policy"].get("num_updates", 1)), "sections": sec}  # fmt: skip
+
+
+def parse_sets(items: list[str]) -> dict[str, dict]:
+    """["observer_policy.num_updates=5"] -> {"observer_policy": {"num_updates": 5}} (YAML-typed)."""
+    import yaml
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        node, dot, name = key.partition(".")
+        if not eq or not dot or node not in NODES + ("bag_record",):
+            raise ValueError(f"--set {item!r}: expected NODE.PARAMETER=VALUE, NODE one of {', '.join(NODES)}")
+        out.setdefault(node, {})[name] = yaml.safe_load(value)
     return out
 
 
@@ -148,15 +165,35 @@ def plot_curves(w: Watcher, path: Path, title: str, grid: bool = True) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="HalfCheetah-v5", help="a Gymnasium MuJoCo id, or gridworld (seconds)")
-    ap.add_argument("--size", choices=sorted(MUJOCO_SIZES), default="demo", help="MuJoCo run size")
-    ap.add_argument("--learner", default="spi", help="grid-world learner: spi | svi | qlearning | random")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--params-file", default=str(DEFAULT_PARAMS),
+                    help="the run: a params file with learner, observer and observer_policy sections "
+                         "(lfl_nodes/config/: demo_halfcheetah.yaml, demo_tiny.yaml, gridworld_<learner>.yaml, "
+                         "mujoco_<env>.yaml)")  # fmt: skip
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NODE.PARAMETER=VALUE",
+        help="override one node parameter of the file, e.g. observer_policy.num_updates=5 (repeatable)",
+    )
+    ap.add_argument("--seed", type=int, default=None,
+                    help="the learner's seed (the observer policy's is seed + 1); default: the file's")  # fmt: skip
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
     ap.add_argument("--timeout", type=float, default=1200.0, help="give up after this many seconds")
     ap.add_argument("--record", default="", help="also record every lfl topic to this rosbag2 (MCAP) directory")
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    from lfl_nodes.nodes.params import ParamsFileError
+
+    try:
+        sets = parse_sets(args.set)
+        if args.seed is not None:
+            sets.setdefault("learner", {})["seed"] = args.seed
+            sets.setdefault("observer_policy", {})["seed"] = args.seed + 1
+        run = experiment(Path(args.params_file), sets)
+    except (ParamsFileError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     if (out / "observer").exists():
         print(f"error: {out / 'observer'} exists; choose a new --out (the observer would resume it)", file=sys.stderr)
@@ -166,50 +203,22 @@ def main(argv=None) -> int:
         return 2
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
-    rclpy.init()
+    rclpy.init(args=[])
     watcher = Watcher()
     procs: dict[str, subprocess.Popen] = {}
-    grid = args.env == "gridworld"
-    m = MUJOCO_SIZES[args.size]
-    published = m["learner_updates"] - m["publish_from"]
-    specs = {
-        "observer": ros_params(env_id=args.env, output_dir=str(out / "observer"))
-        + ([] if grid else ros_params(fit_every=published, window=published, **m["alg1"])),
-        # Watchers (this process, and the recorder) must match before progress is published:
-        # transient-local history did not always reach late joiners here.
-        "observer_policy": ros_params(env_id=args.env, wait_for_progress_subscribers=2 if args.record else 1)
-        + (
-            []
-            if grid
-            else ros_params(
-                num_updates=m["observer_updates"],
-                eval_every=5,
-                eval_episodes=m["eval_episodes"],
-                seed=args.seed + 1,
-                **m["ppo"],
-            )
-        ),
-        "learner": ros_params(
-            env_id=args.env,
-            learner=args.learner,
-            seed=args.seed,
-            wait_for_progress_subscribers=2 if args.record else 1,
-            wait_for_subscribers=2 if args.record else 1,
-        )
-        + (
-            []
-            if grid
-            else ros_params(
-                num_updates=m["learner_updates"],
-                anneal_updates=m["anneal_updates"],
-                publish_from=m["publish_from"],
-                eval_episodes=m["eval_episodes"],
-                **m["ppo"],
-            )
-        ),
+    grid = run["grid"]
+    watchers = 2 if args.record else 1
+    # Watchers (this process, and the recorder) must match before progress is published:
+    # transient-local history did not always reach late joiners here.
+    demo_params = {
+        "observer": {"output_dir": str(out / "observer")},
+        "observer_policy": {"wait_for_progress_subscribers": watchers},
+        "learner": {"wait_for_progress_subscribers": watchers, "wait_for_subscribers": watchers},
     }
+    specs = {n: ["--params-file", args.params_file] + ros_params(**{**sets.get(n, {}), **demo_params[n]})
+             for n in ("observer", "observer_policy", "learner")}  # fmt: skip
     if args.record:
-        specs = {"bag_record": ros_params(output=args.record), **specs}
+        specs = {"bag_record": ros_params(**{**sets.get("bag_record", {}), "output": args.record}), **specs}
     code = 0
     try:
         for name, params in specs.items():
@@ -219,8 +228,11 @@ def main(argv=None) -> int:
             )
             print(f"started {name:16s} pid {procs[name].pid:6d}  log {out / (name + '.log')}", flush=True)
         if not grid:
-            print(f"the learner trains policies 0..{m['publish_from'] - 1} unobserved (progress in its log), then "
-                  f"publishes {published}; the observer fits once all are in", flush=True)  # fmt: skip
+            obs = run["observed"]
+            print(f"{run['env']}: the learner trains policies 0..{obs[0] - 1} unobserved (progress in its log), "
+                  f"then publishes {len(obs)} ({obs[0]}..{obs[-1]}); the observer fits when its params file says "
+                  f"(fit_every), the observer policy trains {run['observer_updates']} updates on each model",
+                  flush=True)  # fmt: skip
         shown = set()
         while True:
             watcher.spin(0.2)
@@ -228,7 +240,7 @@ def main(argv=None) -> int:
                 p = watcher.learner[k]
                 print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
                 shown.add(k)
-            done = watcher.final_progress(0 if grid else m["observer_updates"])
+            done = watcher.final_progress(0 if grid else run["observer_updates"])
             learner_exited = procs["learner"].poll() is not None
             if learner_exited and procs["learner"].returncode != 0:
                 print(f"error: learner exited with {procs['learner'].returncode}, see its log", file=sys.stderr)
@@ -288,13 +300,13 @@ def main(argv=None) -> int:
         rclpy.try_shutdown()
         return code
 
-    final = watcher.final_progress(0 if grid else m["observer_updates"])
+    final = watcher.final_progress(0 if grid else run["observer_updates"])
     ks = sorted(watcher.learner)
     first, last = watcher.learner[ks[0]].return_mean, watcher.learner[ks[-1]].return_mean
     wall = time.monotonic() - t0
     results = {
-        "env": args.env,
-        "learner": args.learner if grid else "ppo",
+        "env": run["env"],
+        "learner": run["learner"],
         "learner_first": first,
         "learner_last": last,
         "observer": final.return_mean,
@@ -305,13 +317,13 @@ def main(argv=None) -> int:
         "reward_model_version": final.reward_model_version,
         "observed_policies": len(ks),
         "wall_seconds": wall,
-        "seed": args.seed,
-        "size": None if grid else args.size,
-        "config": None if grid else m,
+        "seed": run["sections"]["learner"].get("seed", 0),
+        "params_file": args.params_file,
+        "config": run["sections"],  # every node's parameters as run (file + --set)
         "commit": _commit(),
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    plot_curves(watcher, out / "curves.png", f"LfL on {args.env} ({args.learner if grid else 'PPO'} learner)", grid)
+    plot_curves(watcher, out / "curves.png", f"LfL on {run['env']} ({run['learner']} learner)", grid)
     rclpy.try_shutdown()
     rows = [("learner, first observed policy", first), ("learner, last observed policy", last),
             ("observer (LfL)", final.return_mean), ("behaviour cloning", final.bc_return_mean)]  # fmt: skip

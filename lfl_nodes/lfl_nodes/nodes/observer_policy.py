@@ -27,12 +27,12 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 
 from lfl_msgs.msg import ObserverProgress, RewardModel
-from lfl_nodes.core.algorithm1 import RewardFunction
 from lfl_nodes.core.checkpoint import CheckpointError
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.observer import SwappableReward
 from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+from lfl_nodes.core.reward_model import RewardFunction
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,

@@ -1,12 +1,16 @@
 """Table 3 harness (spec sec. 5): learner PPO -> recorded trajectories -> Algorithm 1 ->
 observer PPO on the recovered reward, with behaviour cloning of the last policy as baseline,
-all scored by true episodic return on one fixed set of evaluation seeds."""
+all scored by true episodic return on one fixed set of evaluation seeds.
+
+``experiment_from_params`` reads the experiment from the params file the three nodes run with
+(lfl_nodes/config/mujoco_<env>.yaml): the harness has no settings of its own."""
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -19,13 +23,6 @@ from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluat
 
 log = logging.getLogger("lfl.experiment")
 
-# Observed learner updates per environment (paper sec. 6.2).
-OBSERVED = {
-    "Reacher-v5": list(range(10, 21)),
-    "HalfCheetah-v5": list(range(30, 41)),
-    "Hopper-v5": list(range(10, 31, 5)),
-    "Ant-v5": list(range(10, 31, 5)),
-}
 PAPER_TABLE3 = {"Reacher-v5": "1.54 +- 0.11", "Hopper-v5": "-0.99 +- 0.78", "HalfCheetah-v5": "1.40 +- 0.25",
                 "Ant-v5": "1.53 +- 0.60"}  # fmt: skip
 
@@ -33,7 +30,7 @@ PAPER_TABLE3 = {"Reacher-v5": "1.54 +- 0.11", "Hopper-v5": "-0.99 +- 0.78", "Hal
 @dataclass
 class ExperimentConfig:
     learner: PPOConfig = field(default_factory=PPOConfig)
-    observed: list[int] = field(default_factory=lambda: OBSERVED["HalfCheetah-v5"])
+    observed: list[int] = field(default_factory=lambda: list(range(30, 41)))  # HalfCheetah's (paper sec. 6.2)
     algorithm1: Algorithm1Config = field(default_factory=Algorithm1Config)
     observer_updates: int = 30  # the observer's PPO updates on the recovered reward
     # The learner's planned run, which its lr / clip decay spans; it is stopped after the last
@@ -51,6 +48,9 @@ class ExperimentConfig:
     # from the observed pairs) and an observer on that reward from the real last policy: a reference
     # for what estimating both costs (not a bound: PPO on the reward is itself noisy).
     oracle: bool = False
+    # The observer's PPO as the observer_policy node runs it (from its params-file section); None =
+    # the learner's settings with observer_ppo applied, seed + 1.
+    observer: PPOConfig | None = None
 
 
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
@@ -102,8 +102,11 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
              f"BC {j_bc:.1f}")  # fmt: skip
 
-    oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
-                 **cfg.observer_ppo)  # fmt: skip
+    if cfg.observer is not None:
+        oc = replace(cfg.observer, num_updates=cfg.observer_updates, anneal_updates=0, **cfg.observer_ppo)
+    else:
+        oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
+                     **cfg.observer_ppo)  # fmt: skip
 
     def observe(reward_model, name):
         st = (reward_model.obs_mean, reward_model.obs_var, reward_model.obs_count)
@@ -176,3 +179,54 @@ def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: i
         with torch.no_grad():
             dists.append(actor.dist(torch.as_tensor(norm.normalize(obs, clip))))
     return float(torch.distributions.kl_divergence(*dists).sum(-1).mean())
+
+
+def experiment_from_params(path: str | Path, seed: int | None = None, overrides: dict | None = None,
+                           oracle: bool = False) -> ExperimentConfig:  # fmt: skip
+    """The experiment of a params file: the learner section's PPO and observed window (publish_from,
+    publish_every, num_updates, anneal_updates as the planned run), the observer section's
+    Algorithm 1 (neural_*), the observer_policy section's PPO. ``seed`` shifts the learner's, the
+    observer's and Algorithm 1's seeds by the same amount from the file's. ``overrides``:
+    {"section.key": value}, applied as if written in the file."""
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.nodes.learner import LearnerNodeConfig  # nodes import rclpy: only when asked
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+    from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+
+    names = lambda *classes, prefix="": {prefix + f.name for c in classes for f in fields(c)}  # noqa: E731
+    known = {"learner": names(PPOConfig, LearnerNodeConfig),
+             "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_"),
+             "observer_policy": names(PPOConfig, ObserverPolicyConfig)}  # fmt: skip
+    sections = {node: params_section(path, node, keys) for node, keys in known.items()}
+    for key, value in (overrides or {}).items():
+        node, _, name = key.partition(".")
+        if node not in known or name not in known[node]:
+            raise ParamsFileError(path, f"override {key!r}: no such parameter")
+        sections[node][name] = value
+
+    def build(cls, values: dict, prefix: str = ""):
+        kinds = {f.name: type(f.default) for f in fields(cls) if f.default is not MISSING}
+        kw = {n: typed(values[prefix + n], kinds[n], prefix + n) for n in kinds if prefix + n in values}
+        return cls(**kw)
+
+    learner, node = build(PPOConfig, sections["learner"]), build(LearnerNodeConfig, sections["learner"])
+    observer = build(PPOConfig, sections["observer_policy"])
+    alg1 = build(Algorithm1Config, sections["observer"], prefix="neural_")
+    if observer.env_id != learner.env_id:
+        raise ParamsFileError(
+            path, f"observer_policy env_id {observer.env_id!r} is not the learner's {learner.env_id!r}"
+        )
+    shift = 0 if seed is None else seed - learner.seed
+    observed = list(range(node.publish_from, learner.num_updates, node.publish_every))
+    return ExperimentConfig(
+        learner=replace(learner, seed=learner.seed + shift),
+        observed=observed,
+        algorithm1=replace(alg1, seed=alg1.seed + shift),
+        observer_updates=observer.num_updates,
+        learner_run_updates=learner.anneal_updates,
+        eval_episodes=node.eval_episodes,
+        eval_seed=node.eval_seed,
+        oracle=oracle,
+        observer=replace(observer, seed=observer.seed + shift),
+    )

@@ -1,0 +1,246 @@
+"""Steps 1 and 3 of Algorithm 1: Gaussian policies fitted to observed pairs by maximum likelihood
++ lambda * entropy. n members train at once as one batched network (each with its own weights);
+the drift model is one network pi(a | s, t) whose members are its values at the policies' times."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import torch
+from torch import nn
+
+from lfl_nodes.core.gaussian import gaussian_log_prob
+
+if TYPE_CHECKING:
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+
+
+class BatchedMLP(nn.Module):
+    """n independent tanh MLPs evaluated with one batched matmul per layer. x: (n, B, in)."""
+
+    def __init__(self, n: int, sizes: list[int], out_std: float = 1.0):
+        super().__init__()
+        self.W, self.b = nn.ParameterList(), nn.ParameterList()
+        for i, (fan_in, fan_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+            w = torch.empty(n, fan_out, fan_in)
+            for j in range(n):
+                nn.init.orthogonal_(w[j], out_std if i == len(sizes) - 2 else math.sqrt(2))
+            self.W.append(nn.Parameter(w.transpose(1, 2).contiguous()))
+            self.b.append(nn.Parameter(torch.zeros(n, 1, fan_out)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, (w, b) in enumerate(zip(self.W, self.b, strict=True)):
+            x = torch.baddbmm(b, x, w)
+            if i < len(self.W) - 1:
+                x = torch.tanh(x)
+        return x
+
+
+class BatchedGaussian(nn.Module):
+    """n Gaussian policies (tanh MLP mean, state-independent log std), as the PPO actor."""
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.mean = BatchedMLP(n, [obs_dim, hidden, hidden, act_dim], out_std=0.01)
+        self.log_std = nn.Parameter(torch.zeros(n, 1, act_dim))
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, self.mean(obs), self.log_std)
+
+    def entropy(self) -> torch.Tensor:
+        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).squeeze(-1)  # (n,)
+
+    def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu = self.mean(obs)
+        return mu, self.log_std.exp().expand_as(mu)
+
+    @classmethod
+    def from_actors(cls, states: list[dict[str, torch.Tensor]], names: list | None = None) -> BatchedGaussian:
+        """The inverse of member_state: one member per ``ppo.GaussianActor`` state dict, all of one shape
+        (``names`` label them in the error)."""
+        names = names if names is not None else list(range(len(states)))
+        shapes = [{k: tuple(v.shape) for k, v in sd.items()} for sd in states]
+        want = {"log_std", *(f"mean.{i}.{p}" for i in (0, 2, 4) for p in ("weight", "bias"))}
+        for name, shape in zip(names, shapes, strict=True):
+            if set(shape) != want or shape != shapes[0]:
+                raise ValueError(f"policy {name} is not a GaussianActor state dict of the shape of policy "
+                                 f"{names[0]}: {shape}")  # fmt: skip
+        W0 = states[0]["mean.0.weight"]
+        out = cls(len(states), W0.shape[1], states[0]["log_std"].shape[0], W0.shape[0])
+        with torch.no_grad():
+            for j, sd in enumerate(states):
+                for i in range(len(out.mean.W)):
+                    out.mean.W[i][j].copy_(sd[f"mean.{2 * i}.weight"].T)
+                    out.mean.b[i][j, 0].copy_(sd[f"mean.{2 * i}.bias"])
+                out.log_std[j, 0].copy_(sd["log_std"])
+        return out
+
+    def member_state(self, j: int) -> dict[str, torch.Tensor]:
+        """Member j as a ``ppo.GaussianActor`` state dict (nn.Linear stores weights (out, in))."""
+        out = {}
+        for i, (w, b) in enumerate(zip(self.mean.W, self.mean.b, strict=True)):
+            out[f"mean.{2 * i}.weight"] = w[j].detach().T.contiguous().clone()
+            out[f"mean.{2 * i}.bias"] = b[j, 0].detach().clone()
+        out["log_std"] = self.log_std[j, 0].detach().clone()
+        return out
+
+
+class DriftGaussian(BatchedGaussian):
+    """One Gaussian policy conditioned on the time t of its update (the last input column):
+    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope. The inherited entropy() is
+    the one at t = 0, which is the mean over the centred t_k (entropy is linear in ln std)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__(1, obs_dim + 1, act_dim, hidden)
+        self.log_std_slope = nn.Parameter(torch.zeros(1, 1, act_dim))
+
+    def _log_std(self, x: torch.Tensor) -> torch.Tensor:
+        return self.log_std + x[..., -1:] * self.log_std_slope
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, self.mean(obs), self._log_std(obs))
+
+    def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu = self.mean(obs)
+        return mu, self._log_std(obs).exp().expand_as(mu)
+
+    def member_state(self, j: int) -> dict[str, torch.Tensor]:
+        raise NotImplementedError("a drift model is no GaussianActor: export members(times).member_state(j)")
+
+    def members(self, times: list[float]) -> BatchedGaussian:
+        """The policies at ``times`` as independent members: t folds into the first layer's bias."""
+        n, (W0, b0) = len(times), (self.mean.W[0][0], self.mean.b[0][0])  # (d + 1, h), (1, h)
+        out = BatchedGaussian(n, W0.shape[0] - 1, self.log_std.shape[-1], W0.shape[1]).to(W0.device)
+        t = torch.tensor(times, dtype=torch.float32, device=W0.device).view(n, 1, 1)
+        with torch.no_grad():
+            out.mean.W[0].copy_(W0[:-1].expand(n, -1, -1))
+            out.mean.b[0].copy_(b0 + t * W0[-1])
+            for i in range(1, len(self.mean.W)):
+                out.mean.W[i].copy_(self.mean.W[i].expand(n, -1, -1))
+                out.mean.b[i].copy_(self.mean.b[i].expand(n, -1, -1))
+            out.log_std.copy_(self.log_std + t * self.log_std_slope)
+        return out
+
+
+class FitCancelled(Exception):
+    """Raised inside a fit when its ``should_stop`` says so (a node shutting down)."""
+
+
+StopCheck = Callable[[], bool] | None
+
+
+def _check(should_stop: StopCheck, step: int) -> None:
+    if should_stop is not None and step % 25 == 0 and should_stop():
+        raise FitCancelled("Algorithm 1 cancelled")
+
+
+def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) -> float:
+    """``steps`` full Adam steps on ``loss_fn()``; returns the last loss."""
+    opt = torch.optim.Adam(params, lr=lr)
+    loss = torch.zeros(())
+    for step in range(steps):
+        _check(should_stop, step)
+        loss = loss_fn()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return float(loss.detach())
+
+
+class Sampler:
+    """Row indices of one step: all rows when ``batch`` is 0 or covers them, else ``batch`` drawn
+    uniformly with replacement (randint, not a permutation of up to 1.4M rows per step). Drawn on
+    the CPU, so that every device sees the same batches."""
+
+    def __init__(self, rows: int, batch: int, seed: int, device: torch.device | None = None):
+        self.rows, self.batch, self.device = rows, batch, device
+        self.full = batch <= 0 or batch >= rows
+        self.gen = torch.Generator().manual_seed(seed + 1)
+
+    def __call__(self) -> torch.Tensor:
+        return torch.randint(self.rows, (self.batch,), generator=self.gen).to(self.device)
+
+
+def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: Algorithm1Config,
+                 should_stop: StopCheck = None, init: BatchedGaussian | None = None,
+                 held: torch.Tensor | None = None, model: BatchedGaussian | None = None, batch: int = 0
+                 ) -> BatchedGaussian:  # fmt: skip
+    """Step 1 (and 3): ML + entropy fit of one Gaussian per member. obs (n, B, d), act (n, B, a).
+    ``model``: the (untrained) network to fit instead of a new BatchedGaussian. ``batch``: rows per
+    member in one step (0 or >= B: all of them), drawn with replacement; the held-out checks see all.
+
+    A 64-64 network memorises 2048 noisy pairs within a few thousand full-batch steps (the fitted
+    std then collapses far below the learner's), so ``holdout`` of each batch is kept aside and
+    every member keeps the parameters of its best held-out likelihood.
+    """
+    n, B, d = obs.shape
+    dev = obs.device
+    pol = model if model is not None else BatchedGaussian(n, d, act.shape[-1], cfg.policy_hidden).to(dev)
+    if init is not None:  # every member starts from init's member 0
+        with torch.no_grad():
+            for p, q in zip(pol.parameters(), init.parameters(), strict=True):
+                p.copy_(q[:1].expand_as(p))
+    steps = cfg.policy_steps
+    g = torch.Generator().manual_seed(cfg.seed)
+    if held is None:
+        held = (torch.rand(n, B, generator=g) < cfg.holdout).float().to(dev)
+    held = held * mask
+    train_m = mask - held
+    denom, held_denom = train_m.sum(1).clamp(min=1), held.sum(1)
+    best = [p.detach().clone() for p in pol.parameters()]
+    best_nll = torch.full((n,), float("inf"), device=dev)
+    stale = 0
+    opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
+    sample = Sampler(B, batch, cfg.seed, dev)
+    for step in range(steps + 1):
+        _check(should_stop, step)
+        check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
+        lp = pol.log_prob(obs, act) if sample.full else None
+        if check:
+            with torch.no_grad():
+                lp_all = lp if lp is not None else pol.log_prob(obs, act)
+                assert lp_all.shape == mask.shape
+                nll = -(lp_all * held).sum(1) / held_denom.clamp(min=1)
+                better = (nll < best_nll) & (held_denom > 0)
+                best_nll = torch.where(better, nll, best_nll)
+                for keep, p in zip(best, pol.parameters(), strict=True):
+                    keep[better] = p.detach()[better]
+                stale = 0 if better.any() else stale + 1
+                if cfg.patience and stale >= cfg.patience:
+                    break
+        if step == steps:
+            break
+        if sample.full:
+            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+        else:
+            idx = sample()
+            m = train_m[:, idx]
+            lp = pol.log_prob(obs[:, idx], act[:, idx])
+            loss = -((lp * m).sum(1) / m.sum(1).clamp(min=1) + cfg.entropy_coef * pol.entropy()).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    if cfg.holdout > 0:
+        with torch.no_grad():
+            for keep, p in zip(best, pol.parameters(), strict=True):
+                p.copy_(torch.where(torch.isfinite(best_nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
+    return pol
+
+
+def member_slice_mean_std(pols: BatchedGaussian, obs: torch.Tensor, offset: int):
+    """Mean and std of members offset .. offset + n - 1 on blocks 0 .. n - 1 of obs (n, B, d):
+    block k is evaluated by pi_{k + offset}."""
+    n = obs.shape[0]
+    x = obs
+    for i, (w, b) in enumerate(zip(pols.mean.W, pols.mean.b, strict=True)):
+        x = torch.baddbmm(b[offset : offset + n], x, w[offset : offset + n])
+        if i < len(pols.mean.W) - 1:
+            x = torch.tanh(x)
+    return x, pols.log_std[offset : offset + n].exp().expand_as(x)
+
+
+def member_slice_log_prob(pols: BatchedGaussian, obs, act, offset: int) -> torch.Tensor:
+    mu, std = member_slice_mean_std(pols, obs, offset)
+    return gaussian_log_prob(act, mu, std.log())

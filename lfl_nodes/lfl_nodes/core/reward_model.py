@@ -1,0 +1,66 @@
+"""The reward model of Algorithm 1's steps 3-4, r(s, a) = ln pi_phi(a|s) [+ c(s)], what a fit
+returns, and the runtime reward function the observer's PPO calls."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.policy_fits import BatchedGaussian, BatchedMLP
+
+
+class RewardNet(nn.Module):
+    """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members."""
+
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, state_head: int = 0,
+                 density: BatchedGaussian | None = None):  # fmt: skip
+        super().__init__()
+        self.density = density if density is not None else BatchedGaussian(n, obs_dim, act_dim, hidden)
+        self.state = BatchedMLP(n, [obs_dim, state_head, 1], out_std=0.0) if state_head else None
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        r = self.density.log_prob(obs, act)
+        return r if self.state is None else r + self.state(obs)[..., 0]
+
+
+@dataclass
+class RewardModelResult:
+    reward_state: dict[str, torch.Tensor]  # a RewardNet(1, ...) state dict
+    architecture: dict
+    cloned_policy: dict[str, torch.Tensor]  # ppo.GaussianActor state dict of the fitted pi_{K+1}
+    obs_mean: np.ndarray  # normalisation of the reward model and the cloned policy (pi_{K+1}'s)
+    obs_var: np.ndarray
+    obs_count: float
+    policy_indices: list[int]
+    losses: dict[str, float]
+    seconds: dict[str, float] = field(default_factory=dict)
+    # Mean of rho_k over D_k's successor states (terminal ones included), per improvement: what the
+    # fitted policies say consecutive policies differ by (a regression output with one_sample).
+    kl_per_update: list[float] = field(default_factory=list)
+
+
+class RewardFunction:
+    """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out."""
+
+    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, obs_mean, obs_var, obs_count=1.0):
+        a = architecture
+        if a.get("kind") != "gaussian_log_density":
+            raise ValueError(f"unsupported reward architecture {a.get('kind')!r}")
+        self.net = RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
+        self.net.load_state_dict(reward_state)
+        self.norm = RunningMeanStd(a["obs_dim"])
+        self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
+        self.clip = a["clip_obs"]
+        # Living a step earns r - r_abs, and termination 0, which is the same objective as an absorbing
+        # state paying r_abs forever: sum_{t<T} g^t r_t + g^T r_abs / (1 - g) = sum_{t<T} g^t (r_t - r_abs) + const.
+        self.absorbing = float(a.get("absorbing_reward", 0.0))
+
+    def __call__(self, obs: np.ndarray, act: np.ndarray, next_obs: np.ndarray | None = None) -> np.ndarray:
+        with torch.no_grad():
+            x = torch.as_tensor(self.norm.normalize(obs, self.clip))[None]
+            r = self.net(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
+        return r - self.absorbing if self.absorbing else r
