@@ -12,12 +12,12 @@ from lfl_nodes.core.algorithm1 import (
     DriftGaussian,
     FitCancelled,
     RewardFunction,
-    _states_and_successors,
     fit_policies,
     fit_reward,
 )
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
+from lfl_nodes.core.shaping import _states_and_successors
 from lfl_nodes.core.trajectory import Trajectory
 
 SMALL = dict(num_envs=4, num_steps=512, num_minibatches=8, update_epochs=10)
@@ -470,3 +470,23 @@ def test_minibatches_are_the_full_batch_when_they_cover_the_data_and_still_recov
     assert _reward_corr(mini, m, c) > 0.98
     with pytest.raises(ValueError, match="batch_pairs"):
         Algorithm1Config(batch_pairs=-1)
+
+
+def test_algorithm1_device_is_validated_and_a_cuda_fit_matches_the_cpu_one():
+    with pytest.raises(ValueError, match="device must be auto, cpu or cuda"):
+        Algorithm1Config(device="tpu")
+    trajs, m, c = quadratic_bandit(0)
+    cfg = Algorithm1Config(gamma=0.0, policy_steps=200, reward_init_steps=200, consistency_steps=100, seed=0)
+    cpu = fit_reward(trajs, cfg)
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="no CUDA device"):
+            Algorithm1Config(device="cuda")
+        auto = fit_reward(trajs, replace(cfg, device="auto"))  # auto is the cpu here: the same bits
+        assert all(torch.equal(cpu.reward_state[k], auto.reward_state[k]) for k in cpu.reward_state)
+        return
+    gpu = fit_reward(trajs, replace(cfg, device="cuda"))  # same draws, other kernels: close, not equal
+    assert all(v.device.type == "cpu" for v in gpu.reward_state.values())
+    s = np.random.default_rng(0).uniform(-1, 1, (500, 2)).astype(np.float32)
+    a = np.random.default_rng(1).uniform(-1.5, 1.5, (500, 1)).astype(np.float32)
+    r_cpu, r_gpu = (RewardFunction(x.reward_state, x.architecture, x.obs_mean, x.obs_var)(s, a) for x in (cpu, gpu))
+    assert np.corrcoef(r_cpu, r_gpu)[0, 1] > 0.999 and _reward_corr(gpu, m, c) > 0.95

@@ -131,7 +131,7 @@ class FitCancelled(Exception):
 StopCheck = Callable[[], bool] | None
 
 
-def _check(should_stop: StopCheck, step: int) -> None:
+def check_stop(should_stop: StopCheck, step: int) -> None:
     if should_stop is not None and step % 25 == 0 and should_stop():
         raise FitCancelled("Algorithm 1 cancelled")
 
@@ -141,7 +141,7 @@ def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = No
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
     for step in range(steps):
-        _check(should_stop, step)
+        check_stop(should_stop, step)
         loss = loss_fn()
         opt.zero_grad()
         loss.backward()
@@ -195,7 +195,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     sample = Sampler(B, batch, cfg.seed, dev)
     for step in range(steps + 1):
-        _check(should_stop, step)
+        check_stop(should_stop, step)
         check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
         lp = pol.log_prob(obs, act) if sample.full else None
         if check:

@@ -1,0 +1,74 @@
+"""Step 4 of Algorithm 1, consistency: fit r_phi and one shaping network f_psi_k per improvement
+so that r_phi(s, a) + f_k(s) - gamma f_k(s') matches each improvement's target on D_k."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from lfl_nodes.core.policy_fits import BatchedMLP, Sampler, StopCheck, fit_loop
+from lfl_nodes.core.reward_model import RewardNet
+
+if TYPE_CHECKING:
+    from lfl_nodes.core.algorithm1 import Algorithm1Config, Observed
+
+
+def fit_consistency(obs: Observed, s_last: torch.Tensor, target: torch.Tensor, reward: RewardNet,
+                       cfg: Algorithm1Config, should_stop: StopCheck) -> float:  # fmt: skip
+    """Fit r_phi and one shaping network per improvement to the targets; returns the final loss.
+    All states on the last policy's normalisation (the reward model's)."""
+    K, d, a_dim = obs.K, s_last.shape[-1], obs.acts.shape[-1]
+    last = obs.norms[-1]
+    # f_k(s') needs no pass of its own where s' is the next row's s (all but the episode ends).
+    s_both, s2_index = _states_and_successors(
+        [last.normalize(t.observations, obs.clip) for t in obs.trajectories[:K]],
+        [last.normalize(t.next_observations, obs.clip) for t in obs.trajectories[:K]],
+        rows=s_last.shape[1],
+    )
+    s_both, s2_index = s_both.to(obs.device), s2_index.to(obs.device)
+    shaping = BatchedMLP(K, [d, cfg.shaping_hidden, 1]).to(obs.device)
+    acts_K, mk, live = obs.acts[:K], obs.mask[:K], obs.live
+    denom = mk.sum(1)
+    B = s_last.shape[1]
+    sample = Sampler(B, cfg.batch_pairs, cfg.seed + 2, obs.device)
+    s2_states = None if sample.full else s_both.gather(1, s2_index[..., None].expand(-1, -1, d))  # (K, B, d)
+
+    def consistency():
+        if sample.full:
+            r = reward(s_last.reshape(1, -1, d), acts_K.reshape(1, -1, a_dim)).reshape(K, -1)
+            f = shaping(s_both)[..., 0]
+            f_s, f_s2 = f[:, :B], f.gather(1, s2_index)
+            resid = target - r - f_s + cfg.gamma * live * f_s2
+            assert resid.shape == mk.shape, resid.shape
+            return ((resid**2 * mk).sum(1) / denom).sum()
+        i = sample()
+        s, m = s_last[:, i], mk[:, i]
+        r = reward(s.reshape(1, -1, d), acts_K[:, i].reshape(1, -1, a_dim)).reshape(K, -1)
+        resid = target[:, i] - r - shaping(s)[..., 0] + cfg.gamma * live[:, i] * shaping(s2_states[:, i])[..., 0]
+        return ((resid**2 * m).sum(1) / m.sum(1).clamp(min=1)).sum()
+
+    params = list(reward.parameters()) + list(shaping.parameters())
+    return fit_loop(params, consistency, cfg.consistency_steps, cfg.learning_rate, should_stop)
+
+
+def _states_and_successors(obs: list[np.ndarray], next_obs: list[np.ndarray], rows: int = 0
+                           ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+    """(K, B + E, d) states: each trajectory's s, padded to B = max(B_k, rows), then the E
+    successors s' that are not the next row's s; and the (K, B) index of every s' in it."""
+    B = max(rows, *(o.shape[0] for o in obs))
+    extra = []
+    index = np.zeros((len(obs), B), np.int64)
+    for k, (o, o2) in enumerate(zip(obs, next_obs, strict=True)):
+        n = o.shape[0]
+        reuse = np.zeros(n, bool)
+        reuse[:-1] = (o2[:-1] == o[1:]).all(axis=1)
+        index[k, :n] = np.where(reuse, np.arange(1, n + 1), 0)
+        extra.append(o2[~reuse])
+        index[k, np.flatnonzero(~reuse)] = B + np.arange(int((~reuse).sum()))
+    E = max(e.shape[0] for e in extra)
+    out = np.zeros((len(obs), B + E, obs[0].shape[1]), np.float32)
+    for k, (o, e) in enumerate(zip(obs, extra, strict=True)):
+        out[k, : o.shape[0]], out[k, B : B + e.shape[0]] = o, e
+    return torch.as_tensor(out), torch.as_tensor(index)
