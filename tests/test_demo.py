@@ -60,6 +60,13 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert KEYS <= set(results) and results["env"] == "InvertedPendulum-v5" and results["learner"] == "ppo"
     assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
     assert (out / "curves.png").exists() and list((out / "observer" / "checkpoints").glob("reward_v0001*"))
+    # The run says what it was (config, seed, commit), echoes its progress and leaves its metrics.
+    assert results["config"]["observer_policy"]["num_updates"] == 2 and results["seed"] == 0 and results["commit"]
+    log = processes.log(p)
+    assert "[observer] Algorithm 1 on 2 policies: consistency done in" in log
+    assert "[observer_policy] observer update 2/2: true return" in log
+    names = sorted(f.name for f in (out / "metrics").glob("*.csv"))
+    assert names[0] == "algorithm1.csv" and names[1].startswith("learner_") and names[2] == "observer_policy.csv"
 
 
 def test_demo_ctrl_c_stops_every_node(processes, tmp_path):

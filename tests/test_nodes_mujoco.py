@@ -21,9 +21,9 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     observer = ros2_run(processes, "observer", f"env_id:={ENV}", f"output_dir:={tmp_path / 'obs'}", *tiny_alg1)
     policy = ros2_run(processes, "observer_policy", f"env_id:={ENV}", "num_envs:=2", "num_steps:=128",
                       "num_minibatches:=2", "num_updates:=2", "eval_every:=1", "eval_episodes:=2",
-                      "exit_when_done:=true")  # fmt: skip
+                      "exit_when_done:=true", f"metrics_dir:={tmp_path / 'metrics'}")  # fmt: skip
     learner = ros2_run(processes, "learner", f"env_id:={ENV}", "num_envs:=2", "num_steps:=256", "num_minibatches:=2",
-                       "num_updates:=3")  # fmt: skip
+                       "num_updates:=3", f"metrics_dir:={tmp_path / 'metrics'}")  # fmt: skip
     assert processes.wait(learner, timeout=240) == 0, processes.log(learner)
     assert processes.wait(policy, timeout=240) == 0, processes.log(policy) + processes.log(observer)
     observer.send_signal(signal.SIGINT)
@@ -32,8 +32,19 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     assert "policy 2 (3/3)" in lg and "done: 3 policies published" in lg
     assert "policy 2 complete (256 steps)" in ob and "reward model v1" in ob and "dropped" not in ob
     assert "training PPO on reward model v" in po
-    assert "observer update 1: true return" in po and "observer update 2: true return" in po
+    assert "observer update 1/2: true return" in po and "observer update 2/2: true return" in po
     assert list((tmp_path / "obs" / "checkpoints").glob("reward_v*_policy.safetensors"))
+    # Metrics left behind, one row per update: PPO losses, timings, both scores.
+    import csv
+
+    (learner_csv,) = (tmp_path / "metrics").glob("learner_*.csv")
+    rows = list(csv.DictReader(learner_csv.open()))
+    assert [r["policy"] for r in rows] == ["0", "1", "2"] and all(float(r["loss_approx_kl"]) >= 0 for r in rows)
+    assert float(rows[0]["seconds_env"]) > 0 and all(r["published"] == "1" and r["score"] for r in rows)
+    rows = list(csv.DictReader((tmp_path / "metrics" / "observer_policy.csv").open()))
+    assert [r["update"] for r in rows] == ["1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
+    fits = list(csv.DictReader((tmp_path / "obs" / "metrics" / "algorithm1.csv").open()))
+    assert fits and float(fits[0]["seconds_consistency"]) > 0 and fits[0]["policies"] == "1..2"
 
 
 def test_learner_publishes_every_nth_policy_and_a_fit_is_cancelled_on_close(graph, tmp_path):

@@ -24,6 +24,7 @@ core.reward_model.RewardNet.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,7 +54,7 @@ class Algorithm1Config:
     """Neural Algorithm 1 settings; defaults are the paper's (sec. 6.2)."""
 
     alpha_m: float = 0.7  # the observer's model temperature
-    gamma: float = 0.99
+    gamma: float = 0.99  # discount of the soft MDP the learner is modelled in
     learning_rate: float = 1e-3  # Adam, full batches
     entropy_coef: float = 0.01  # lambda of the policy fits
     policy_steps: int = 1000  # the paper's text (its code: 3000)
@@ -70,7 +71,7 @@ class Algorithm1Config:
     patience: int = 10  # stop a fit after this many checks without a better held-out likelihood (0 = never)
     kl_target: str = "closed_form"  # closed_form | one_sample
     kl_steps: int = 100  # one_sample regression steps
-    reward_init_steps: int = 3000
+    reward_init_steps: int = 3000  # steps of the clone / reward-initialisation fit (step 3)
     # Trajectories pooled for pi_phi (the reward initialisation and the cloned policy): the last
     # clone_window ones, 0 = all K + 1. The paper fits D_K alone (1); on HalfCheetah 2048 noisy pairs
     # give a clone far below the learner (38 vs 386 true return at paper size), and pooling the 11
@@ -80,7 +81,7 @@ class Algorithm1Config:
     # (held-out early stopping as everywhere): the pooled fit is a prior centred on the window's
     # average policy, and a learner that is still improving is ahead of that average.
     clone_pool_init: bool = False
-    consistency_steps: int = 1000
+    consistency_steps: int = 1000  # Adam steps of the consistency fit (step 4)
     policy_hidden: int = 64  # like the PPO actor
     shaping_hidden: int = 128  # one tanh layer, for psi and rho
     # Hidden units of a state term c(s) added to r = ln pi_phi(a|s) (0 = the paper's pure
@@ -93,8 +94,8 @@ class Algorithm1Config:
     # so a negative level makes falling the best plan. With q in [0, 1], the absorbing state's
     # reward is the q-quantile of r over the observed pairs (DAC-style absorbing state; -1 = off).
     absorbing_quantile: float = -1.0
-    clip_obs: float = 10.0
-    seed: int = 0
+    clip_obs: float = 10.0  # normalised observations are clipped to +-clip_obs
+    seed: int = 0  # seeds the networks, held-out draws and batches
     # Pairs per observed policy in one Adam step (0 = every pair). The paper: full batches of 2048.
     # Data beyond it is sampled (with replacement) each step, so a fit's time stops growing with the
     # pairs per policy (all 32 of the learner's envs: 65,536); at or above the data size, the full
@@ -107,6 +108,17 @@ class Algorithm1Config:
 
     def __post_init__(self):
         resolve_device(self.device)  # validates the name (and that cuda exists if asked for)
+        if not self.alpha_m > 0 or not 0 <= self.gamma < 1:
+            raise ValueError(f"alpha_m must be > 0 and gamma in [0, 1), got {self.alpha_m}, {self.gamma}")
+        if not 0 <= self.holdout < 1 or self.learning_rate <= 0:
+            raise ValueError(
+                f"holdout must be in [0, 1) and learning_rate > 0, got {self.holdout}, {self.learning_rate}"
+            )
+        for name in ("policy_steps", "kl_steps", "reward_init_steps", "consistency_steps", "patience", "state_head"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.eval_every < 1 or self.policy_hidden < 1 or self.shaping_hidden < 1 or self.clip_obs <= 0:
+            raise ValueError("eval_every, policy_hidden and shaping_hidden must be >= 1 and clip_obs > 0")
         if self.batch_pairs < 0:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
@@ -178,14 +190,16 @@ def _observe(trajectories: list[Trajectory], cfg: Algorithm1Config, device: torc
 
 
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
-               policies: dict[int, dict[str, torch.Tensor]] | None = None) -> RewardModelResult:  # fmt: skip
+               policies: dict[int, dict[str, torch.Tensor]] | None = None,
+               progress: Callable[[str, float], None] | None = None) -> RewardModelResult:  # fmt: skip
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
     ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
     fits (not the short one-sample KL regression); True raises FitCancelled.
     ``policies``: the learner's real policies (``ppo.GaussianActor`` state dicts by policy index, one
     per trajectory) in place of step 1's fits, and the last of them as pi_phi: a reference that says
     what estimating both from one trajectory per policy costs. No observer has them. They must have
-    run on observations clipped at ``cfg.clip_obs``, as the trajectories' statistics are applied here."""
+    run on observations clipped at ``cfg.clip_obs``, as the trajectories' statistics are applied here.
+    ``progress(phase, seconds)`` is called as each of the four phases ends."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -196,23 +210,31 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         raise ValueError("discrete trajectories: use algorithm1_tabular")
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
-    seconds = {}
+    seconds: dict[str, float] = {}
+
+    def phase_done(name: str, t0: float) -> None:
+        seconds[name] = time.perf_counter() - t0
+        if progress is not None:
+            progress(name, seconds[name])
+
     t0 = time.perf_counter()
     obs = _observe(trajectories, cfg, device)
-    pols, hidden, from_step1 = _step1_policies(obs, cfg, should_stop, policies)
-    seconds["policies"] = time.perf_counter() - t0
+    pols, hidden, from_step1, info = _step1_policies(obs, cfg, should_stop, policies)
+    fit_losses = {f"policies_{k}": v for k, v in info.items()}
+    phase_done("policies", t0)
     t0 = time.perf_counter()
     target, rho_next = improvement_targets(obs, pols, cfg)
-    seconds["divergences"] = time.perf_counter() - t0
+    phase_done("divergences", t0)
     t0 = time.perf_counter()
     density = pols_member(pols, obs.K, hidden) if from_step1 else _step3_clone(obs, cfg, hidden, should_stop)
+    fit_losses.update({f"clone_{k}": v for k, v in getattr(density, "fit_info", {}).items()})
     reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
-    seconds["reward_init"] = time.perf_counter() - t0
+    phase_done("reward_init", t0)
     t0 = time.perf_counter()
     s_last = obs.normalized("observations", lambda k: obs.norms[-1], last=obs.K)
     final = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
-    seconds["consistency"] = time.perf_counter() - t0
+    phase_done("consistency", t0)
     K, mk = obs.K, obs.mask[: obs.K]
     absorbing = 0.0
     if cfg.absorbing_quantile >= 0:
@@ -232,7 +254,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         obs_var=last.var.copy(),
         obs_count=float(last.count),
         policy_indices=[int(t.policy_index) for t in trajectories],
-        losses={"consistency": final / K},
+        losses={"consistency": final / K, **fit_losses},
         seconds=seconds,
         kl_per_update=((rho_next * mk).sum(1) / mk.sum(1)).tolist(),
     )
@@ -247,7 +269,8 @@ def pols_member(pols: BatchedGaussian, j: int, hidden: int) -> BatchedGaussian:
 
 
 def _step1_policies(obs: Observed, cfg: Algorithm1Config, should_stop: StopCheck, policies) -> tuple:
-    """(pi_0 .. pi_K as one batched network, hidden units, whether its pi_K is also pi_phi)."""
+    """(pi_0 .. pi_K as one batched network, hidden units, whether its pi_K is also pi_phi, what the
+    fit reached: held-out NLL and steps)."""
     K, dev = obs.K, obs.device
     d, a_dim = obs.own_obs.shape[-1], obs.acts.shape[-1]
     if policies is not None:
@@ -259,7 +282,7 @@ def _step1_policies(obs: Observed, cfg: Algorithm1Config, should_stop: StopCheck
         if (pols.mean.W[0].shape[1], pols.log_std.shape[-1]) != (d, a_dim):
             raise ValueError(f"policies are for obs_dim {pols.mean.W[0].shape[1]}, act_dim {pols.log_std.shape[-1]}; "
                              f"the trajectories have {d}, {a_dim}")  # fmt: skip
-        return pols.to(dev), pols.mean.W[0].shape[2], True
+        return pols.to(dev), pols.mean.W[0].shape[2], True, {}
     if cfg.policy_model == "drift":
         times = [k / K - 0.5 for k in range(K + 1)]
         t_col = torch.tensor(times, device=dev).view(-1, 1, 1).expand(-1, obs.own_obs.shape[1], 1)
@@ -267,9 +290,9 @@ def _step1_policies(obs: Observed, cfg: Algorithm1Config, should_stop: StopCheck
         drift = DriftGaussian(d, a_dim, cfg.policy_hidden).to(dev)
         fit_policies(x, obs.acts.reshape(1, -1, a_dim), obs.mask.reshape(1, -1), cfg, should_stop, model=drift,
                      batch=cfg.batch_pairs * (K + 1))  # fmt: skip
-        return drift.members(times), cfg.policy_hidden, True
+        return drift.members(times), cfg.policy_hidden, True, drift.fit_info
     pols = fit_policies(obs.own_obs, obs.acts, obs.mask, cfg, should_stop, batch=cfg.batch_pairs)
-    return pols, cfg.policy_hidden, False
+    return pols, cfg.policy_hidden, False, pols.fit_info
 
 
 def _step3_clone(obs: Observed, cfg: Algorithm1Config, hidden: int, should_stop: StopCheck) -> BatchedGaussian:

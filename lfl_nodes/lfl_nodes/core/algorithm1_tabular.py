@@ -41,12 +41,21 @@ class TabularAlgorithm1Config:
     """Observer settings for the tabular Algorithm 1 (defaults: the paper's grid-world setting)."""
 
     alpha_m: float = 0.7  # the observer's model temperature (whatever the learner uses)
-    gamma: float = 0.96
+    gamma: float = 0.96  # discount of the grid world's soft MDP
     policy_prior: float = 0.1  # Dirichlet pseudo-count c of the policy MAP estimate
     reward_ridge: float = 1e-3  # pull of r towards alpha_m ln pi_{K+1} (decides unseen pairs)
     potential_ridge: float = 1e-6  # keeps the potentials unique (the shaping is a null space)
     reward_form: str = "state_action"  # state_action | state
     weighting: str = "state"  # state | samples (see fit_reward)
+
+    def __post_init__(self):
+        if not self.alpha_m > 0 or not 0 <= self.gamma < 1:
+            raise ValueError(f"alpha_m must be > 0 and gamma in [0, 1), got {self.alpha_m}, {self.gamma}")
+        if self.policy_prior < 0 or self.reward_ridge < 0 or self.potential_ridge < 0:
+            raise ValueError("policy_prior, reward_ridge and potential_ridge must be >= 0")
+        if self.reward_form not in ("state_action", "state") or self.weighting not in ("state", "samples"):
+            raise ValueError(f"reward_form must be state_action | state and weighting state | samples, got "
+                             f"{self.reward_form!r}, {self.weighting!r}")  # fmt: skip
 
 
 @dataclass

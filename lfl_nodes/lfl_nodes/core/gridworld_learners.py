@@ -61,7 +61,7 @@ class GridLearnerConfig:
     svi_step: float = 0.25  # svi: eta in Q <- Q + eta (T Q - Q); 1 = plain soft value iteration
     svi_model: str = "experience"  # svi: experience (estimated from own transitions) | true
     random_points: int = 15  # random: interpolation points between uniform and optimal
-    seed: int = 0
+    seed: int = 0  # seeds the sampled trajectories and qlearning
 
     def k(self) -> int:
         if self.learner not in LEARNERS:

@@ -226,6 +226,10 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
         with torch.no_grad():
             for keep, p in zip(best, pol.parameters(), strict=True):
                 p.copy_(torch.where(torch.isfinite(best_nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
+    finite = best_nll[torch.isfinite(best_nll)]
+    # What the fit reached, for metrics: the best held-out negative log-likelihood per pair (mean
+    # over members) and the steps taken before early stopping.
+    pol.fit_info = {"steps": float(step), **({"holdout_nll": float(finite.mean())} if finite.numel() else {})}
     return pol
 
 

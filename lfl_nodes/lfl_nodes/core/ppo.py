@@ -36,39 +36,39 @@ from lfl_nodes.core.vector_env import ParallelVectorEnv, auto_workers, make_envs
 class PPOConfig:
     """PPO settings; defaults are the paper's (sec. 6.2, OpenAI baselines' MuJoCo PPO)."""
 
-    env_id: str = "HalfCheetah-v5"
+    env_id: str = "HalfCheetah-v5"  # a Gymnasium MuJoCo id
     num_envs: int = 32  # parallel environments
     num_steps: int = 2048  # steps per env per update (32 x 2048 = 65,536 samples)
     num_updates: int = 40  # policy updates (the learner's run length)
-    update_epochs: int = 10
-    num_minibatches: int = 32
+    update_epochs: int = 10  # passes over the rollout per update
+    num_minibatches: int = 32  # minibatches per epoch (65,536 / 32 = 2048 rows)
     learning_rate: float = 3e-4  # Adam, decayed linearly towards 0 over anneal_updates when anneal is on
     clip_coef: float = 0.2  # decayed linearly with the learning rate when anneal is on
-    anneal: bool = True
+    anneal: bool = True  # linear lr (and clip) decay
     # Updates the linear decay spans (0 = num_updates). A learner watched for only part of its run
     # keeps the schedule of its whole run: the authors' learner decays over 5M env steps (76 updates
     # of 65,536) and is observed at updates 30..40, half-way down; decaying to 0 at the last
     # observed update leaves consecutive observed policies nearly identical (KL 2-3e-4 per update on HalfCheetah).
     anneal_updates: int = 0
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    vf_coef: float = 0.5
-    ent_coef: float = 0.0
+    gamma: float = 0.99  # discount
+    gae_lambda: float = 0.95  # GAE lambda
+    vf_coef: float = 0.5  # value-loss weight
+    ent_coef: float = 0.0  # entropy bonus weight
     # Temperature of the soft (entropy-regularised) objective: PPO learns from r - soft_alpha ln pi(a|s),
     # the objective the recovered reward is defined under (spec sec. 2). 0 = the paper's PPO. On tasks
     # that terminate, the term is also a per-step bonus for staying alive (it is not in the absorbing
     # state's reward).
     soft_alpha: float = 0.0
     learn_std: bool = True  # False freezes ln std at its initial (e.g. the cloned) value
-    max_grad_norm: float = 0.5
+    max_grad_norm: float = 0.5  # gradient-norm clip
     hidden: int = 64  # two tanh layers, actor and critic
     norm_obs: bool = True  # running observation normalisation
-    clip_obs: float = 10.0
+    clip_obs: float = 10.0  # normalised observations are clipped to +-clip_obs
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
     # The envs whose steps are recorded for publishing: "all", or indices such as "0,3,5"
     # ("" = record_env alone). All 32 give the observer 32x the pairs per policy.
     publish_envs: str = ""
-    seed: int = 0
+    seed: int = 0  # seeds torch, the envs and the sampling
     torch_threads: int = 0  # 0 = torch's default
     # Processes that step the envs (0 = one per core, at least 4 envs each; 1 = in this process).
     # Results do not depend on it.
@@ -82,6 +82,12 @@ class PPOConfig:
             raise ValueError(f"soft_alpha must be >= 0, got {self.soft_alpha}")
         if self.env_workers < 0:
             raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
+        a, n = self.anneal_updates, self.num_updates
+        if a < 0 or 0 < a < n:
+            raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
+        for name in ("num_envs", "num_steps", "num_updates", "update_epochs", "num_minibatches", "hidden"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         resolve_device(self.device)  # validates the name
         recorded_envs(self)  # validates publish_envs
 

@@ -3,6 +3,9 @@ node and the offline (bag) observer, so both produce the same bytes from the sam
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import asdict
+
 from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck
 from lfl_nodes.core.algorithm1 import fit_reward as fit_neural
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, model_tensors
@@ -18,20 +21,25 @@ def fit_reward_model(
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
     should_stop: StopCheck = None,
+    progress: Callable[[str, float], None] | None = None,
 ) -> tuple[RewardHeader, bytes, bytes]:
     """(header without version, reward safetensors bytes, cloned-policy safetensors bytes).
-    Discrete trajectories use the tabular Algorithm 1, continuous ones the neural one."""
+    Discrete trajectories use the tabular Algorithm 1, continuous ones the neural one; the header's
+    architecture records the settings that produced the model (``algorithm1``). ``progress``:
+    see algorithm1.fit_reward (neural only)."""
     if trajectories and trajectories[0].num_states > 0:
         cfg = tabular or TabularAlgorithm1Config()
         model = fit_tabular(trajectories, cfg)
         reward, arch, policy, policy_arch, losses = model_tensors(model, cfg)
+        arch = {**arch, "algorithm1": asdict(cfg)}
         header = RewardHeader(run_id=run_id, env_id=env_id, version=0, policy_indices=model.policy_indices,
                               architecture=arch, losses=losses, policy_architecture=policy_arch)  # fmt: skip
         return header, encode_tensors(reward), encode_tensors(policy)
     cfg = neural or Algorithm1Config()
-    m = fit_neural(trajectories, cfg, should_stop)
+    m = fit_neural(trajectories, cfg, should_stop, progress=progress)
     header = RewardHeader(
-        run_id=run_id, env_id=env_id, version=0, policy_indices=m.policy_indices, architecture=m.architecture,
+        run_id=run_id, env_id=env_id, version=0, policy_indices=m.policy_indices,
+        architecture={**m.architecture, "algorithm1": asdict(cfg)},
         losses=m.losses, obs_mean=m.obs_mean.tolist(), obs_var=m.obs_var.tolist(), obs_count=m.obs_count,
         policy_architecture={"kind": "gaussian_actor", "obs_dim": m.architecture["obs_dim"],
                              "act_dim": m.architecture["act_dim"], "hidden": m.architecture["hidden"]},

@@ -12,6 +12,7 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
+from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, read_bag
@@ -59,10 +60,15 @@ def offline_observer(
 
 
 def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> None:
+    """One flag per field, spelt like the ROS parameter with dashes (neural_policy_steps:
+    --neural-policy-steps), its help the field's comment."""
+    helps = field_help(cls)
+    group = ap.add_argument_group(f"{cls.__name__} (the observer's {prefix or ''}* parameters)")
     for f in dataclasses.fields(cls):
         default = f.default
         kind = type(default) if not isinstance(default, bool) else (lambda s: s.lower() in ("1", "true", "yes"))
-        ap.add_argument(f"--{prefix}{f.name.replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind, default=default)
+        group.add_argument(f"--{(prefix + f.name).replace('_', '-')}", dest=f"{prefix}{f.name}", type=kind,
+                           default=default, help=f"{helps.get(f.name, '')} (default: %(default)s)")  # fmt: skip
 
 
 # Observer node parameters that mean nothing offline (DDS timing, the live node's own output):

@@ -145,13 +145,13 @@ def record_main(args=None):
 # ---- replay ---------------------------------------------------------------------------------
 @dataclass
 class ReplayConfig:
-    bag: str = ""
+    bag: str = ""  # the bag directory to replay (required)
     rate: float = 0.0  # 0 = as fast as the subscribers take it; 1.0 = recorded timing
     start_policy: int = 0  # replay TrajectoryChunks from this policy index ...
     stop_policy: int = -1  # ... up to and including this one (-1 = to the end)
     wait_for_subscribers: int = 1  # trajectory subscribers to wait for before starting
     topics: str = ""  # comma-separated lfl topics to replay ("" = all of them)
-    exit_when_done: bool = True
+    exit_when_done: bool = True  # stop the node after the last message
 
 
 class BagReplay(Node):

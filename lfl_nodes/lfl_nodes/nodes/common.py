@@ -11,10 +11,14 @@ import sys
 import threading
 
 import rclpy
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from lfl_nodes.core.config_help import field_help
 
 TRAJECTORY_TOPIC = "lfl/trajectory"
 LEARNER_PROGRESS_TOPIC = "lfl/learner_progress"
@@ -44,19 +48,55 @@ def declare_config(node: Node, config_cls, overrides: dict | None = None, prefix
     """Declare one ROS parameter per dataclass field (same name, same default) and return the
     dataclass filled from the parameters, so ``-p key:=value`` and ``--params-file`` map 1:1.
     A field already declared by another config of the node (env_id, seed) shares its parameter;
-    ``prefix`` keeps two configs with clashing meanings apart (neural_gamma vs gamma)."""
+    ``prefix`` keeps two configs with clashing meanings apart (neural_gamma vs gamma).
+    The field's comment is the parameter's description (``--help``); every parameter is read-only,
+    as the nodes read them once at start (a later ``set`` would be silently ignored otherwise).
+    A value of the wrong type or one the config refuses raises ConfigError naming the parameter."""
     values = {}
+    helps = field_help(config_cls)
     for f in dataclasses.fields(config_cls):
         default = (overrides or {}).get(f.name, _default_of(f))
         name = prefix + f.name
         if node.has_parameter(name):
             value = node.get_parameter(name).value
         else:
-            value = node.declare_parameter(name, default).value
+            descriptor = ParameterDescriptor(description=helps.get(f.name, ""), read_only=True)
+            try:
+                value = node.declare_parameter(name, default, descriptor).value
+            except InvalidParameterTypeException as e:
+                raise ConfigError(f"parameter {name}: expected a {type(default).__name__} (default {default!r}), "
+                                  f"got {e.parameter.value!r}") from None  # fmt: skip
         if isinstance(default, float) and isinstance(value, int):
             value = float(value)
         values[f.name] = value
-    return config_cls(**values)
+    try:
+        return config_cls(**values)
+    except ValueError as e:
+        raise ConfigError(f"{config_cls.__name__}: {e}") from None
+
+
+class ConfigError(ValueError):
+    """A node's parameters that cannot run: wrong type, refused value, unknown name."""
+
+
+def check_unknown_parameters(node: Node) -> None:
+    """Refuse parameters given to the node (-p, --params-file) that it never declared: rclpy would
+    ignore a typo such as fit_evry silently."""
+    unknown = sorted(set(node._parameter_overrides) - set(node._parameters) - {"use_sim_time"})
+    if unknown:
+        raise ConfigError(f"{node.get_name()} has no parameter(s) {', '.join(unknown)} (--help lists them)")
+
+
+def describe_parameters(node: Node) -> str:
+    """Every declared parameter with its default and description: the node's ``--help``."""
+    out = [f"{node.get_name()} parameters (--ros-args -p name:=value, or --params-file FILE):"]
+    for name in sorted(node._parameters):
+        if name == "use_sim_time":
+            continue
+        p = node.get_parameter(name)
+        desc = node.describe_parameter(name).description
+        out.append(f"  {name} ({p.type_.name.lower()}, {p.value!r})" + (f": {desc}" if desc else ""))
+    return "\n".join(out)
 
 
 def _default_of(f: dataclasses.Field):
@@ -74,14 +114,28 @@ SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
 def spin_node(node_factory, args=None) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
     For a node's own process (its main): it arms an exit watchdog for the rest of the process."""
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    # Forced, not defaulted: an inherited SUBNET would multicast out of the machine's interface.
+    # Multi-host runs opt in with LFL_DISCOVERY_RANGE (e.g. SUBNET, with static peers).
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = os.environ.get("LFL_DISCOVERY_RANGE", "LOCALHOST")
     # A node that does not stop can be asked where it is: SIGUSR1 dumps every thread's stack to stderr.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
-    rclpy.init(args=args if args is not None else sys.argv)
+    argv = list(args if args is not None else sys.argv)
+    user_args = argv[1 : argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    want_help = "--help" in user_args or "-h" in user_args
+    rclpy.init(args=argv)
     node = None
     code = 0
     try:
-        node = node_factory()
+        try:
+            node = node_factory()
+            check_unknown_parameters(node)
+        except ValueError as e:  # ConfigError, and the configs' own checks (__post_init__)
+            print(f"error: {e}", file=sys.stderr, flush=True)
+            code = 2
+            return code
+        if want_help:
+            print(describe_parameters(node), flush=True)
+            return code
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         while rclpy.ok() and not getattr(node, "done", False):

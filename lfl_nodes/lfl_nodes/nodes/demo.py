@@ -11,6 +11,7 @@ import argparse
 import json
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -29,6 +30,7 @@ from lfl_nodes.nodes.common import (
     PROGRESS_QOS,
     REWARD_MODEL_TOPIC,
 )
+from lfl_nodes.nodes.demo_console import LogEcho, plot_curves
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_PARAMS = CONFIG_DIR / "demo_halfcheetah.yaml"
@@ -133,36 +135,6 @@ class Watcher:
         self.node.destroy_node()
 
 
-def plot_curves(w: Watcher, path: Path, title: str, grid: bool = True) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
-    ks = sorted(w.learner)
-    a.plot(ks, [w.learner[k].return_mean for k in ks], "o-", label="learner")
-    a.set_xlabel("learner policy index (observed updates)")
-    a.set_ylabel("true score")
-    a.set_title("learner")
-    xs = [p.reward_model_num_policies if grid else p.update_index for p in w.observer]
-    ys = [p.return_mean for p in w.observer]
-    bc = [p.bc_return_mean for p in w.observer]
-    b.plot(xs, ys, "s-", color="C1", label="observer (LfL)")
-    b.plot(xs, bc, "^--", color="C2", label="behaviour cloning of last policy")
-    if ks:
-        for ax in (a, b):
-            ax.axhline(w.learner[ks[-1]].return_mean, color="C0", ls=":", label="learner, last observed")
-    b.set_xlabel("learner policies the reward model was fitted on" if grid else "observer PPO updates")
-    b.set_title("observer")
-    for ax in (a, b):
-        ax.legend(fontsize=8, loc="best")
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params-file", default=str(DEFAULT_PARAMS),
@@ -212,9 +184,10 @@ def main(argv=None) -> int:
     # transient-local history did not always reach late joiners here.
     demo_params = {
         "observer": {"output_dir": str(out / "observer")},
-        "observer_policy": {"wait_for_progress_subscribers": watchers},
-        "learner": {"wait_for_progress_subscribers": watchers, "wait_for_subscribers": watchers},
-    }
+        "observer_policy": {"wait_for_progress_subscribers": watchers, "metrics_dir": str(out / "metrics")},
+        "learner": {"wait_for_progress_subscribers": watchers, "wait_for_subscribers": watchers,
+                    "metrics_dir": str(out / "metrics")},
+    }  # fmt: skip
     specs = {n: ["--params-file", args.params_file] + ros_params(**{**sets.get(n, {}), **demo_params[n]})
              for n in ("observer", "observer_policy", "learner")}  # fmt: skip
     if args.record:
@@ -234,8 +207,10 @@ def main(argv=None) -> int:
                   f"(fit_every), the observer policy trains {run['observer_updates']} updates on each model",
                   flush=True)  # fmt: skip
         shown = set()
+        echo = LogEcho({name: out / f"{name}.log" for name in procs})
         while True:
             watcher.spin(0.2)
+            echo.poll()
             for k in sorted(set(watcher.learner) - shown):
                 p = watcher.learner[k]
                 print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
@@ -323,6 +298,10 @@ def main(argv=None) -> int:
         "commit": _commit(),
     }  # fmt: skip
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    fits = out / "observer" / "metrics" / "algorithm1.csv"
+    if fits.exists():  # every run's metrics in one place
+        (out / "metrics").mkdir(exist_ok=True)
+        shutil.copy(fits, out / "metrics" / "algorithm1.csv")
     plot_curves(watcher, out / "curves.png", f"LfL on {run['env']} ({run['learner']} learner)", grid)
     rclpy.try_shutdown()
     rows = [("learner, first observed policy", first), ("learner, last observed policy", last),

@@ -16,6 +16,7 @@ import threading
 import time
 import uuid
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from rclpy.duration import Duration
@@ -26,6 +27,7 @@ from lfl_msgs.msg import LearnerProgress, TrajectoryChunk
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
+from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
@@ -47,11 +49,20 @@ class LearnerNodeConfig:
     period_s: float = 0.0  # pause between published policies (0 = as fast as the learner goes)
     wait_for_subscribers: int = 1  # start once this many trajectory subscribers matched
     wait_for_progress_subscribers: int = 0  # ... and this many LearnerProgress subscribers
-    exit_when_done: bool = True
+    exit_when_done: bool = True  # stop the node once every policy is published
     publish_from: int = 0  # MuJoCo: publish policies from this index on (the paper observes 30..40)
     publish_every: int = 1  # MuJoCo: ... and every N-th after it (Hopper, Ant: 10..30 every 5)
     eval_episodes: int = 0  # MuJoCo: score each published policy on this many fixed-seed episodes
     eval_seed: int = 10_000  # (0 episodes: LearnerProgress carries the training episodes' returns)
+    metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and timings to DIR/learner_<run id>.csv ("" = off)
+
+    def __post_init__(self):
+        if self.chunk_steps < 1:
+            raise ValueError(f"chunk_steps must be >= 1, got {self.chunk_steps}")
+        if self.publish_every < 1:
+            raise ValueError(f"publish_every must be >= 1, got {self.publish_every}")
+        if self.publish_from < 0 or self.eval_episodes < 0 or self.period_s < 0:
+            raise ValueError("publish_from, eval_episodes and period_s must be >= 0")
 
 
 class LearnerNode(Node):
@@ -67,11 +78,6 @@ class LearnerNode(Node):
             name = self.learner_cfg.learner
         else:
             self.learner_cfg = declare_config(self, PPOConfig)
-            if self.cfg.publish_every < 1:
-                raise ValueError(f"publish_every must be >= 1, got {self.cfg.publish_every}")
-            a, n = self.learner_cfg.anneal_updates, self.learner_cfg.num_updates
-            if a < 0 or 0 < a < n:
-                raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
             self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
             name = "ppo"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
@@ -106,6 +112,8 @@ class LearnerNode(Node):
         self.t0 = time.monotonic()
         self.last_publish = 0.0
         self.timer = self.create_timer(0.01 if self.grid else 0.05, self._tick)  # PPO: a policy every few seconds
+        self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / f"learner_{self.run_id}.csv" if self.cfg.metrics_dir
+                                  else None)  # fmt: skip
         self.get_logger().info(f"run {self.run_id}: {self.learner_cfg}")
 
     def _learn(self) -> None:
@@ -143,11 +151,13 @@ class LearnerNode(Node):
         except queue.Empty:
             return
         if isinstance(item, UpdateProgress):
-            done = item.policy_index + 1
-            eta = (self.learner_cfg.num_updates - done) * (time.monotonic() - self.t0) / done
+            self.metrics.write(policy=item.policy_index, env_steps=item.env_steps, published=0,
+                               train_return=item.train_return, steps_per_second=item.steps_per_second,
+                               loss=item.losses, seconds=item.timings)  # fmt: skip
             self.get_logger().info(
-                f"update {done}/{self.learner_cfg.num_updates} (policy {item.policy_index}, not observed): train "
-                f"return {item.train_return:.1f}, {item.steps_per_second:.0f} steps/s, ETA {eta:.0f} s"
+                f"update {item.policy_index + 1}/{self.learner_cfg.num_updates} (policy {item.policy_index}, not "
+                f"observed): train return {item.train_return:.1f}, {item.steps_per_second:.0f} steps/s, "
+                f"ETA {self._eta(item.policy_index):.0f} s"
             )
             return
         if item is _DONE or item is None or isinstance(item, Exception):
@@ -181,13 +191,22 @@ class LearnerNode(Node):
         ))  # fmt: skip
         self.published += 1
         self.last_publish = time.monotonic()
-        total = self.total
-        eta = (total - self.published) * (time.monotonic() - self.t0) / self.published
+        if not self.grid:
+            r = step.episode_returns
+            self.metrics.write(policy=step.policy_index, env_steps=step.env_steps, published=1,
+                               train_return=float(np.mean(r)) if r else math.nan, steps_per_second=rate,
+                               score=score, loss=step.losses, seconds=step.timings)  # fmt: skip
+        eta = self._eta(step.policy_index) if not self.grid else 0.0
         self.get_logger().info(
-            f"policy {step.policy_index} ({self.published}/{total}): score {score:.3f}, "
+            f"policy {step.policy_index} ({self.published}/{self.total}): score {score:.3f}, "
             f"{sum(t.num_steps for t in trajs)} steps published "
             f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
         )
+
+    def _eta(self, policy_index: int) -> float:
+        """Seconds left of the PPO run, at the mean pace of its updates so far."""
+        done = policy_index + 1
+        return (self.learner_cfg.num_updates - done) * (time.monotonic() - self.t0) / done
 
     def _finish(self) -> None:
         self.timer.cancel()
@@ -199,6 +218,7 @@ class LearnerNode(Node):
             self.done = True
 
     def close(self) -> None:
+        self.metrics.close()
         self.stop.set()
         if self.thread.is_alive():
             self.thread.join(timeout=5)
@@ -216,6 +236,8 @@ class UpdateProgress:
     env_steps: int
     steps_per_second: float
     train_return: float
+    losses: dict[str, float]
+    timings: dict[str, float]
 
 
 def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed: int, out, publish_every: int = 1
@@ -227,7 +249,7 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
             if step.policy_index < publish_from or (step.policy_index - publish_from) % publish_every:
                 r = step.episode_returns
                 out.put(UpdateProgress(step.policy_index, step.env_steps, step.steps_per_second,
-                                       float(np.mean(r)) if r else math.nan))  # fmt: skip
+                                       float(np.mean(r)) if r else math.nan, step.losses, step.timings))  # fmt: skip
                 continue
             p = step.policy
             step.evaluation = (

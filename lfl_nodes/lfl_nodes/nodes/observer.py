@@ -27,6 +27,7 @@ from lfl_nodes.core.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
@@ -56,6 +57,16 @@ class ObserverNodeConfig:
     window: int = 0  # fit on the last W complete policies (0 = all)
     min_policies: int = 2  # a fit needs at least this many complete policies
 
+    def __post_init__(self):
+        for name in ("fit_every", "fit_period_s", "window", "min_policies"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.env_index < -1:
+            raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
+        out = Path(self.output_dir)
+        if out.exists() and not out.is_dir():  # found here, not by a crash at the first chunk
+            raise ValueError(f"output_dir {self.output_dir} exists and is not a directory")
+
 
 class ObserverNode(Node):
     def __init__(self, **node_kwargs):
@@ -66,6 +77,8 @@ class ObserverNode(Node):
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
+        self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
+        self.fit_seconds: dict[str, float] = {}
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index)
         self.version = 0
         self.latest_msg: RewardModel | None = None
@@ -166,8 +179,14 @@ class ObserverNode(Node):
         return True
 
     def _fit(self, trajectories, cfg, run_id):
+        self.fit_seconds = {}
+
+        def progress(phase: str, seconds: float) -> None:  # on the worker thread: the logger is thread-safe
+            self.fit_seconds[phase] = seconds
+            self.get_logger().info(f"Algorithm 1 on {len(trajectories)} policies: {phase} done in {seconds:.1f} s")
+
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
-                                should_stop=self.cancel.is_set)  # fmt: skip
+                                should_stop=self.cancel.is_set, progress=progress)  # fmt: skip
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():
@@ -185,6 +204,10 @@ class ObserverNode(Node):
             self.latest_msg.header.stamp = self.get_clock().now().to_msg()
             self.model_pub.publish(self.latest_msg)
             self.fitted_on = tuple(header.policy_indices)
+            p = header.policy_indices
+            self.metrics.write(version=self.version, policies=f"{p[0]}..{p[-1]}", num_policies=len(p),
+                               seconds=time.monotonic() - self.fit_started, loss=header.losses,
+                               phase_seconds=dict(self.fit_seconds))  # fmt: skip
             self.get_logger().info(
                 f"reward model v{self.version} on policies {header.policy_indices[0]}..{header.policy_indices[-1]} "
                 f"({len(header.policy_indices)}) in {time.monotonic() - self.fit_started:.2f} s, "
@@ -223,6 +246,7 @@ class ObserverNode(Node):
     def close(self) -> None:
         self.cancel.set()  # a fit's result could no longer be published: do not wait for it
         self.worker.shutdown(wait=True, cancel_futures=True)
+        self.metrics.close()
 
 
 def main(args=None):

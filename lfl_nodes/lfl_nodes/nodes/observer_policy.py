@@ -19,6 +19,7 @@ import math
 import multiprocessing
 import queue
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -30,6 +31,7 @@ from lfl_msgs.msg import ObserverProgress, RewardModel
 from lfl_nodes.core.checkpoint import CheckpointError
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
+from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward
 from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.core.reward_model import RewardFunction
@@ -50,8 +52,9 @@ class ObserverPolicyConfig:
     run_id: str = ""  # only use models fitted on this learner run ("" = any)
     wait_for_progress_subscribers: int = 0  # act once this many ObserverProgress subscribers matched
     eval_every: int = 5  # MuJoCo: evaluate the true return every N updates (and after the last)
-    eval_episodes: int = 10
-    eval_seed: int = 10_000
+    eval_episodes: int = 10  # MuJoCo: episodes per evaluation (seeds eval_seed, eval_seed + 1, ...)
+    eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
+    metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and scores to DIR/observer_policy.csv ("" = off)
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
 
@@ -69,6 +72,7 @@ class ObserverPolicyNode(Node):
             probe.close()
             self.proc = None  # the PPO child, started by the first usable model
             self.done = False
+        self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / "observer_policy.csv" if self.cfg.metrics_dir else None)
         self.version = 0
         self.policy: np.ndarray | None = None
         self.history: list[ObserverProgress] = []
@@ -176,24 +180,35 @@ class ObserverPolicyNode(Node):
                 self.done = self.cfg.exit_when_done
             elif isinstance(item, Exception):
                 self.get_logger().error(f"observer training failed: {item}")
-            elif item[0] == "switched":
-                self.get_logger().info(f"switched to reward model v{item[1]}")
-            elif item[0] == "update":
-                _, k, n, rate = item
-                self.get_logger().info(f"observer update {k}/{n}: {rate:.0f} steps/s")
+            elif isinstance(item, Switched):
+                self.get_logger().info(f"switched to reward model v{item.version}")
             else:
-                _, k, steps, mean, std, bc, version = item
-                p = ObserverProgress(
-                    header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id,
-                    reward_model_version=version, reward_model_num_policies=self.num_policies, update_index=k,
-                    env_steps=steps, return_mean=mean, return_std=std, num_episodes=self.cfg.eval_episodes,
-                    bc_return_mean=bc,
-                )  # fmt: skip
-                self.history.append(p)
-                self.progress.publish(p)
-                self.get_logger().info(f"observer update {k}: true return {mean:.1f} +- {std:.1f} (BC {bc:.1f})")
+                self._on_update(item)
+
+    def _on_update(self, u: ObserverUpdate) -> None:
+        n = self.ppo_cfg.num_updates
+        ev = u.evaluation
+        self.metrics.write(update=u.index, env_steps=u.env_steps, reward_model=u.version,
+                           steps_per_second=u.steps_per_second, return_mean=ev[0] if ev else math.nan,
+                           mean_action_return=ev[2] if ev else math.nan, loss=u.losses, seconds=u.timings)  # fmt: skip
+        if ev is None:
+            self.get_logger().info(f"observer update {u.index}/{n}: {u.steps_per_second:.0f} steps/s")
+            return
+        mean, std, mean_action = ev
+        p = ObserverProgress(
+            header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id,
+            reward_model_version=u.version, reward_model_num_policies=self.num_policies, update_index=u.index,
+            env_steps=u.env_steps, return_mean=mean, return_std=std, num_episodes=self.cfg.eval_episodes,
+            bc_return_mean=u.bc,
+        )  # fmt: skip
+        self.history.append(p)
+        self.progress.publish(p)
+        self.get_logger().info(f"observer update {u.index}/{n}: true return {mean:.1f} +- {std:.1f}, on the mean "
+                               f"action {mean_action:.1f} (BC {u.bc:.1f}); {u.steps_per_second:.0f} steps/s"
+                               )  # fmt: skip
 
     def close(self) -> None:
+        self.metrics.close()
         if not self.grid and self.proc is not None:
             self.stop.set()  # seen between updates; an update mid-way is not worth waiting for
             self.proc.join(timeout=10)
@@ -202,11 +217,30 @@ class ObserverPolicyNode(Node):
                 self.proc.join(timeout=5)
 
 
+@dataclass
+class ObserverUpdate:
+    """One PPO update of the observer's child, for the node (plain values: it crosses processes)."""
+
+    index: int  # 1-based
+    env_steps: int
+    steps_per_second: float
+    version: int  # the reward model it trained on
+    bc: float  # the cloned policy's true return (sampled)
+    losses: dict[str, float]
+    timings: dict[str, float]
+    evaluation: tuple[float, float, float] | None = None  # true return mean, std; mean-action return
+
+
+@dataclass
+class Switched:
+    version: int  # the child now trains on this reward model
+
+
 def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, models, stop) -> None:
     """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
     (version, tensors, architecture, obs_mean, obs_var, obs_count), numpy only (torch tensors would
-    travel as shared-memory handles that die with their process). Sends ("update", k, n, steps/s),
-    ("eval", k, env steps, mean, std, BC, version), ("switched", version); None at the end."""
+    travel as shared-memory handles that die with their process). Sends an ObserverUpdate per
+    update (evaluated every ``evaluation[0]`` and after the last), Switched; None at the end."""
 
     def load(m):
         version, tensors, arch, mean, var, count = m
@@ -219,23 +253,27 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
             try:  # a newer model, between two environment steps
                 while True:
                     reward.swap(*load(models.get_nowait()))
-                    out.put(("switched", reward.version))
+                    out.put(Switched(reward.version))
             except queue.Empty:
                 pass
             return reward(obs, act, next_obs)
 
         every, episodes, seed = evaluation
         actor = {k: torch.as_tensor(v) for k, v in actor.items()}
-        score = lambda a: evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs)  # noqa: E731
+
+        def score(a, deterministic=False):
+            return evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs, deterministic)
+
         bc = score(actor)[0]
         for u in train(cfg, reward_fn=reward_fn, init_actor=actor, obs_stats=stats):
             if stop.is_set():
                 break
             k = u.policy_index + 1
+            ev = None
             if k == cfg.num_updates or (every > 0 and k % every == 0):
-                out.put(("eval", k, u.env_steps, *score(u.after.actor), bc, reward.version))
-            else:
-                out.put(("update", k, cfg.num_updates, u.steps_per_second))
+                # Both scores: a narrower std alone wins on sampled returns (docs/results/analysis_HalfCheetah-v5.md).
+                ev = (*score(u.after.actor), score(u.after.actor, deterministic=True)[0])
+            out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
     except Exception as e:
         out.put(RuntimeError(f"{type(e).__name__}: {e}"))
     out.put(None)

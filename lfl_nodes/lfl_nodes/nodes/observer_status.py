@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 import rclpy
@@ -40,6 +41,7 @@ def main(args=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--timeout", type=float, default=10.0)
     ns, ros_args = ap.parse_known_args(args if args is not None else sys.argv[1:])
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = os.environ.get("LFL_DISCOVERY_RANGE", "LOCALHOST")
     rclpy.init(args=["observer_status", *ros_args])
     node = rclpy.create_node("observer_status")
     try:

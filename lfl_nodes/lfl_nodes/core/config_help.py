@@ -1,0 +1,48 @@
+"""Help text of config dataclass fields, read from their comments, so it is written once (in the
+dataclass) and shown as the ROS parameter description and the CLI help of every tool.
+
+A field's help is its trailing ``# comment``, else the comment block right above it. Hand-written
+because the libraries that read such comments (tyro, simple-parsing) also own the CLI, and ours is
+ROS's ``--ros-args``."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import inspect
+import io
+import re
+import tokenize
+
+_FIELD = re.compile(r"^\s+([A-Za-z_][A-Za-z0-9_]*)\s*:")
+
+
+@functools.cache
+def field_help(cls: type) -> dict[str, str]:
+    """{field name: help} for the dataclass ``cls`` and its dataclass bases ("" where uncommented)."""
+    out: dict[str, str] = {}
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass) or klass is object:
+            continue
+        try:
+            source = inspect.getsource(klass)
+        except (OSError, TypeError):  # no source (frozen app): no help, not an error
+            continue
+        comments = {tok.start[0]: tok.string.lstrip("#").strip()
+                    for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+                    if tok.type == tokenize.COMMENT}  # fmt: skip
+        lines = source.splitlines()
+        names = {f.name for f in dataclasses.fields(klass)}
+        for i, line in enumerate(lines, start=1):
+            m = _FIELD.match(line)
+            if not m or m.group(1) not in names:
+                continue
+            text = comments.get(i, "") if "#" in line else ""
+            if not text:  # the comment block above
+                above, j = [], i - 1
+                while j >= 1 and lines[j - 1].strip().startswith("#"):
+                    above.insert(0, comments.get(j, ""))
+                    j -= 1
+                text = " ".join(above)
+            out[m.group(1)] = re.sub(r"\s*(fmt: skip|noqa.*)$", "", text).strip()
+    return out

@@ -1,0 +1,89 @@
+"""Node parameters from config dataclasses: help text, read-only, and clear refusals of bad values."""
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+ENTRY = {"learner": "lfl_nodes.nodes.learner", "observer": "lfl_nodes.nodes.observer",
+         "observer_policy": "lfl_nodes.nodes.observer_policy"}  # fmt: skip
+
+
+def run_node(name, *args, env=None, timeout=60):
+    code = f"from {ENTRY[name]} import main; main()"
+    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "LFL_SHUTDOWN_GRACE_S": "5", **(env or {})})  # fmt: skip
+
+
+def test_help_lists_every_parameter_with_its_fields_comment():
+    r = run_node("observer", "--help", "--ros-args", "-p", "env_id:=HalfCheetah-v5")
+    assert r.returncode == 0, r.stderr
+    assert "fit_every (integer, 1): fit after this many newly completed policies" in r.stdout
+    assert "neural_batch_pairs (integer, 2048): Pairs per observed policy in one Adam step" in r.stdout
+    assert "policy_prior (double, 0.1): Dirichlet pseudo-count" in r.stdout
+    r = run_node("learner", "--help", "--ros-args", "-p", "env_id:=HalfCheetah-v5")
+    assert r.returncode == 0 and "publish_envs (string, '')" in r.stdout and "num_envs (integer, 32)" in r.stdout
+
+
+@pytest.mark.parametrize(
+    "node, params, problem",
+    [
+        ("observer", ["fit_evry:=3"], "observer has no parameter(s) fit_evry"),
+        ("observer", ["fit_every:=abc"], "parameter fit_every: expected a int (default 1), got 'abc'"),
+        ("observer", ["fit_period_s:=-1.0"], "fit_period_s must be >= 0"),
+        ("observer", ["env_id:=HalfCheetah-v5", "neural_alpha_m:=-1.0"], "alpha_m must be > 0"),
+        ("learner", ["chunk_steps:=0"], "chunk_steps must be >= 1"),
+        ("learner", ["env_id:=HalfCheetah-v5", "num_updates:=5", "anneal_updates:=3"], "anneal_updates must be 0"),
+        ("observer_policy", ["env_id:=HalfCheetah-v5", "device:=tpu"], "device must be auto, cpu or cuda"),
+    ],
+)
+def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):
+    args = ["--ros-args", "-p", f"output_dir:={tmp_path / 'o'}"] if node == "observer" else ["--ros-args"]
+    for p in params:
+        args += ["-p", p]
+    r = run_node(node, *args)
+    assert r.returncode == 2 and f"error: {problem}" in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+def test_an_output_dir_that_is_a_file_is_refused_at_start(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    r = run_node("observer", "--ros-args", "-p", f"output_dir:={f}")
+    assert r.returncode == 2 and "exists and is not a directory" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_parameters_are_read_only_and_described(graph, tmp_path):
+    from rclpy.parameter import Parameter
+
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.observer import ObserverNode
+
+    node = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path))))
+    assert node.describe_parameter("window").description == "fit on the last W complete policies (0 = all)"
+    result = node.set_parameters([Parameter("fit_every", value=5)])[0]
+    assert not result.successful and node.get_parameter("fit_every").value == 1
+
+
+def test_an_inherited_subnet_discovery_range_is_overridden(tmp_path):
+    """Every node process runs with LOCALHOST discovery whatever it inherits (opt out: LFL_DISCOVERY_RANGE)."""
+    code = ("import os, rclpy\nfrom lfl_nodes.nodes.common import spin_node\n"
+            "class N(rclpy.node.Node):\n"
+            "    def __init__(self):\n        super().__init__('probe'); self.done = True\n"
+            "        print('range', os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'], flush=True)\n"
+            "import rclpy.node\nspin_node(N, ['probe'])\n")  # fmt: skip
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "LFL_SHUTDOWN_GRACE_S": "5"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert "range LOCALHOST" in r.stdout, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**env, "LFL_DISCOVERY_RANGE": "SUBNET"})  # fmt: skip
+    assert "range SUBNET" in r.stdout, r.stdout + r.stderr
+
+
+def test_bag_observer_flags_are_spelt_like_the_parameters_with_their_help():
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()", "--help"],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 0
+    assert "--neural-policy-steps" in r.stdout and "--neural_policy" not in r.stdout
+    assert "the paper's text (its code: 3000)" in " ".join(r.stdout.split())
