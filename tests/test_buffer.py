@@ -76,3 +76,37 @@ def test_window_and_env_filter():
     with pytest.raises(ChunkRejected, match="wrong_env"):
         buf.add("r", 0, True, traj(policy=9, env=0))
     assert [t.policy_index for t in buf.trajectories(window=3)] == [2, 3, 4]
+
+
+@pytest.mark.parametrize("run_id", ["../../x", "..", ".", "", "r\u00e9sum\u00e9", "x" * 300, "a/b"])
+def test_a_run_id_that_is_no_directory_name_binds_nothing(run_id):
+    buf = TrajectoryBuffer()
+    with pytest.raises(ChunkRejected) as e:
+        buf.add(run_id, 0, True, traj())
+    assert e.value.reason == "malformed" and "run id" in str(e.value)
+    assert buf.run_id == "" and buf.dims is None and buf.rejected["malformed"] == 1
+    feed(buf, "r-1.a_b", traj())  # the next valid run is followed
+    assert buf.run_id == "r-1.a_b" and buf.complete_policies() == [0]
+
+
+def test_absurd_sizes_are_refused_before_they_fix_the_runs_dims():
+    from lfl_nodes.core.trajectory import MAX_DIM, TrajectoryError
+
+    empty = Trajectory(np.zeros((0, 2**32 - 1), np.float32), np.zeros((0, 2**32 - 1), np.float32),
+                       np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, bool))  # fmt: skip
+    with pytest.raises(TrajectoryError, match="num_steps"):
+        empty.validate()
+    with pytest.raises(TrajectoryError, match="obs_dim"):
+        traj(t=1, d=MAX_DIM + 1).validate()
+    grid = traj(t=2, d=1, a=1)
+    grid.num_states, grid.num_actions = 20_000_000, 4
+    grid.observations[:] = grid.next_observations[:] = grid.actions[:] = 0
+    with pytest.raises(TrajectoryError, match="num_states"):
+        grid.validate()
+
+
+def test_a_chunk_of_another_env_is_refused_when_the_envs_dims_are_known():
+    buf = TrajectoryBuffer(dims=(1, 1, 25, 4))  # a grid-world observer
+    with pytest.raises(ChunkRejected) as e:
+        buf.add("r", 0, True, traj(d=17, a=6))
+    assert e.value.reason == "inconsistent_dims" and buf.run_id == ""

@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_env_script_sets_localhost_discovery():
-    env = {k: v for k, v in os.environ.items() if k != "ROS_AUTOMATIC_DISCOVERY_RANGE"}
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"}  # an inherited value is overridden
     out = subprocess.run(
         [
             "bash",
@@ -26,7 +26,11 @@ def test_env_script_sets_localhost_discovery():
     assert out.stdout.split() == ["LOCALHOST", "imports-ok"]
 
 
-def test_every_entry_script_sets_localhost_discovery():
+def test_every_entry_script_sets_localhost_discovery_before_it_runs_anything():
+    """Each script sets the range itself or sources env.sh (which does, test above) before its first
+    command that could start a ROS process (python, exec, pytest, another script)."""
+    source = re.compile(r'^\s*(source|\.) "?\$ROOT/scripts/env\.sh"?|ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST')
+    runs = re.compile(r"^\s*(exec |python|pytest|\"\$ROOT/scripts/(test|demo|bench))")
     for script in [
         "scripts/setup",
         "scripts/test",
@@ -35,12 +39,10 @@ def test_every_entry_script_sets_localhost_discovery():
         *sorted(str(p.relative_to(ROOT)) for p in (ROOT / "scripts").glob("bench_*")),
         "scripts/demo",
     ]:
-        text = (ROOT / script).read_text()
-        assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in text or "source" in text and "env.sh" in text, script
-
-
-def test_tests_run_with_localhost_discovery():
-    assert os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+        lines = (ROOT / script).read_text().splitlines()
+        first_set = next((i for i, ln in enumerate(lines) if source.search(ln)), None)
+        first_run = next((i for i, ln in enumerate(lines) if runs.search(ln)), len(lines))
+        assert first_set is not None and first_set < first_run, (script, first_set, first_run)
 
 
 def test_ros2_shim_lists_and_runs_executables():

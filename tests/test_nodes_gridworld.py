@@ -1,5 +1,7 @@
 """The three nodes in one process on one executor: the grid-world LfL pipeline end to end."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -98,8 +100,9 @@ def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_pat
     rejected = dict(observer.buffer.rejected)
     assert rejected == {"malformed": 2, "duplicate": 1, "out_of_order": 1, "foreign_run": 1}
     dropped = [ln for ln in capfd.readouterr().err.splitlines() if "[observer]: dropped chunk (policy" in ln]
-    assert [ln.split(": ")[2] for ln in dropped] == ["malformed", "malformed", "duplicate", "out_of_order",
-                                                     "foreign_run"]  # fmt: skip
+    # One log line per dropped chunk, naming its reason (the counts above are the interface).
+    reasons = [re.search(r"\b(malformed|duplicate|out_of_order|foreign_run)\b", ln) for ln in dropped]
+    assert len(dropped) == 5 and sorted(m.group(1) for m in reasons) == sorted(rejected.elements())
     reply = call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request())
     assert reply.accepted and reply.next_version == 1
     graph.wait_for(lambda: observer.version == 1, 20, "triggered fit")

@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from lfl_nodes.core.trajectory import Trajectory, TrajectoryError
+from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
 
 REJECT_REASONS = ("malformed", "foreign_run", "duplicate", "out_of_order", "inconsistent_dims", "wrong_env")
 
@@ -39,14 +39,16 @@ class TrajectoryBuffer:
     (each (policy, env) pair is its own trajectory); otherwise only that env is kept.
     """
 
-    def __init__(self, run_id: str = "", env_index: int = -1):
+    def __init__(self, run_id: str = "", env_index: int = -1, dims: tuple[int, int, int, int] | None = None):
+        """``dims``: the (obs_dim, act_dim, num_states, num_actions) the observed env has, when known
+        (else the first accepted chunk fixes them)."""
         self.run_id = run_id
         self.env_index = env_index
         self.partial: dict[tuple[int, int], _Partial] = {}
         self.complete: dict[tuple[int, int], Trajectory] = {}
         self.rejected: Counter[str] = Counter()
         self.accepted_chunks = 0
-        self.dims: tuple[int, int, int, int] | None = None
+        self.dims: tuple[int, int, int, int] | None = dims
 
     def add(self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Trajectory | None:
         """Accept a validated chunk; return the whole trajectory when this chunk completes it.
@@ -67,6 +69,10 @@ class TrajectoryBuffer:
         return ChunkRejected("malformed", str(error))
 
     def _add(self, run_id, chunk_index, last_chunk, piece):
+        try:  # before anything is bound to it: it names a directory
+            check_run_id(run_id)
+        except TrajectoryError as e:
+            raise ChunkRejected("malformed", str(e)) from None
         if self.run_id and run_id != self.run_id:
             raise ChunkRejected("foreign_run", f"run_id {run_id!r}, this observer follows {self.run_id!r}")
         if self.env_index >= 0 and piece.env_index != self.env_index:

@@ -6,9 +6,26 @@ consumes. There are no rewards in it on purpose.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
+
+# Bounds no real task reaches (Humanoid: 348 obs) but a hostile 1 KB chunk would: an observer
+# sizes its fits from the first chunk it accepts.
+MAX_DIM = 65_536
+MAX_DISCRETE = 100_000
+RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+
+
+def check_run_id(run_id: str) -> str:
+    """A run id is a directory name on the observer's disk: ASCII letters, digits, _ . -, not
+    starting with a dot (no "..") and at most 128 characters. Raises TrajectoryError."""
+    if not RUN_ID.fullmatch(run_id):
+        shown = run_id if len(run_id) <= 40 else run_id[:40] + "..."
+        raise TrajectoryError("run_id", f"{shown!r} is not a usable run id (A-Z a-z 0-9 _ . -, not starting with "
+                              ". , at most 128 characters)")  # fmt: skip
+    return run_id
 
 
 class TrajectoryError(ValueError):
@@ -60,8 +77,14 @@ class Trajectory:
         if self.observations.ndim != 2:
             raise TrajectoryError("observations", f"expected 2-D, got shape {self.observations.shape}")
         t, d = self.observations.shape
-        if d == 0:
-            raise TrajectoryError("obs_dim", "must be > 0")
+        if t == 0:
+            raise TrajectoryError("num_steps", "a chunk needs at least one step")
+        if not 0 < d <= MAX_DIM:
+            raise TrajectoryError("obs_dim", f"must be in 1..{MAX_DIM}, got {d}")
+        if self.actions.ndim == 2 and self.actions.shape[1] > MAX_DIM:
+            raise TrajectoryError("act_dim", f"must be in 1..{MAX_DIM}, got {self.actions.shape[1]}")
+        if not (0 <= self.num_states <= MAX_DISCRETE and 0 <= self.num_actions <= MAX_DISCRETE):
+            raise TrajectoryError("num_states", f"num_states and num_actions must be in 0..{MAX_DISCRETE}")
         if self.actions.ndim != 2 or self.actions.shape[0] != t or self.actions.shape[1] == 0:
             raise TrajectoryError("actions", f"expected shape ({t}, act_dim>0), got {self.actions.shape}")
         if self.next_observations.shape != (t, d):

@@ -14,16 +14,17 @@ import numpy as np
 from safetensors import SafetensorError, safe_open
 
 from lfl_nodes.core.checkpoint import CheckpointError, atomic_write, encode_tensors
-from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
 
 _ARRAYS = ("observations", "next_observations", "actions", "terminated", "truncated", "obs_mean", "obs_var")
 _NAME = re.compile(r"^p(\d+)_e(\d+)_c(\d+)\.safetensors$")
 
 
 def _safe_run(run_id: str) -> str:
-    if not re.fullmatch(r"[A-Za-z0-9_.-]+", run_id):
-        raise ValueError(f"run_id {run_id!r} is not usable as a directory name")
-    return run_id
+    try:
+        return check_run_id(run_id)
+    except TrajectoryError as e:
+        raise ValueError(str(e)) from None
 
 
 def save_chunk(directory: Path, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Path:

@@ -14,6 +14,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 from rclpy.node import Node
 
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
@@ -27,6 +29,7 @@ from lfl_nodes.core.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
@@ -79,7 +82,7 @@ class ObserverNode(Node):
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
         self.fit_seconds: dict[str, float] = {}
-        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index)
+        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims())
         self.version = 0
         self.latest_msg: RewardModel | None = None
         self.fitted_on: tuple[int, ...] = ()
@@ -102,6 +105,22 @@ class ObserverNode(Node):
             f"observing {TRAJECTORY_TOPIC} (run {self.buffer.run_id or 'any'}), output {out}, "
             f"fit every {self.cfg.fit_every} policies, window {self.cfg.window or 'all'}"
         )
+
+    def _env_dims(self) -> tuple[int, int, int, int] | None:
+        """(obs_dim, act_dim, num_states, num_actions) of env_id: a chunk of another shape is refused
+        (inconsistent_dims) before it can size a fit. None for an env Gymnasium does not know."""
+        if self.cfg.env_id == "gridworld":
+            w = make_gridworld()
+            return (1, 1, w.num_states, w.num_actions)
+        try:
+            env = gym.make(self.cfg.env_id)
+        except Exception as e:  # a user's env that is not registered here: the first chunk decides
+            self.get_logger().warning(f"cannot make {self.cfg.env_id} ({type(e).__name__}); its dims come from "
+                                      f"the first chunk")  # fmt: skip
+            return None
+        dims = (int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), 0, 0)
+        env.close()
+        return dims
 
     # ---- restart ---------------------------------------------------------------------------
     def _restore(self) -> None:
