@@ -1,6 +1,7 @@
 """rosbag2 bags: record a live grid-world run, replay it, run the observer offline on it; an
 independent MCAP reader decodes it; bad bags are refused by name with nothing left behind."""
 
+import os
 import shutil
 import subprocess
 import sys
@@ -399,3 +400,13 @@ def test_recover_refuses_a_directory_without_storage(tmp_path):
     with pytest.raises(BagError, match="no storage file") as e:
         recover_bag(tmp_path / "empty", tmp_path / "out")
     assert str(tmp_path / "empty") in str(e.value) and not (tmp_path / "out").exists()
+
+
+def test_bag_info_into_a_closed_pipe_is_quiet(recorded):
+    read, write = os.pipe()
+    os.close(read)  # the reader left (bag_info | head)
+    main = "from lfl_nodes.nodes.bag_tools import info_main; info_main()"
+    r = subprocess.run([sys.executable, "-c", main, str(recorded / "bag")], stdout=write, stderr=subprocess.PIPE,
+                       text=True, timeout=60)  # fmt: skip
+    os.close(write)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr

@@ -87,3 +87,15 @@ def test_bag_observer_flags_are_spelt_like_the_parameters_with_their_help():
     assert r.returncode == 0
     assert "--neural-policy-steps" in r.stdout and "--neural_policy" not in r.stdout
     assert "the paper's text (its code: 3000)" in " ".join(r.stdout.split())
+
+
+def test_bag_tools_fail_with_a_message(tmp_path):
+    existing = tmp_path / "bag"
+    existing.mkdir()
+    code = "from lfl_nodes.nodes.bag_tools import record_main; record_main()"
+    r = subprocess.run([sys.executable, "-c", code, "--ros-args", "-p", f"output:={existing}"], capture_output=True,
+                       text=True, timeout=60, env={**os.environ, "LFL_SHUTDOWN_GRACE_S": "5"})  # fmt: skip
+    assert r.returncode == 2 and "error:" in r.stderr and "exists" in r.stderr and "Traceback" not in r.stderr
+    r = subprocess.run([sys.executable, "-c", code, "--ros-args", "-p", f"output:={tmp_path / 'b2'}", "-p",
+                        "storage:=zip"], capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "storage" in r.stderr and "Traceback" not in r.stderr

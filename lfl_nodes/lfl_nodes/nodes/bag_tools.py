@@ -10,6 +10,7 @@ bag_recover  rebuilds a complete bag from what a killed recording left (no metad
 from __future__ import annotations
 
 import argparse
+import os
 import queue
 import sys
 import threading
@@ -49,6 +50,12 @@ class RecorderConfig:
     output: str = "out/bag"  # the bag directory (must not exist)
     storage: str = "mcap"  # mcap | sqlite3
     flush_period: float = 1.0  # s between flushes: what a kill (even -9) can lose; bag_recover gets the rest
+
+    def __post_init__(self):
+        if self.storage not in ("mcap", "sqlite3"):
+            raise ValueError(f"storage must be mcap or sqlite3, got {self.storage!r}")
+        if self.flush_period < 0:
+            raise ValueError(f"flush_period must be >= 0, got {self.flush_period}")
 
 
 class BagRecorder(Node):
@@ -139,7 +146,7 @@ _FLUSH = object()
 
 
 def record_main(args=None):
-    raise SystemExit(spin_node(BagRecorder, args))
+    raise SystemExit(spin_node(BagRecorder, args, expected=(BagError,)))
 
 
 # ---- replay ---------------------------------------------------------------------------------
@@ -236,15 +243,19 @@ def info_main(args=None):
     except BagError as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
-    print(f"bag: {ns.bag}")
-    for topic, n in sorted(s["topics"].items()):
-        print(f"  {topic:28s} {n:8d} messages  ({LFL_TOPICS.get(topic, '?')})")
-    for run, n in s["runs"].items():
-        pols = sorted(k for r, k in s["steps_per_policy"] if r == run)
-        total = sum(v for (r, _), v in s["steps_per_policy"].items() if r == run)
-        print(f"  run {run}: {n} chunks, policies {pols[0]}..{pols[-1]} ({len(pols)}), {total} steps")
-        for k in pols:
-            print(f"    policy {k:4d}: {s['steps_per_policy'][(run, k)]} steps")
+    try:
+        print(f"bag: {ns.bag}")
+        for topic, n in sorted(s["topics"].items()):
+            print(f"  {topic:28s} {n:8d} messages  ({LFL_TOPICS.get(topic, '?')})")
+        for run, n in s["runs"].items():
+            pols = sorted(k for r, k in s["steps_per_policy"] if r == run)
+            total = sum(v for (r, _), v in s["steps_per_policy"].items() if r == run)
+            print(f"  run {run}: {n} chunks, policies {pols[0]}..{pols[-1]} ({len(pols)}), {total} steps")
+            for k in pols:
+                print(f"    policy {k:4d}: {s['steps_per_policy'][(run, k)]} steps")
+        sys.stdout.flush()
+    except BrokenPipeError:  # bag_info | head: the reader left, which is no error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
 
 
 def recover_main(args=None):

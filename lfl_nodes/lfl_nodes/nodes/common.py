@@ -111,9 +111,10 @@ def _default_of(f: dataclasses.Field):
 SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
 
 
-def spin_node(node_factory, args=None) -> int:
+def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
-    For a node's own process (its main): it arms an exit watchdog for the rest of the process."""
+    For a node's own process (its main): it arms an exit watchdog for the rest of the process.
+    A node that cannot start (a ValueError, or one of ``expected``) prints ``error: ...``, exit 2."""
     # Forced, not defaulted: an inherited SUBNET would multicast out of the machine's interface.
     # Multi-host runs opt in with LFL_DISCOVERY_RANGE (e.g. SUBNET, with static peers).
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = os.environ.get("LFL_DISCOVERY_RANGE", "LOCALHOST")
@@ -129,7 +130,7 @@ def spin_node(node_factory, args=None) -> int:
         try:
             node = node_factory()
             check_unknown_parameters(node)
-        except ValueError as e:  # ConfigError, and the configs' own checks (__post_init__)
+        except (ValueError, *expected) as e:  # ConfigError, the configs' own checks (__post_init__), ...
             print(f"error: {e}", file=sys.stderr, flush=True)
             code = 2
             return code
