@@ -105,3 +105,58 @@ def test_header_json_is_readable_by_other_tools(tmp_path):
     path = save_checkpoint(tmp_path, header(7), encode_tensors(tensors()))
     data = json.loads(path.read_text())
     assert data["version"] == 7 and data["sha256"] == sha256((tmp_path / "reward_v0007.safetensors").read_bytes())
+
+
+@pytest.mark.parametrize(
+    "edit, problem",
+    [
+        (lambda h: {**h, "version": 7}, "header sha256 mismatch"),  # a changed version is not believed
+        (lambda h: {k: v for k, v in h.items() if k != "header_sha256"}, "no header_sha256"),
+        (lambda h: [1, 2], "not a JSON object"),
+    ],
+)
+def test_the_json_header_is_covered_by_its_own_checksum(tmp_path, edit, problem):
+    import json
+
+    path = save_checkpoint(tmp_path, header(), encode_tensors(tensors()))
+    path.write_text(json.dumps(edit(json.loads(path.read_text()))))
+    with pytest.raises(CheckpointError, match=problem) as e:
+        load_checkpoint(path)
+    assert "reward_v0001.json" in str(e.value)
+
+
+def test_mistyped_header_fields_are_refused_and_a_version_is_never_overwritten(tmp_path):
+    import json
+
+    from lfl_nodes.core.checkpoint import header_digest
+
+    path = save_checkpoint(tmp_path, header(), encode_tensors(tensors()))
+    fields = json.loads(path.read_text())
+    fields.pop("header_sha256")
+    fields["policy_indices"] = "0,1"  # re-signed, so only the type check can refuse it
+    path.write_text(json.dumps({**fields, "header_sha256": header_digest(fields)}))
+    with pytest.raises(CheckpointError, match="policy_indices has type str"):
+        load_checkpoint(path)
+    before = (tmp_path / "reward_v0001.safetensors").read_bytes()
+    with pytest.raises(CheckpointError, match="never overwritten"):
+        save_checkpoint(tmp_path, header(), encode_tensors({"reward": np.zeros((2, 2))}))
+    assert (tmp_path / "reward_v0001.safetensors").read_bytes() == before
+
+
+def test_a_stored_chunk_changed_on_disk_is_refused(tmp_path):
+    from safetensors.numpy import load_file, save_file
+    from test_buffer import traj
+
+    path = save_chunk(tmp_path, "run-1", 0, True, traj(10))
+    meta = {}
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="numpy") as f:
+        meta = f.metadata()
+    arrays = load_file(str(path))
+    arrays["observations"] = arrays["observations"].copy()
+    arrays["observations"][0, 0] = 1e30  # the data changed, the stored checksum did not
+    save_file(arrays, str(path), metadata=meta)
+    with pytest.raises(CheckpointError, match="sha256 mismatch") as e:
+        load_chunk(path)
+    assert path.name in str(e.value)

@@ -143,6 +143,39 @@ def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
     g2.wait_for(lambda: models and models[-1].version == second.version, 10, "latched latest model")
 
 
+def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused(make_graph, tmp_path):
+    import rclpy
+
+    params = overrides(output_dir=str(tmp_path))
+    g1 = make_graph()
+    first = g1.add(ObserverNode(context=g1.context, parameter_overrides=params))
+    pub_node = g1.add(rclpy.create_node("q_pub", context=g1.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    g1.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    for m in [m for chunks in _gridworld_chunks() for m in chunks]:
+        pub.publish(m)
+    g1.wait_for(lambda: first.version >= 2 and first.future is None and first.fitted_on == (0, 1, 2), 30, "fits")
+    last = first.version
+    g1.close()
+    ckpt = tmp_path / "checkpoints"
+    good = {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")}
+    bad = ckpt / f"reward_v{last:04d}.safetensors"
+    bad.write_bytes(bytes([bad.read_bytes()[0] ^ 1]) + bad.read_bytes()[1:])  # one flipped byte
+    (tmp_path / "chunks" / ".half_written.tmp").write_bytes(b"x")  # a kill mid-write
+
+    g2 = make_graph()
+    second = g2.add(ObserverNode(context=g2.context, parameter_overrides=params))
+    assert second.version == last and second.latest_msg.version == last - 1  # the newest that verifies
+    assert sorted(p.name for p in (tmp_path / "quarantine").iterdir()) == sorted(
+        f"checkpoints_reward_v{last:04d}{s}" for s in (".json", ".safetensors", "_policy.safetensors")
+    )
+    assert not (tmp_path / "chunks" / ".half_written.tmp").exists()
+    assert sum(second.buffer.rejected.values()) == 0  # restoring counts no live rejects
+    assert second.request_fit()
+    g2.wait_for(lambda: second.version == last + 1 and second.future is None, 30, "a new fit")
+    assert {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")} == good  # untouched
+
+
 def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     import rclpy
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -77,29 +78,66 @@ def atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def header_digest(fields: dict) -> str:
+    """sha256 of a header's fields (all but header_sha256 itself), canonical JSON."""
+    body = {k: v for k, v in fields.items() if k != "header_sha256"}
+    return sha256(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+
+
 def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, policy: bytes = b"") -> Path:
     """Write reward_vNNNN.safetensors (+ _policy) then the JSON header last: a header on disk
-    means its payloads are complete."""
+    means its payloads are complete. The header carries its own sha256 (header_sha256) beside the
+    payloads'. An existing version is never overwritten (CheckpointError)."""
     directory = Path(directory)
     stem = f"reward_v{header.version:04d}"
+    if any(directory.glob(f"{stem}*")):
+        raise CheckpointError(f"{directory / stem}.*: version {header.version} exists; a checkpoint is never "
+                              "overwritten")  # fmt: skip
     header.sha256 = sha256(weights)
     atomic_write(directory / f"{stem}.safetensors", weights)
     if policy:
         header.policy_sha256 = sha256(policy)
         atomic_write(directory / f"{stem}_policy.safetensors", policy)
     path = directory / f"{stem}.json"
-    atomic_write(path, json.dumps(asdict(header), indent=1).encode())
+    fields = asdict(header)
+    atomic_write(path, json.dumps({**fields, "header_sha256": header_digest(fields)}, indent=1).encode())
     return path
+
+
+# The JSON types of a header's fields: a header that parses is still checked field by field.
+_HEADER_TYPES = {"run_id": str, "env_id": str, "version": int, "policy_indices": list, "architecture": dict,
+                 "losses": dict, "obs_mean": list, "obs_var": list, "obs_count": (int, float), "sha256": str,
+                 "policy_architecture": dict, "policy_sha256": str}  # fmt: skip
+
+
+def _parse_header(path: Path, fields) -> RewardHeader:
+    if not isinstance(fields, dict):
+        raise CheckpointError(f"{path}: header is not a JSON object")
+    expected = fields.pop("header_sha256", None)
+    if expected is None:
+        raise CheckpointError(f"{path}: header has no header_sha256 (written by an older lfl, or edited)")
+    if header_digest(fields) != expected:
+        raise CheckpointError(f"{path}: header sha256 mismatch (the JSON was changed after it was written)")
+    unknown, missing = set(fields) - set(_HEADER_TYPES), {"run_id", "env_id", "version"} - set(fields)
+    if unknown or missing:
+        raise CheckpointError(f"{path}: header fields unknown {sorted(unknown)} / missing {sorted(missing)}")
+    for name, kind in _HEADER_TYPES.items():
+        if name in fields and (not isinstance(fields[name], kind) or isinstance(fields[name], bool)):
+            raise CheckpointError(f"{path}: header field {name} has type {type(fields[name]).__name__}")
+    if fields["version"] < 1 or not all(isinstance(k, int) and not isinstance(k, bool)
+                                        for k in fields.get("policy_indices", [])):  # fmt: skip
+        raise CheckpointError(f"{path}: header version must be >= 1 and policy_indices integers")
+    return RewardHeader(**fields)
 
 
 def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
     """Read and verify one checkpoint. Raises CheckpointError naming the file and the problem."""
     header_path = Path(header_path)
     try:
-        header = RewardHeader(**json.loads(header_path.read_text()))
+        header = _parse_header(header_path, json.loads(header_path.read_text()))
     except FileNotFoundError:
         raise CheckpointError(f"{header_path}: missing") from None
-    except (json.JSONDecodeError, TypeError, UnicodeDecodeError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise CheckpointError(f"{header_path}: unreadable header ({e})") from e
     weights_path = header_path.with_suffix(".safetensors")
     try:
@@ -118,6 +156,21 @@ def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
     return header, weights, policy
 
 
+def checkpoint_headers(directory: Path) -> list[Path]:
+    """Every reward_vNNNN.json in ``directory``, oldest version first."""
+    return sorted(Path(directory).glob("reward_v[0-9][0-9][0-9][0-9].json"))
+
+
 def latest_checkpoint(directory: Path) -> Path | None:
-    headers = sorted(Path(directory).glob("reward_v[0-9][0-9][0-9][0-9].json"))
+    headers = checkpoint_headers(directory)
     return headers[-1] if headers else None
+
+
+def highest_version(directory: Path) -> int:
+    """The highest version any file in ``directory`` is named for, readable or not: a new
+    checkpoint takes the next one, so a corrupt file never has its number reused."""
+
+    versions = [
+        int(m.group(1)) for p in Path(directory).glob("reward_v*") if (m := re.match(r"reward_v(\d{4})", p.name))
+    ]
+    return max(versions, default=0)

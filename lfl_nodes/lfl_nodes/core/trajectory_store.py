@@ -6,6 +6,7 @@ arrays as tensors and the message metadata as safetensors metadata; written atom
 
 from __future__ import annotations
 
+import hashlib
 import json
 import re
 from pathlib import Path
@@ -35,7 +36,8 @@ def save_chunk(directory: Path, run_id: str, chunk_index: int, last_chunk: bool,
             "policy_index": piece.policy_index, "env_index": piece.env_index, "num_states": piece.num_states,
             "num_actions": piece.num_actions, "obs_count": piece.obs_count, "obs_dim": piece.obs_dim,
             "act_dim": piece.act_dim}  # fmt: skip
-    data = encode_tensors(tensors, metadata={"lfl": json.dumps(meta)})
+    meta_json = json.dumps(meta)
+    data = encode_tensors(tensors, metadata={"lfl": meta_json, "sha256": _digest(tensors, meta_json)})
     path = (
         Path(directory)
         / _safe_run(run_id)
@@ -45,20 +47,53 @@ def save_chunk(directory: Path, run_id: str, chunk_index: int, last_chunk: bool,
     return path
 
 
+def _digest(tensors: dict[str, np.ndarray], meta_json: str) -> str:
+    """sha256 over the metadata and every array (name, dtype, shape, bytes): a stored chunk's
+    checksum covers its data and its header."""
+    h = hashlib.sha256(meta_json.encode())
+    for name in _ARRAYS:
+        a = np.ascontiguousarray(tensors[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+_META_TYPES = {"run_id": str, "chunk_index": int, "last_chunk": bool, "policy_index": int, "env_index": int,
+               "num_states": int, "num_actions": int, "obs_count": (int, float), "obs_dim": int,
+               "act_dim": int}  # fmt: skip
+
+
 def load_chunk(path: Path) -> tuple[str, int, bool, Trajectory]:
-    """(run_id, chunk_index, last_chunk, piece). Raises CheckpointError naming the file."""
+    """(run_id, chunk_index, last_chunk, piece), verified (checksum) and validated as a chunk from
+    the network is. Raises CheckpointError naming the file and the problem."""
     try:
         with safe_open(str(path), framework="numpy") as f:
-            meta = json.loads(f.metadata()["lfl"])
+            metadata = f.metadata() or {}
+            meta_json = metadata["lfl"]
             t = {name: f.get_tensor(name) for name in _ARRAYS}
+        meta = json.loads(meta_json)
     except (SafetensorError, OSError, KeyError, json.JSONDecodeError, TypeError) as e:
-        raise CheckpointError(f"{path}: unreadable stored chunk ({e})") from e
+        raise CheckpointError(f"{path}: unreadable stored chunk ({type(e).__name__}: {e})") from e
+    if "sha256" not in metadata:
+        raise CheckpointError(f"{path}: stored chunk has no checksum")
+    if _digest(t, meta_json) != metadata["sha256"]:
+        raise CheckpointError(f"{path}: stored chunk sha256 mismatch (changed after it was written)")
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: stored chunk metadata is not a JSON object")
+    bad = [k for k, kind in _META_TYPES.items() if not isinstance(meta.get(k), kind)
+           or (kind is int and isinstance(meta.get(k), bool))]  # fmt: skip
+    if bad:
+        raise CheckpointError(f"{path}: stored chunk metadata missing or mistyped: {bad}")
     d, a = meta["obs_dim"], meta["act_dim"]
-    piece = Trajectory(
-        t["observations"].reshape(-1, d), t["next_observations"].reshape(-1, d), t["actions"].reshape(-1, a),
-        t["terminated"].astype(bool), t["truncated"].astype(bool), meta["policy_index"], meta["env_index"],
-        meta["num_states"], meta["num_actions"], t["obs_mean"], t["obs_var"], meta["obs_count"],
-    )  # fmt: skip
+    try:
+        piece = Trajectory(
+            t["observations"].reshape(-1, d), t["next_observations"].reshape(-1, d), t["actions"].reshape(-1, a),
+            t["terminated"].astype(bool), t["truncated"].astype(bool), meta["policy_index"], meta["env_index"],
+            meta["num_states"], meta["num_actions"], t["obs_mean"], t["obs_var"], meta["obs_count"],
+        ).validate()  # fmt: skip
+        check_run_id(meta["run_id"])
+    except (ValueError, TrajectoryError) as e:
+        raise CheckpointError(f"{path}: stored chunk is not a valid chunk ({e})") from e
     return meta["run_id"], meta["chunk_index"], meta["last_chunk"], piece
 
 

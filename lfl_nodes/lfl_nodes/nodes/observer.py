@@ -25,7 +25,8 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
-    latest_checkpoint,
+    checkpoint_headers,
+    highest_version,
     load_checkpoint,
     save_checkpoint,
 )
@@ -80,6 +81,7 @@ class ObserverNode(Node):
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
+        self.quarantine_dir = out / "quarantine"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
         self.fit_seconds: dict[str, float] = {}
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims())
@@ -124,19 +126,27 @@ class ObserverNode(Node):
 
     # ---- restart ---------------------------------------------------------------------------
     def _restore(self) -> None:
-        ckpt = latest_checkpoint(self.ckpt_dir)
-        if ckpt is not None:
+        """Reload the newest checkpoint that verifies and every stored chunk that does. What does not
+        verify is moved to output_dir/quarantine/ (named in the log), never used or overwritten:
+        versions continue after the highest number on disk, readable or not."""
+        for d in (self.chunk_dir, self.ckpt_dir):  # half-written files of a killed run
+            for tmp in d.rglob(".*.tmp") if d.exists() else ():
+                tmp.unlink()
+                self.get_logger().warning(f"removed the half-written {tmp}")
+        self.version = max(highest_version(self.ckpt_dir), highest_version(self.quarantine_dir))
+        for ckpt in reversed(checkpoint_headers(self.ckpt_dir)):
             try:
                 header, weights, policy = load_checkpoint(ckpt)
             except CheckpointError as e:
-                self.get_logger().error(f"ignoring checkpoint: {e}")
-            else:
-                self.version = header.version
-                self.fitted_on = tuple(header.policy_indices)
-                self.latest_msg = reward_model_to_msg(header, weights, policy)
-                self.model_pub.publish(self.latest_msg)
-                self.buffer.run_id = self.buffer.run_id or header.run_id
-                self.get_logger().info(f"restored reward model v{self.version} from {ckpt}")
+                self._quarantine(sorted(ckpt.parent.glob(ckpt.stem + "*")), e)
+                continue
+            self.fitted_on = tuple(header.policy_indices)
+            self.latest_msg = reward_model_to_msg(header, weights, policy)
+            self.model_pub.publish(self.latest_msg)
+            self.buffer.run_id = self.buffer.run_id or header.run_id
+            self.get_logger().info(f"restored reward model v{header.version} from {ckpt}")
+            break
+        live_rejects = self.buffer.rejected.copy()  # what restoring refuses is no live reject
         runs = [self.buffer.run_id] if self.buffer.run_id else stored_runs(self.chunk_dir)[-1:]
         restored = 0
         for run in runs:
@@ -147,8 +157,11 @@ class ObserverNode(Node):
                     run_id, index, last, piece = load_chunk(path)
                     self.buffer.add(run_id, index, last, piece)
                     restored += 1
-                except (CheckpointError, ChunkRejected) as e:
+                except CheckpointError as e:
+                    self._quarantine([path], e)
+                except ChunkRejected as e:
                     self.get_logger().error(f"not restoring {path}: {e}")
+        self.buffer.rejected = live_rejects
         if restored:
             self.get_logger().info(
                 f"restored {restored} chunks of run {self.buffer.run_id}: policies {self.buffer.complete_policies()}"
@@ -181,6 +194,12 @@ class ObserverNode(Node):
     def _on_fit_timer(self) -> None:
         if tuple(self.buffer.complete_policies()) != self.fitted_on:
             self.request_fit()
+
+    def _quarantine(self, paths: list[Path], error: Exception) -> None:
+        self.quarantine_dir.mkdir(parents=True, exist_ok=True)
+        for p in paths:
+            p.replace(self.quarantine_dir / f"{p.parent.name}_{p.name}")
+        self.get_logger().error(f"quarantined {[p.name for p in paths]} to {self.quarantine_dir}: {error}")
 
     # ---- Algorithm 1 in a worker ------------------------------------------------------------
     def request_fit(self, window: int | None = None) -> bool:
