@@ -4,6 +4,8 @@ LFL_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export LFL_ROOT
 # Default DDS discovery multicasts out of the network interface; keep all discovery on this host.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# Other hosts only as named unicast peers (opt-in): LFL_PEERS="host1;host2".
+if [ -n "${LFL_PEERS:-}" ]; then export ROS_STATIC_PEERS="$LFL_PEERS"; fi
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
 # shellcheck disable=SC1091
 source "$LFL_ROOT/.venv/bin/activate"

@@ -67,18 +67,20 @@ def test_parameters_are_read_only_and_described(graph, tmp_path):
 
 
 def test_an_inherited_subnet_discovery_range_is_overridden(tmp_path):
-    """Every node process runs with LOCALHOST discovery whatever it inherits (opt out: LFL_DISCOVERY_RANGE)."""
+    """Every node process runs with LOCALHOST discovery whatever it inherits; other hosts only as
+    named unicast peers (LFL_PEERS -> ROS_STATIC_PEERS)."""
     code = ("import os, rclpy\nfrom lfl_nodes.nodes.common import spin_node\n"
             "class N(rclpy.node.Node):\n"
             "    def __init__(self):\n        super().__init__('probe'); self.done = True\n"
-            "        print('range', os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'], flush=True)\n"
+            "        print('range', os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'], os.environ.get('ROS_STATIC_PEERS'),"
+            " flush=True)\n"
             "import rclpy.node\nspin_node(N, ['probe'])\n")  # fmt: skip
     env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "LFL_SHUTDOWN_GRACE_S": "5"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
-    assert "range LOCALHOST" in r.stdout, r.stdout + r.stderr
+    assert "range LOCALHOST None" in r.stdout, r.stdout + r.stderr
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-                       env={**env, "LFL_DISCOVERY_RANGE": "SUBNET"})  # fmt: skip
-    assert "range SUBNET" in r.stdout, r.stdout + r.stderr
+                       env={**env, "LFL_PEERS": "10.0.0.2;10.0.0.3"})  # fmt: skip
+    assert "range LOCALHOST 10.0.0.2;10.0.0.3" in r.stdout, r.stdout + r.stderr
 
 
 def test_bag_observer_flags_are_spelt_like_the_parameters_with_their_help():

@@ -111,13 +111,20 @@ def _default_of(f: dataclasses.Field):
 SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
 
 
+def apply_network_rule() -> None:
+    """Automatic discovery on this host only, forced (an inherited SUBNET would multicast out of the
+    machine's interface). Other hosts are reached only as named unicast peers: LFL_PEERS="h1;h2"
+    becomes ROS_STATIC_PEERS."""
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    if os.environ.get("LFL_PEERS"):
+        os.environ["ROS_STATIC_PEERS"] = os.environ["LFL_PEERS"]
+
+
 def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
     For a node's own process (its main): it arms an exit watchdog for the rest of the process.
     A node that cannot start (a ValueError, or one of ``expected``) prints ``error: ...``, exit 2."""
-    # Forced, not defaulted: an inherited SUBNET would multicast out of the machine's interface.
-    # Multi-host runs opt in with LFL_DISCOVERY_RANGE (e.g. SUBNET, with static peers).
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = os.environ.get("LFL_DISCOVERY_RANGE", "LOCALHOST")
+    apply_network_rule()
     # A node that does not stop can be asked where it is: SIGUSR1 dumps every thread's stack to stderr.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(args if args is not None else sys.argv)

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import rclpy
 
 from lfl_msgs.srv import ObserverStatus
-from lfl_nodes.nodes.common import STATUS_SERVICE
+from lfl_nodes.nodes.common import STATUS_SERVICE, apply_network_rule
 
 
 def query_status(node, timeout: float = 10.0) -> ObserverStatus.Response:
@@ -41,7 +40,7 @@ def main(args=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--timeout", type=float, default=10.0)
     ns, ros_args = ap.parse_known_args(args if args is not None else sys.argv[1:])
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = os.environ.get("LFL_DISCOVERY_RANGE", "LOCALHOST")
+    apply_network_rule()
     rclpy.init(args=["observer_status", *ros_args])
     node = rclpy.create_node("observer_status")
     try:
