@@ -199,6 +199,19 @@ def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     model_pub.publish(bad)
     graph.wait_for(lambda: policy.refused == 1, 10, "refusal")
     assert policy.version == good.version < 99
+    # Malformed headers are refused (and counted) too, never a crash; the node keeps its model.
+    for i, (field, value) in enumerate([("architecture_json", "null"), ("architecture_json", "[1]"),
+                                        ("policy_indices", []), ("obs_var", [float("nan")])]):  # fmt: skip
+        worse = RewardModel()
+        for f in good.get_fields_and_field_types():
+            setattr(worse, f, getattr(good, f))
+        worse.version = 100 + i
+        if field == "obs_var":
+            worse.obs_mean = [0.0]
+        setattr(worse, field, value)
+        model_pub.publish(worse)
+        graph.wait_for(lambda n=i: policy.refused == 2 + n, 10, f"refusal of {field}={value!r}")
+    assert policy.version == good.version
 
 
 def test_wrong_parameters_are_refused_with_a_clear_error(graph):

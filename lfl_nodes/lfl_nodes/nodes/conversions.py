@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import array
 import json
+import math
 
 import numpy as np
 
@@ -152,6 +153,13 @@ def msg_to_reward_model(msg: RewardModel) -> tuple[RewardHeader, dict, dict]:
         policy_arch = json.loads(msg.policy_architecture_json) if msg.policy_architecture_json else {}
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{what}: architecture_json is not JSON ({e})") from e
+    if not isinstance(arch, dict) or not isinstance(policy_arch, dict):
+        raise CheckpointError(f"{what}: architecture_json and policy_architecture_json must be JSON objects")
+    if not msg.policy_indices:
+        raise CheckpointError(f"{what}: no policy_indices (a model is fitted on at least 2 policies)")
+    n = len(msg.obs_mean)
+    if len(msg.obs_var) != n or not all(map(math.isfinite, [*msg.obs_mean, *msg.obs_var, msg.obs_count])):
+        raise CheckpointError(f"{what}: obs_mean / obs_var must have the same length and be finite")
     if len(msg.loss_names) != len(msg.loss_values):
         raise CheckpointError(f"{what}: {len(msg.loss_names)} loss names but {len(msg.loss_values)} values")
     tensors = decode_tensors(bytes(msg.weights), msg.weights_sha256, what)

@@ -143,8 +143,10 @@ class ObserverPolicyNode(Node):
             tensors = {k: np.asarray(v) for k, v in tensors.items()}
             RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean, header.obs_var,
                            header.obs_count)  # fmt: skip
-        except (RuntimeError, KeyError, ValueError) as e:
-            return self._refuse(msg, f"reward tensors do not load ({e})")
+        except (RuntimeError, KeyError, ValueError, TypeError) as e:
+            return self._refuse(msg, f"reward tensors do not load ({type(e).__name__}: {e})")
+        if len(header.obs_mean) not in (0, self.dims[0]):
+            return self._refuse(msg, f"normalisation for {len(header.obs_mean)} dims, the env has {self.dims[0]}")
         model = (header.version, tensors, arch, np.asarray(header.obs_mean), np.asarray(header.obs_var),
                  header.obs_count)  # fmt: skip
         if self.proc is not None:
