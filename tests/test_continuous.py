@@ -490,3 +490,33 @@ def test_algorithm1_device_is_validated_and_a_cuda_fit_matches_the_cpu_one():
     a = np.random.default_rng(1).uniform(-1.5, 1.5, (500, 1)).astype(np.float32)
     r_cpu, r_gpu = (RewardFunction(x.reward_state, x.architecture, x.obs_mean, x.obs_var)(s, a) for x in (cpu, gpu))
     assert np.corrcoef(r_cpu, r_gpu)[0, 1] > 0.999 and _reward_corr(gpu, m, c) > 0.95
+
+
+def test_the_recovered_reward_as_a_gymnasium_wrapper(tmp_path):
+    import gymnasium as gym
+
+    from lfl_nodes.core.checkpoint import CheckpointError, save_checkpoint
+    from lfl_nodes.core.recovered_reward import RecoveredReward
+    from lfl_nodes.core.reward_fitting import fit_reward_model
+
+    cfg = PPOConfig(env_id="InvertedPendulum-v5", num_updates=3, seed=0, **SMALL)
+    trajs = [u.trajectory for u in train(cfg)]
+    tiny = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20)
+    header, weights, policy = fit_reward_model(trajs, "run", cfg.env_id, neural=tiny)
+    header.version = 1
+    path = save_checkpoint(tmp_path, header, weights, policy)
+    env = RecoveredReward(gym.make(cfg.env_id), path)
+    obs, _ = env.reset(seed=0)
+    state = {k: torch.as_tensor(v) for k, v in decode_tensors(weights, header.sha256, "w").items()}
+    model = RewardFunction(state, header.architecture, header.obs_mean, header.obs_var, header.obs_count)
+    for _ in range(5):
+        a = env.action_space.sample()
+        nxt, r, term, trunc, info = env.step(a)
+        want = model(np.asarray(obs, np.float32)[None], np.asarray(a, np.float32)[None])[0]
+        assert r == pytest.approx(float(want)) and "true_reward" in info and info["true_reward"] == 1.0
+        obs = nxt
+    with pytest.raises(CheckpointError, match=r"\(obs, act\)"):
+        RecoveredReward(gym.make("HalfCheetah-v5"), path)
+    (tmp_path / "reward_v0001.safetensors").write_bytes(b"x" + weights[1:])
+    with pytest.raises(CheckpointError, match="sha256 mismatch"):
+        RecoveredReward(gym.make(cfg.env_id), path)
