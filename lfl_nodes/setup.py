@@ -30,6 +30,8 @@ setup(
             "bag_info = lfl_nodes.nodes.bag_tools:info_main",
             "bag_observer = lfl_nodes.nodes.bag_observer:main",
             "bag_recover = lfl_nodes.nodes.bag_tools:recover_main",
+            "bag_import = lfl_nodes.nodes.bag_convert:import_main",
+            "bag_export = lfl_nodes.nodes.bag_convert:export_main",
         ],
     },
 )

@@ -410,3 +410,44 @@ def test_bag_info_into_a_closed_pipe_is_quiet(recorded):
                        text=True, timeout=60)  # fmt: skip
     os.close(write)
     assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_bag_export_import_round_trip_is_bit_identical(recorded, tmp_path):
+    from lfl_nodes.nodes.bag_convert import export_bag, import_arrays, load_npz
+
+    first = export_bag(recorded / "bag", tmp_path / "a")
+    assert [f.name for f in first] == [f"p{k:06d}_e000.npz" for k in range(4)]
+    n = import_arrays(tmp_path / "a", tmp_path / "bag2", "imported-run", chunk_steps=300)
+    assert n == sum(-(-load_npz(f).num_steps // 300) for f in first)  # 300-step chunks
+    again = export_bag(tmp_path / "bag2", tmp_path / "b")
+    for f, g in zip(first, again, strict=True):
+        with np.load(f) as x, np.load(g) as y:
+            assert sorted(x.files) == sorted(y.files)
+            assert all(x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes() for k in x.files), f.name
+    # The imported bag is a dataset like any other: the offline observer fits on it.
+    assert load_checkpoint(offline_observer(str(tmp_path / "bag2"), str(tmp_path / "fit"), env_id="gridworld"))[0]
+
+
+def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):
+    from lfl_nodes.nodes.bag_convert import import_arrays
+
+    src = tmp_path / "src"
+    src.mkdir()
+    np.savez(src / "p000000_e000.npz", observations=np.zeros((3, 2), np.float32))
+    with pytest.raises(BagError, match="missing arrays") as e:
+        import_arrays(src, tmp_path / "bag", "run")
+    assert "p000000_e000.npz" in str(e.value) and not (tmp_path / "bag").exists()
+    t = {k: np.zeros((3, 2), np.float32) for k in ("observations", "next_observations", "actions")}
+    t["observations"][0, 0] = np.nan
+    np.savez(src / "p000000_e000.npz", **t, terminated=np.zeros(3, bool), truncated=np.zeros(3, bool), policy_index=0)
+    with pytest.raises(BagError, match="NaN"):
+        import_arrays(src, tmp_path / "bag", "run")
+    np.savez(
+        src / "p000000_e000.npz",
+        **{**t, "observations": np.array([object()], dtype=object)},
+        terminated=np.zeros(3, bool),
+        truncated=np.zeros(3, bool),
+        policy_index=0,
+    )
+    with pytest.raises(BagError, match="not a trajectory file"):  # never unpickled
+        import_arrays(src, tmp_path / "bag", "run")
