@@ -1,5 +1,7 @@
 """The three nodes in one process on one executor: the grid-world LfL pipeline end to end."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -98,8 +100,9 @@ def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_pat
     rejected = dict(observer.buffer.rejected)
     assert rejected == {"malformed": 2, "duplicate": 1, "out_of_order": 1, "foreign_run": 1}
     dropped = [ln for ln in capfd.readouterr().err.splitlines() if "[observer]: dropped chunk (policy" in ln]
-    assert [ln.split(": ")[2] for ln in dropped] == ["malformed", "malformed", "duplicate", "out_of_order",
-                                                     "foreign_run"]  # fmt: skip
+    # One log line per dropped chunk, naming its reason (the counts above are the interface).
+    reasons = [re.search(r"\b(malformed|duplicate|out_of_order|foreign_run)\b", ln) for ln in dropped]
+    assert len(dropped) == 5 and sorted(m.group(1) for m in reasons) == sorted(rejected.elements())
     reply = call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request())
     assert reply.accepted and reply.next_version == 1
     graph.wait_for(lambda: observer.version == 1, 20, "triggered fit")
@@ -140,6 +143,39 @@ def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
     g2.wait_for(lambda: models and models[-1].version == second.version, 10, "latched latest model")
 
 
+def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused(make_graph, tmp_path):
+    import rclpy
+
+    params = overrides(output_dir=str(tmp_path))
+    g1 = make_graph()
+    first = g1.add(ObserverNode(context=g1.context, parameter_overrides=params))
+    pub_node = g1.add(rclpy.create_node("q_pub", context=g1.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    g1.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    for m in [m for chunks in _gridworld_chunks() for m in chunks]:
+        pub.publish(m)
+    g1.wait_for(lambda: first.version >= 2 and first.future is None and first.fitted_on == (0, 1, 2), 30, "fits")
+    last = first.version
+    g1.close()
+    ckpt = tmp_path / "checkpoints"
+    good = {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")}
+    bad = ckpt / f"reward_v{last:04d}.safetensors"
+    bad.write_bytes(bytes([bad.read_bytes()[0] ^ 1]) + bad.read_bytes()[1:])  # one flipped byte
+    (tmp_path / "chunks" / ".half_written.tmp").write_bytes(b"x")  # a kill mid-write
+
+    g2 = make_graph()
+    second = g2.add(ObserverNode(context=g2.context, parameter_overrides=params))
+    assert second.version == last and second.latest_msg.version == last - 1  # the newest that verifies
+    assert sorted(p.name for p in (tmp_path / "quarantine").iterdir()) == sorted(
+        f"checkpoints_reward_v{last:04d}{s}" for s in (".json", ".safetensors", "_policy.safetensors")
+    )
+    assert not (tmp_path / "chunks" / ".half_written.tmp").exists()
+    assert sum(second.buffer.rejected.values()) == 0  # restoring counts no live rejects
+    assert second.request_fit()
+    g2.wait_for(lambda: second.version == last + 1 and second.future is None, 30, "a new fit")
+    assert {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")} == good  # untouched
+
+
 def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     import rclpy
 
@@ -163,6 +199,19 @@ def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     model_pub.publish(bad)
     graph.wait_for(lambda: policy.refused == 1, 10, "refusal")
     assert policy.version == good.version < 99
+    # Malformed headers are refused (and counted) too, never a crash; the node keeps its model.
+    for i, (field, value) in enumerate([("architecture_json", "null"), ("architecture_json", "[1]"),
+                                        ("policy_indices", []), ("obs_var", [float("nan")])]):  # fmt: skip
+        worse = RewardModel()
+        for f in good.get_fields_and_field_types():
+            setattr(worse, f, getattr(good, f))
+        worse.version = 100 + i
+        if field == "obs_var":
+            worse.obs_mean = [0.0]
+        setattr(worse, field, value)
+        model_pub.publish(worse)
+        graph.wait_for(lambda n=i: policy.refused == 2 + n, 10, f"refusal of {field}={value!r}")
+    assert policy.version == good.version
 
 
 def test_wrong_parameters_are_refused_with_a_clear_error(graph):

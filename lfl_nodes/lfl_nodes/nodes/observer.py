@@ -14,6 +14,8 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 from rclpy.node import Node
 
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
@@ -23,10 +25,13 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
-    latest_checkpoint,
+    checkpoint_headers,
+    highest_version,
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.gridworld import make_gridworld
+from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
@@ -56,6 +61,16 @@ class ObserverNodeConfig:
     window: int = 0  # fit on the last W complete policies (0 = all)
     min_policies: int = 2  # a fit needs at least this many complete policies
 
+    def __post_init__(self):
+        for name in ("fit_every", "fit_period_s", "window", "min_policies"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.env_index < -1:
+            raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
+        out = Path(self.output_dir)
+        if out.exists() and not out.is_dir():  # found here, not by a crash at the first chunk
+            raise ValueError(f"output_dir {self.output_dir} exists and is not a directory")
+
 
 class ObserverNode(Node):
     def __init__(self, **node_kwargs):
@@ -66,7 +81,10 @@ class ObserverNode(Node):
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
-        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index)
+        self.quarantine_dir = out / "quarantine"
+        self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
+        self.fit_seconds: dict[str, float] = {}
+        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims())
         self.version = 0
         self.latest_msg: RewardModel | None = None
         self.fitted_on: tuple[int, ...] = ()
@@ -90,21 +108,45 @@ class ObserverNode(Node):
             f"fit every {self.cfg.fit_every} policies, window {self.cfg.window or 'all'}"
         )
 
+    def _env_dims(self) -> tuple[int, int, int, int] | None:
+        """(obs_dim, act_dim, num_states, num_actions) of env_id: a chunk of another shape is refused
+        (inconsistent_dims) before it can size a fit. None for an env Gymnasium does not know."""
+        if self.cfg.env_id == "gridworld":
+            w = make_gridworld()
+            return (1, 1, w.num_states, w.num_actions)
+        try:
+            env = gym.make(self.cfg.env_id)
+        except Exception as e:  # a user's env that is not registered here: the first chunk decides
+            self.get_logger().warning(f"cannot make {self.cfg.env_id} ({type(e).__name__}); its dims come from "
+                                      f"the first chunk")  # fmt: skip
+            return None
+        dims = (int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), 0, 0)
+        env.close()
+        return dims
+
     # ---- restart ---------------------------------------------------------------------------
     def _restore(self) -> None:
-        ckpt = latest_checkpoint(self.ckpt_dir)
-        if ckpt is not None:
+        """Reload the newest checkpoint that verifies and every stored chunk that does. What does not
+        verify is moved to output_dir/quarantine/ (named in the log), never used or overwritten:
+        versions continue after the highest number on disk, readable or not."""
+        for d in (self.chunk_dir, self.ckpt_dir):  # half-written files of a killed run
+            for tmp in d.rglob(".*.tmp") if d.exists() else ():
+                tmp.unlink()
+                self.get_logger().warning(f"removed the half-written {tmp}")
+        self.version = max(highest_version(self.ckpt_dir), highest_version(self.quarantine_dir))
+        for ckpt in reversed(checkpoint_headers(self.ckpt_dir)):
             try:
                 header, weights, policy = load_checkpoint(ckpt)
             except CheckpointError as e:
-                self.get_logger().error(f"ignoring checkpoint: {e}")
-            else:
-                self.version = header.version
-                self.fitted_on = tuple(header.policy_indices)
-                self.latest_msg = reward_model_to_msg(header, weights, policy)
-                self.model_pub.publish(self.latest_msg)
-                self.buffer.run_id = self.buffer.run_id or header.run_id
-                self.get_logger().info(f"restored reward model v{self.version} from {ckpt}")
+                self._quarantine(sorted(ckpt.parent.glob(ckpt.stem + "*")), e)
+                continue
+            self.fitted_on = tuple(header.policy_indices)
+            self.latest_msg = reward_model_to_msg(header, weights, policy)
+            self.model_pub.publish(self.latest_msg)
+            self.buffer.run_id = self.buffer.run_id or header.run_id
+            self.get_logger().info(f"restored reward model v{header.version} from {ckpt}")
+            break
+        live_rejects = self.buffer.rejected.copy()  # what restoring refuses is no live reject
         runs = [self.buffer.run_id] if self.buffer.run_id else stored_runs(self.chunk_dir)[-1:]
         restored = 0
         for run in runs:
@@ -115,8 +157,11 @@ class ObserverNode(Node):
                     run_id, index, last, piece = load_chunk(path)
                     self.buffer.add(run_id, index, last, piece)
                     restored += 1
-                except (CheckpointError, ChunkRejected) as e:
+                except CheckpointError as e:
+                    self._quarantine([path], e)
+                except ChunkRejected as e:
                     self.get_logger().error(f"not restoring {path}: {e}")
+        self.buffer.rejected = live_rejects
         if restored:
             self.get_logger().info(
                 f"restored {restored} chunks of run {self.buffer.run_id}: policies {self.buffer.complete_policies()}"
@@ -150,6 +195,12 @@ class ObserverNode(Node):
         if tuple(self.buffer.complete_policies()) != self.fitted_on:
             self.request_fit()
 
+    def _quarantine(self, paths: list[Path], error: Exception) -> None:
+        self.quarantine_dir.mkdir(parents=True, exist_ok=True)
+        for p in paths:
+            p.replace(self.quarantine_dir / f"{p.parent.name}_{p.name}")
+        self.get_logger().error(f"quarantined {[p.name for p in paths]} to {self.quarantine_dir}: {error}")
+
     # ---- Algorithm 1 in a worker ------------------------------------------------------------
     def request_fit(self, window: int | None = None) -> bool:
         """Start a fit now, or after the running one. False when there is too little data."""
@@ -166,8 +217,14 @@ class ObserverNode(Node):
         return True
 
     def _fit(self, trajectories, cfg, run_id):
+        self.fit_seconds = {}
+
+        def progress(phase: str, seconds: float) -> None:  # on the worker thread: the logger is thread-safe
+            self.fit_seconds[phase] = seconds
+            self.get_logger().info(f"Algorithm 1 on {len(trajectories)} policies: {phase} done in {seconds:.1f} s")
+
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
-                                should_stop=self.cancel.is_set)  # fmt: skip
+                                should_stop=self.cancel.is_set, progress=progress)  # fmt: skip
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():
@@ -185,6 +242,10 @@ class ObserverNode(Node):
             self.latest_msg.header.stamp = self.get_clock().now().to_msg()
             self.model_pub.publish(self.latest_msg)
             self.fitted_on = tuple(header.policy_indices)
+            p = header.policy_indices
+            self.metrics.write(version=self.version, policies=f"{p[0]}..{p[-1]}", num_policies=len(p),
+                               seconds=time.monotonic() - self.fit_started, loss=header.losses,
+                               phase_seconds=dict(self.fit_seconds))  # fmt: skip
             self.get_logger().info(
                 f"reward model v{self.version} on policies {header.policy_indices[0]}..{header.policy_indices[-1]} "
                 f"({len(header.policy_indices)}) in {time.monotonic() - self.fit_started:.2f} s, "
@@ -223,6 +284,7 @@ class ObserverNode(Node):
     def close(self) -> None:
         self.cancel.set()  # a fit's result could no longer be published: do not wait for it
         self.worker.shutdown(wait=True, cancel_futures=True)
+        self.metrics.close()
 
 
 def main(args=None):
