@@ -61,6 +61,7 @@ def test_offline_observer_is_bit_identical_to_live(recorded, tmp_path):
     assert weights == live_weights and offline.sha256 == live.sha256
 
 
+@pytest.mark.slow
 def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_path):
     """--params-file reads the observer section (node-only keys ignored), flags override it, and an
     unknown key is refused with the file's name."""

@@ -97,7 +97,7 @@ def test_stored_chunks_round_trip_and_order(tmp_path):
     files[0].write_bytes(b"garbage")
     with pytest.raises(CheckpointError, match="p000000_e000_c00000"):
         load_chunk(files[0])
-    with pytest.raises(ValueError, match="directory name"):
+    with pytest.raises(ValueError, match="not a usable run id"):
         save_chunk(tmp_path, "../escape", 0, True, traj(3))
 
 

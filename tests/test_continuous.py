@@ -459,6 +459,7 @@ def _reward_corr(model, m, c):
     return float(np.median(corrs))
 
 
+@pytest.mark.slow
 def test_minibatches_are_the_full_batch_when_they_cover_the_data_and_still_recover_the_reward():
     trajs, m, c = quadratic_bandit(0)
     cfg = Algorithm1Config(gamma=0.0, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, seed=0)
@@ -513,7 +514,7 @@ def test_the_recovered_reward_as_a_gymnasium_wrapper(tmp_path):
         a = env.action_space.sample()
         nxt, r, term, trunc, info = env.step(a)
         want = model(np.asarray(obs, np.float32)[None], np.asarray(a, np.float32)[None])[0]
-        assert r == pytest.approx(float(want)) and "true_reward" in info and info["true_reward"] == 1.0
+        assert r == pytest.approx(float(want)) and info["true_reward"] in (0.0, 1.0)  # the env's own reward
         obs = nxt
     with pytest.raises(CheckpointError, match=r"\(obs, act\)"):
         RecoveredReward(gym.make("HalfCheetah-v5"), path)

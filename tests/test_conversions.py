@@ -50,7 +50,8 @@ def test_round_trip_empty():
     traj = make(0, policy_index=3)
     msgs = trajectory_to_chunks(traj, "run")
     assert len(msgs) == 1 and msgs[0].num_steps == 0 and msgs[0].last_chunk
-    assert_same(traj, chunk_to_trajectory(msgs[0]))
+    with pytest.raises(TrajectoryError, match="num_steps"):  # an empty chunk cannot fix a run's dims
+        chunk_to_trajectory(msgs[0])
 
 
 def test_round_trip_large_and_chunked():

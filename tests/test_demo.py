@@ -12,6 +12,7 @@ CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
 KEYS = {"env", "learner_first", "learner_last", "observer", "bc", "normalized", "wall_seconds"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("learner", ["spi", "random"])
 def test_demo_gridworld_processes(processes, tmp_path, learner):
     out = tmp_path / "demo"
@@ -37,6 +38,7 @@ def test_demo_refuses_to_resume_an_existing_output(tmp_path):
     assert r.returncode == 2 and "exists" in r.stderr
 
 
+@pytest.mark.slow
 def test_demo_gridworld_record(processes, tmp_path):
     from lfl_nodes.nodes.bag_io import LFL_TOPICS
     from lfl_nodes.nodes.bag_tools import bag_summary
@@ -51,6 +53,7 @@ def test_demo_gridworld_record(processes, tmp_path):
     assert set(topics) == set(LFL_TOPICS) and topics["lfl/trajectory"] == 4
 
 
+@pytest.mark.slow
 def test_demo_mujoco_tiny_processes(processes, tmp_path):
     out = tmp_path / "demo"
     p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file",

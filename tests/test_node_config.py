@@ -43,7 +43,8 @@ def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params,
     for p in params:
         args += ["-p", p]
     r = run_node(node, *args)
-    assert r.returncode == 2 and f"error: {problem}" in r.stderr, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and len(errors) == 1 and problem in errors[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
 
 

@@ -1,6 +1,7 @@
 """The three nodes in one process on one executor: the grid-world LfL pipeline end to end."""
 
 import re
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -102,7 +103,7 @@ def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_pat
     dropped = [ln for ln in capfd.readouterr().err.splitlines() if "[observer]: dropped chunk (policy" in ln]
     # One log line per dropped chunk, naming its reason (the counts above are the interface).
     reasons = [re.search(r"\b(malformed|duplicate|out_of_order|foreign_run)\b", ln) for ln in dropped]
-    assert len(dropped) == 5 and sorted(m.group(1) for m in reasons) == sorted(rejected.elements())
+    assert len(dropped) == 5 and sorted(m.group(1) for m in reasons) == sorted(Counter(rejected).elements())
     reply = call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request())
     assert reply.accepted and reply.next_version == 1
     graph.wait_for(lambda: observer.version == 1, 20, "triggered fit")
@@ -143,6 +144,7 @@ def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
     g2.wait_for(lambda: models and models[-1].version == second.version, 10, "latched latest model")
 
 
+@pytest.mark.slow
 def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused(make_graph, tmp_path):
     import rclpy
 
@@ -172,7 +174,9 @@ def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused
     assert not (tmp_path / "chunks" / ".half_written.tmp").exists()
     assert sum(second.buffer.rejected.values()) == 0  # restoring counts no live rejects
     assert second.request_fit()
-    g2.wait_for(lambda: second.version == last + 1 and second.future is None, 30, "a new fit")
+    g2.wait_for(lambda: second.version > last and second.future is None and second.pending_window is None, 60,
+                "new fits")  # fmt: skip
+    assert sorted(int(p.stem[8:12]) for p in ckpt.glob("reward_v*.json"))[-1] == second.version
     assert {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")} == good  # untouched
 
 

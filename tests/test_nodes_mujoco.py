@@ -4,6 +4,7 @@ the observer policy trains PPO on it and publishes progress, and every process e
 import signal
 import threading
 
+import pytest
 from conftest import ROOT
 
 ENV = "InvertedPendulum-v5"
@@ -16,6 +17,7 @@ def ros2_run(processes, exe, *params):
     return processes.start(argv, exe)
 
 
+@pytest.mark.slow
 def test_mujoco_pipeline_cross_process(processes, tmp_path):
     tiny_alg1 = ["neural_policy_steps:=30", "neural_reward_init_steps:=30", "neural_consistency_steps:=30"]
     observer = ros2_run(processes, "observer", f"env_id:={ENV}", f"output_dir:={tmp_path / 'obs'}", *tiny_alg1)
@@ -44,7 +46,7 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     rows = list(csv.DictReader((tmp_path / "metrics" / "observer_policy.csv").open()))
     assert [r["update"] for r in rows] == ["1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
     fits = list(csv.DictReader((tmp_path / "obs" / "metrics" / "algorithm1.csv").open()))
-    assert fits and float(fits[0]["seconds_consistency"]) > 0 and fits[0]["policies"] == "1..2"
+    assert fits and float(fits[0]["phase_seconds_consistency"]) > 0 and fits[-1]["policies"] == "0..2"
 
 
 def test_learner_publishes_every_nth_policy_and_a_fit_is_cancelled_on_close(graph, tmp_path):

@@ -63,9 +63,10 @@ def declare_config(node: Node, config_cls, overrides: dict | None = None, prefix
             descriptor = ParameterDescriptor(description=helps.get(f.name, ""), read_only=True)
             try:
                 value = node.declare_parameter(name, default, descriptor).value
-            except InvalidParameterTypeException as e:
+            except InvalidParameterTypeException:
+                given = node._parameter_overrides[name].value
                 raise ConfigError(f"parameter {name}: expected a {type(default).__name__} (default {default!r}), "
-                                  f"got {e.parameter.value!r}") from None  # fmt: skip
+                                  f"got {given!r}") from None  # fmt: skip
         if isinstance(default, float) and isinstance(value, int):
             value = float(value)
         values[f.name] = value
