@@ -521,3 +521,18 @@ def test_the_recovered_reward_as_a_gymnasium_wrapper(tmp_path):
     (tmp_path / "reward_v0001.safetensors").write_bytes(b"x" + weights[1:])
     with pytest.raises(CheckpointError, match="sha256 mismatch"):
         RecoveredReward(gym.make(cfg.env_id), path)
+
+
+def test_a_fit_reports_each_phase_and_its_progress_while_it_runs(monkeypatch):
+    import lfl_nodes.core.algorithm1 as a1
+
+    monkeypatch.setattr(a1, "PROGRESS_S", 0.0)  # report at every poll (every 25 steps)
+    trajs, _, _ = quadratic_bandit(0)
+    calls = []
+    cfg = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100, patience=0)
+    quiet = fit_reward(trajs, cfg)
+    model = fit_reward(trajs, cfg, progress=lambda phase, s, done: calls.append((phase, done)))
+    assert [p for p, done in calls if done] == ["policies", "divergences", "reward_init", "consistency"]
+    running = [p for p, done in calls if not done]
+    assert running.count("consistency") == 4 and running.count("policies") >= 4 and "reward_init" in running
+    assert all(torch.equal(quiet.reward_state[k], model.reward_state[k]) for k in quiet.reward_state)  # same fit

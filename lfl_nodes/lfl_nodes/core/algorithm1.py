@@ -44,6 +44,9 @@ from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult, Rewar
 from lfl_nodes.core.shaping import fit_consistency
 from lfl_nodes.core.trajectory import Trajectory
 
+PROGRESS_S = 5.0  # seconds between progress reports while a phase runs
+_NEXT = {"policies": "divergences", "divergences": "reward_init", "reward_init": "consistency"}
+
 # Importers of the fit's results and networks find them here as before.
 __all__ = ["Algorithm1Config", "BatchedGaussian", "DriftGaussian", "FitCancelled", "RewardFunction",
            "RewardModelResult", "StopCheck", "fit_policies", "fit_reward"]  # fmt: skip
@@ -191,7 +194,7 @@ def _observe(trajectories: list[Trajectory], cfg: Algorithm1Config, device: torc
 
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
                policies: dict[int, dict[str, torch.Tensor]] | None = None,
-               progress: Callable[[str, float], None] | None = None) -> RewardModelResult:  # fmt: skip
+               progress: Callable[[str, float, bool], None] | None = None) -> RewardModelResult:  # fmt: skip
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
     ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
     fits (not the short one-sample KL regression); True raises FitCancelled.
@@ -199,7 +202,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     per trajectory) in place of step 1's fits, and the last of them as pi_phi: a reference that says
     what estimating both from one trajectory per policy costs. No observer has them. They must have
     run on observations clipped at ``cfg.clip_obs``, as the trajectories' statistics are applied here.
-    ``progress(phase, seconds)`` is called as each of the four phases ends."""
+    ``progress(phase, seconds, done)`` is called as each of the four phases ends (done True) and
+    about every PROGRESS_S seconds while one runs (done False, seconds so far)."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -211,12 +215,24 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     seconds: dict[str, float] = {}
+    running = {"phase": "policies", "t0": time.perf_counter(), "told": time.perf_counter()}
 
     def phase_done(name: str, t0: float) -> None:
         seconds[name] = time.perf_counter() - t0
         if progress is not None:
-            progress(name, seconds[name])
+            progress(name, seconds[name], True)
+        running.update(t0=time.perf_counter(), phase=_NEXT.get(name, ""))
 
+    caller_stop = should_stop
+
+    def poll() -> bool:  # every fit loop polls this every 25 steps: it also reports progress
+        now = time.perf_counter()
+        if progress is not None and now - running["told"] >= PROGRESS_S:
+            running["told"] = now
+            progress(running["phase"], now - running["t0"], False)
+        return bool(caller_stop is not None and caller_stop())
+
+    should_stop = poll
     t0 = time.perf_counter()
     obs = _observe(trajectories, cfg, device)
     pols, hidden, from_step1, info = _step1_policies(obs, cfg, should_stop, policies)

@@ -21,7 +21,7 @@ def fit_reward_model(
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
     should_stop: StopCheck = None,
-    progress: Callable[[str, float], None] | None = None,
+    progress: Callable[[str, float, bool], None] | None = None,
 ) -> tuple[RewardHeader, bytes, bytes]:
     """(header without version, reward safetensors bytes, cloned-policy safetensors bytes).
     Discrete trajectories use the tabular Algorithm 1, continuous ones the neural one; the header's

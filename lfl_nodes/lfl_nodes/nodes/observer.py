@@ -219,9 +219,11 @@ class ObserverNode(Node):
     def _fit(self, trajectories, cfg, run_id):
         self.fit_seconds = {}
 
-        def progress(phase: str, seconds: float) -> None:  # on the worker thread: the logger is thread-safe
-            self.fit_seconds[phase] = seconds
-            self.get_logger().info(f"Algorithm 1 on {len(trajectories)} policies: {phase} done in {seconds:.1f} s")
+        def progress(phase: str, seconds: float, done: bool) -> None:  # on the worker thread (the logger is safe)
+            if done:
+                self.fit_seconds[phase] = seconds
+            what = "done in" if done else "running,"
+            self.get_logger().info(f"Algorithm 1 on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s")
 
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
                                 should_stop=self.cancel.is_set, progress=progress)  # fmt: skip
