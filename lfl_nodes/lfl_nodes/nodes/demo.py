@@ -53,6 +53,15 @@ def _commit() -> str:
     return (head + ("-dirty" if run("status", "--porcelain", "--untracked-files=no") else "")) if head else "unknown"
 
 
+def _shown(path: Path) -> str:
+    """A path inside the checkout relative to it (results.json names the file, not this machine)."""
+    root = Path(__file__).resolve().parents[3]
+    try:
+        return str(path.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
+
+
 def ros_params(**kv) -> list[str]:
     out = []
     for k, v in kv.items():
@@ -293,7 +302,7 @@ def main(argv=None) -> int:
         "observed_policies": len(ks),
         "wall_seconds": wall,
         "seed": run["sections"]["learner"].get("seed", 0),
-        "params_file": args.params_file,
+        "params_file": _shown(Path(args.params_file)),
         "config": run["sections"],  # every node's parameters as run (file + --set)
         "commit": _commit(),
     }  # fmt: skip
