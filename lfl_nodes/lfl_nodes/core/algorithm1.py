@@ -32,6 +32,7 @@ import torch
 
 from lfl_nodes.core.improvements import improvement_targets
 from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.policy import resolve_device
 from lfl_nodes.core.policy_fits import (
     BatchedGaussian,
     DriftGaussian,
@@ -39,7 +40,6 @@ from lfl_nodes.core.policy_fits import (
     StopCheck,
     fit_policies,
 )
-from lfl_nodes.core.ppo import resolve_device
 from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult, RewardNet
 from lfl_nodes.core.shaping import fit_consistency
 from lfl_nodes.core.trajectory import Trajectory

@@ -1,0 +1,113 @@
+"""The learner's policy class (a tanh MLP Gaussian with a state-independent std, and its critic),
+a policy as the observer sees it (weights + normalisation), and its true-return evaluation.
+Shared by PPO, Algorithm 1 and the nodes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from lfl_nodes.core.gaussian import gaussian_log_prob
+from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.vector_env import make_envs
+
+
+def resolve_device(name: str) -> torch.device:
+    """auto | cpu | cuda -> a torch device; cuda on a machine without one is an error, not a fallback."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError("device cuda requested but torch sees no CUDA device (use cpu or auto)")
+        return torch.device("cuda")
+    raise ValueError(f"device must be auto, cpu or cuda, got {name!r}")
+
+
+def layer(i: int, o: int, std: float = np.sqrt(2)) -> nn.Linear:
+    lin = nn.Linear(i, o)
+    nn.init.orthogonal_(lin.weight, std)
+    nn.init.zeros_(lin.bias)
+    return lin
+
+
+class GaussianActor(nn.Module):
+    """Gaussian policy: tanh MLP mean, state-independent log std. Shared by PPO and Algorithm 1."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64):
+        super().__init__()
+        self.mean = nn.Sequential(layer(obs_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(),
+                                  layer(hidden, act_dim, 0.01))  # fmt: skip
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        mu = self.mean(obs)
+        return torch.distributions.Normal(mu, self.log_std.expand_as(mu).exp())
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, self.mean(obs), self.log_std)
+
+
+class Agent(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 64):
+        super().__init__()
+        self.actor = GaussianActor(obs_dim, act_dim, hidden)
+        self.critic = nn.Sequential(layer(obs_dim, hidden), nn.Tanh(), layer(hidden, hidden), nn.Tanh(),
+                                    layer(hidden, 1, 1.0))  # fmt: skip
+
+    def value(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.critic(obs).squeeze(-1)
+
+
+@dataclass
+class PolicySnapshot:
+    """Policy k as the observer must see it: actor weights and the normalisation in force."""
+
+    actor: dict[str, torch.Tensor]
+    obs_mean: np.ndarray
+    obs_var: np.ndarray
+    obs_count: float
+
+
+def evaluate(
+    actor_state: dict[str, torch.Tensor],
+    obs_stats: tuple[np.ndarray, np.ndarray, float] | None,
+    env_id: str,
+    episodes: int = 10,
+    seed: int = 10_000,
+    hidden: int = 64,
+    clip_obs: float = 10.0,
+    deterministic: bool = False,
+) -> tuple[float, float]:
+    """Mean and std of the TRUE episodic return over ``episodes`` episodes with seeds
+    seed, seed + 1, ... (the same set for every policy compared)."""
+    envs = make_envs(env_id, episodes, 1)
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    # Built under a forked RNG: its (overwritten) initialisation must not advance the global torch
+    # RNG, or evaluating a policy mid-run would change the training run that follows.
+    with torch.random.fork_rng(devices=[]):
+        actor = GaussianActor(obs_dim, act_dim, hidden)
+    actor.load_state_dict(actor_state)
+    norm = RunningMeanStd(obs_dim)
+    if obs_stats is not None:
+        norm.mean, norm.var, norm.count = np.asarray(obs_stats[0]), np.asarray(obs_stats[1]), float(obs_stats[2])
+    gen = torch.Generator().manual_seed(seed)
+    obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
+    total = np.zeros(episodes)
+    active = np.ones(episodes, bool)
+    while active.any():
+        with torch.no_grad():
+            x = torch.as_tensor(norm.normalize(obs, clip_obs) if obs_stats is not None else obs, dtype=torch.float32)
+            d = actor.dist(x)
+            a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
+        obs, r, term, trunc, _ = envs.step(np.clip(a.numpy(), low, high))
+        total += r * active
+        active &= ~(term | trunc)
+    envs.close()
+    return float(total.mean()), float(total.std())
