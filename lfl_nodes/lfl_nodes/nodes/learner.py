@@ -23,7 +23,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from std_msgs.msg import Header
 
-from lfl_msgs.msg import LearnerProgress, TrajectoryChunk
+from lfl_msgs.msg import LearnerProgress
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
@@ -32,12 +32,10 @@ from lfl_nodes.core.ppo import PPOConfig, evaluate, train
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
-    TRAJECTORY_QOS,
-    TRAJECTORY_TOPIC,
     declare_config,
     spin_node,
 )
-from lfl_nodes.nodes.conversions import trajectory_to_chunks
+from lfl_nodes.nodes.publish import TrajectoryPublisher
 
 _DONE = object()
 
@@ -81,7 +79,8 @@ class LearnerNode(Node):
             self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
             name = "ppo"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
-        self.pub = self.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+        self.publisher = TrajectoryPublisher(self, self.run_id, self.cfg.chunk_steps)  # the API any learner uses
+        self.pub = self.publisher.pub
         self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
         self.steps: queue.Queue = queue.Queue(maxsize=4)
         if not self.grid:
@@ -172,8 +171,7 @@ class LearnerNode(Node):
         stamp = self.get_clock().now().to_msg()
         trajs = step.trajectories if not self.grid else [step.trajectory]
         for traj in trajs:  # MuJoCo: every env of PPOConfig.publish_envs
-            for m in trajectory_to_chunks(traj, self.run_id, self.cfg.chunk_steps, stamp):
-                self.pub.publish(m)
+            self.publisher.publish_trajectory(traj, block=False)  # acks are awaited in _finish
         if self.grid:
             self.env_steps += step.trajectory.num_steps
             score, std, episodes = grid_score(self.world, step.policy), 0.0, 0

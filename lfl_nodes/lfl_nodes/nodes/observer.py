@@ -254,8 +254,9 @@ class ObserverNode(Node):
                 f"loss {header.losses}, saved {path.name}"
             )
         if self.pending_window is not None:
-            window, self.pending_window = self.pending_window, None
-            self.request_fit(window)
+            # The queued fit starts before the request is cleared: a watcher never sees neither.
+            self.request_fit(self.pending_window)  # (self.future is None here: it starts now)
+            self.pending_window = None
 
     # ---- services --------------------------------------------------------------------------
     def on_status(self, request, response):

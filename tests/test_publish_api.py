@@ -1,0 +1,67 @@
+"""Observing a learner this project did not write: the publishing API and the SB3 callback."""
+
+import numpy as np
+import pytest
+
+from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.nodes.common import overrides
+from lfl_nodes.nodes.observer import ObserverNode
+from lfl_nodes.nodes.publish import TrajectoryPublisher
+
+ENV = "InvertedPendulum-v5"  # obs 4, act 1
+
+
+def observer(graph, tmp_path, **kw):
+    return graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0, **kw)))  # fmt: skip
+
+
+def test_any_python_learner_publishes_its_policies_with_the_api(graph, tmp_path):
+    import rclpy
+
+    obs = observer(graph, tmp_path)
+    node = graph.add(rclpy.create_node("my_learner", context=graph.context))
+    pub = TrajectoryPublisher(node, chunk_steps=100)
+    assert pub.wait_for_subscribers(1, timeout_s=20)
+    rng = np.random.default_rng(0)
+    for k in range(3):
+        s = rng.standard_normal((250, 4)).astype(np.float32)
+        s2 = np.roll(s, -1, 0)
+        done = np.zeros(250, bool)
+        assert pub.publish(k, s, s2, rng.standard_normal(250), done, done) == 3  # 250 steps in 100-step chunks
+    graph.wait_for(lambda: obs.buffer.complete_policies() == [0, 1, 2], 20, "three policies")
+    assert obs.buffer.run_id == pub.run_id and pub.run_id.startswith("my_learner-")
+    sent = pub.published_chunks
+    bad = rng.standard_normal((10, 4))
+    bad[3, 1] = np.nan
+    with pytest.raises(TrajectoryError, match="NaN"):  # refused before anything is sent
+        pub.publish(3, bad, bad, np.zeros((10, 1)), np.zeros(10, bool), np.zeros(10, bool))
+    assert pub.published_chunks == sent
+
+
+def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
+    import gymnasium as gym
+    import rclpy
+    from stable_baselines3 import PPO, SAC
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from lfl_nodes.nodes.sb3 import LfLCallback
+
+    obs = observer(graph, tmp_path)
+    node = graph.add(rclpy.create_node("sb3_learner", context=graph.context))
+    pub = TrajectoryPublisher(node)
+    assert pub.wait_for_subscribers(1, timeout_s=20)
+    env = VecNormalize(make_vec_env(ENV, n_envs=2, seed=0))
+    model = PPO("MlpPolicy", env, n_steps=200, batch_size=100, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=3 * 2 * 200, callback=LfLCallback(pub, envs=[0, 1]))
+    graph.wait_for(lambda: len(obs.buffer.complete) == 6, 30, "3 policies x 2 envs")
+    assert obs.buffer.complete_policies() == [0, 1, 2]
+    t = obs.buffer.complete[(1, 1)]
+    assert t.num_steps == 200 and t.obs_mean.shape == (4,) and t.obs_count > 0  # VecNormalize's statistics
+    ends = t.terminated | t.truncated
+    # Raw observations, and s' is the next row's s except where an episode ended (the terminal s').
+    assert np.allclose(t.next_observations[:-1][~ends[:-1]], t.observations[1:][~ends[:-1]], atol=1e-5)
+    assert ends.any() and np.abs(t.observations).max() < 10 and t.terminated.any()
+    with pytest.raises(TypeError, match="on-policy"):
+        SAC("MlpPolicy", gym.make(ENV), seed=0, device="cpu").learn(10, callback=LfLCallback(pub))
