@@ -22,7 +22,7 @@ uint32 num_actions         # > 0: discrete actions (action indices); 0: continuo
 
 float32[] observations       # num_steps * obs_dim, raw (not normalised)
 float32[] next_observations  # num_steps * obs_dim; the true s' even where the episode ended
-float32[] actions            # num_steps * act_dim, as sent to the environment
+float32[] actions            # num_steps * act_dim, as sampled by the policy (before clipping to the action space)
 uint8[] terminated           # num_steps; 1 where s' is terminal (no bootstrap)
 uint8[] truncated            # num_steps; 1 where the episode was cut by a time limit
 
