@@ -32,6 +32,7 @@ setup(
             "bag_recover = lfl_nodes.nodes.bag_tools:recover_main",
             "bag_import = lfl_nodes.nodes.bag_convert:import_main",
             "bag_export = lfl_nodes.nodes.bag_convert:export_main",
+            "observer_train = lfl_nodes.nodes.observer_train:main",
         ],
     },
 )

@@ -536,3 +536,37 @@ def test_a_fit_reports_each_phase_and_its_progress_while_it_runs(monkeypatch):
     running = [p for p, done in calls if not done]
     assert running.count("consistency") == 4 and running.count("policies") >= 4 and "reward_init" in running
     assert all(torch.equal(quiet.reward_state[k], model.reward_state[k]) for k in quiet.reward_state)  # same fit
+
+
+def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, capsys):
+    import csv
+    import json
+
+    from safetensors.numpy import load_file
+
+    from lfl_nodes.core.checkpoint import save_checkpoint, sha256
+    from lfl_nodes.core.reward_fitting import fit_reward_model
+    from lfl_nodes.nodes.observer_train import main
+
+    cfg = PPOConfig(env_id="InvertedPendulum-v5", num_updates=3, seed=0, **SMALL)
+    trajs = [u.trajectory for u in train(cfg)]
+    tiny = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20)
+    header, weights, policy = fit_reward_model(trajs, "run", cfg.env_id, neural=tiny)
+    header.version = 1
+    ckpt = save_checkpoint(tmp_path / "ckpt", header, weights, policy)
+    sets = ["num_updates=2", "num_envs=2", "num_steps=128", "num_minibatches=2", "eval_every=1", "eval_episodes=2"]
+    main([str(ckpt), "--out", str(tmp_path / "p"), *[x for s in sets for x in ("--set", s)]])
+    rows = list(csv.DictReader((tmp_path / "p" / "curve.csv").open()))
+    assert [r["update"] for r in rows] == ["0", "1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
+    meta = json.loads((tmp_path / "p" / "policy.json").read_text())
+    assert meta["sha256"] == sha256((tmp_path / "p" / "policy.safetensors").read_bytes())
+    actor = GaussianActor(4, 1, 64)
+    actor.load_state_dict({k: torch.as_tensor(v) for k, v in load_file(tmp_path / "p" / "policy.safetensors").items()})
+    assert meta["env_id"] == "InvertedPendulum-v5" and (tmp_path / "p" / "curve.png").stat().st_size > 1000
+    with pytest.raises(SystemExit) as e:  # an existing output is never overwritten
+        main([str(ckpt), "--out", str(tmp_path / "p")])
+    assert e.value.code == 1 and "exists" in capsys.readouterr().err
+    (tmp_path / "ckpt" / "reward_v0001.safetensors").write_bytes(b"x" + weights[1:])
+    with pytest.raises(SystemExit) as e:
+        main([str(ckpt), "--out", str(tmp_path / "q")])
+    assert e.value.code == 1 and "sha256 mismatch" in capsys.readouterr().err and not (tmp_path / "q").exists()

@@ -1,0 +1,145 @@
+"""observer_train: the observer's policy from a reward checkpoint, with no DDS (after bag_observer,
+or on a live observer's checkpoints/).
+
+    observer_train out/offline/checkpoints/reward_v0001.json --out out/policy \\
+        --params-file lfl_nodes/config/mujoco_halfcheetah.yaml [--set observer_policy.num_updates=10]
+
+PPO from the checkpoint's cloned policy on its recovered reward, with the observer_policy
+section's settings. Every eval_every updates (and after the last) the policy is scored on the true
+return, sampled AND on its mean action. Writes DIR/policy.safetensors (a ppo.GaussianActor state
+dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256), DIR/curve.csv
+and DIR/curve.png. The checkpoint is verified before anything is trained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import asdict, fields, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lfl_nodes.core.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    decode_tensors,
+    encode_tensors,
+    load_checkpoint,
+    sha256,
+)
+from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.observer import SwappableReward
+from lfl_nodes.core.policy import evaluate
+from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.reward_model import RewardFunction
+from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+
+
+def configs(params_file: str, sets: dict) -> tuple[ObserverPolicyConfig, PPOConfig]:
+    """The observer_policy section of a params file (+ ``sets``) as the node would read it."""
+    known = {f.name for c in (ObserverPolicyConfig, PPOConfig) for f in fields(c)}
+    values = {**(params_section(params_file, "observer_policy", known) if params_file else {}), **sets}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise ParamsFileError(params_file or "--set", f"unknown observer_policy parameter(s) {', '.join(unknown)}")
+
+    def build(cls, extra=None):
+        kinds = {f.name: type(f.default) for f in fields(cls)}
+        return cls(**{**(extra or {}), **{k: typed(v, kinds[k], k) for k, v in values.items() if k in kinds}})
+
+    return build(ObserverPolicyConfig), build(PPOConfig, {"num_updates": 30})
+
+
+def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPolicyConfig, ppo: PPOConfig,
+                 progress=print) -> list[dict]:  # fmt: skip
+    """Train, score and save; returns the curve (one dict per evaluation)."""
+    out = Path(out)
+    if out.exists():
+        raise CheckpointError(f"{out}: output directory exists")
+    header, weights, policy_bytes = load_checkpoint(Path(checkpoint))
+    if header.architecture.get("kind") != "gaussian_log_density" or not policy_bytes:
+        raise CheckpointError(f"{checkpoint}: needs a neural reward with its cloned policy")
+    env_id = node_cfg.env_id if node_cfg.env_id != "gridworld" else header.env_id
+    as_torch = lambda d: {k: torch.as_tensor(v) for k, v in d.items()}  # noqa: E731
+    reward = RewardFunction(as_torch(decode_tensors(weights, header.sha256, str(checkpoint))), header.architecture,
+                            header.obs_mean, header.obs_var, header.obs_count)  # fmt: skip
+    actor = as_torch(decode_tensors(policy_bytes, header.policy_sha256, f"{checkpoint} policy"))
+    stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
+    cfg = replace(ppo, env_id=env_id, record_env=-1, publish_envs="")
+
+    def score(a, deterministic=False):
+        return evaluate(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs,
+                        deterministic)[0]  # fmt: skip
+
+    out.mkdir(parents=True)
+    metrics = MetricsLog(out / "curve.csv")
+    curve = [{"update": 0, "return": score(actor), "mean_action_return": score(actor, True)}]  # the clone
+    metrics.write(**curve[0])
+    progress(f"clone: true return {curve[0]['return']:.1f}, on the mean action {curve[0]['mean_action_return']:.1f}")
+    last = actor
+    for u in train(cfg, reward_fn=SwappableReward(reward, header.version), init_actor=actor, obs_stats=stats):
+        k, last = u.policy_index + 1, u.after.actor
+        if k == cfg.num_updates or (node_cfg.eval_every > 0 and k % node_cfg.eval_every == 0):
+            curve.append({"update": k, "return": score(last), "mean_action_return": score(last, True)})
+            metrics.write(**curve[-1])
+            progress(f"update {k}/{cfg.num_updates}: true return {curve[-1]['return']:.1f}, on the mean action "
+                     f"{curve[-1]['mean_action_return']:.1f} ({u.steps_per_second:.0f} steps/s)")  # fmt: skip
+        else:
+            progress(f"update {k}/{cfg.num_updates} ({u.steps_per_second:.0f} steps/s)")
+    metrics.close()
+    data = encode_tensors({k: v.detach().cpu().numpy() for k, v in last.items()})
+    atomic_write(out / "policy.safetensors", data)
+    meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
+            "obs_mean": list(map(float, stats[0])), "obs_var": list(map(float, stats[1])), "obs_count": stats[2],
+            "ppo": asdict(cfg), "curve": curve}  # fmt: skip
+    atomic_write(out / "policy.json", json.dumps(meta, indent=1).encode())
+    _plot(curve, out / "curve.png", env_id)
+    return curve
+
+
+def _plot(curve: list[dict], path: Path, env_id: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = [c["update"] for c in curve]
+    ax.plot(x, [c["return"] for c in curve], "o-", label="sampled actions")
+    ax.plot(x, [c["mean_action_return"] for c in curve], "s--", label="mean action")
+    ax.set_xlabel("observer PPO update (0 = the clone)")
+    ax.set_ylabel("true return")
+    ax.set_title(f"observer policy on {env_id}")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(args=None):
+    import yaml
+
+    ap = argparse.ArgumentParser(prog="observer_train", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("checkpoint", help="a reward_vNNNN.json")
+    ap.add_argument("--out", required=True, help="output directory (must not exist)")
+    ap.add_argument("--params-file", default="", help="its observer_policy section sets the PPO and evaluation")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="one observer_policy parameter")
+    ns = ap.parse_args(args)
+    try:
+        sets = {}
+        for item in ns.set:
+            key, eq, value = item.partition("=")
+            if not eq:
+                raise ValueError(f"--set {item!r}: expected KEY=VALUE")
+            sets[key.removeprefix("observer_policy.")] = yaml.safe_load(value)
+        node_cfg, ppo = configs(ns.params_file, sets)
+        train_policy(ns.checkpoint, ns.out, node_cfg, ppo)
+    except (CheckpointError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2 if not isinstance(e, CheckpointError) else 1) from None
+    print(f"policy written: {Path(ns.out) / 'policy.safetensors'}")
