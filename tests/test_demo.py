@@ -21,7 +21,7 @@ def test_demo_gridworld_processes(processes, tmp_path, learner):
                          "--timeout", "120"], "demo")  # fmt: skip
     assert processes.wait(p, timeout=180) == 0, processes.log(p)
     results = json.loads((out / "results.json").read_text())
-    assert KEYS <= set(results) and results["env"] == "gridworld"
+    assert KEYS <= set(results) and results["env"] == "gridworld" and results["observer_mean_action"] is None
     assert results["observer"] > results["learner_last"] and results["normalized"] > 1.0
     assert (out / "curves.png").stat().st_size > 10_000
     log = processes.log(p)
@@ -65,6 +65,7 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert (out / "curves.png").exists() and list((out / "observer" / "checkpoints").glob("reward_v0001*"))
     # The run says what it was (config, seed, commit), echoes its progress and leaves its metrics.
     assert results["config"]["observer_policy"]["num_updates"] == 2 and results["seed"] == 0 and results["commit"]
+    assert results["observer_mean_action"] > 0  # ObserverProgress carries the mean-action score
     log = processes.log(p)
     assert "[observer] Algorithm 1 on 2 policies: consistency done in" in log
     assert "[observer_policy] observer update 2/2: true return" in log

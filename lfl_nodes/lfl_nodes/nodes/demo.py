@@ -295,6 +295,9 @@ def main(argv=None) -> int:
         "learner_last": last,
         "observer": final.return_mean,
         "bc": final.bc_return_mean,
+        # A narrower std alone wins sampled returns: the mean action says whether the policy is better.
+        "observer_mean_action": final.mean_action_return_mean if math.isfinite(final.mean_action_return_mean)
+        else None,
         "normalized": normalized_score(final.return_mean, first, last),
         "bc_normalized": normalized_score(final.bc_return_mean, first, last) if math.isfinite(final.bc_return_mean)
         else None,

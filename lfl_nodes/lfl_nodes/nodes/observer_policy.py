@@ -125,6 +125,7 @@ class ObserverPolicyNode(Node):
             reward_model_version=header.version,
             reward_model_num_policies=len(header.policy_indices), update_index=len(self.history) + 1, env_steps=0,
             return_mean=score, return_std=0.0, num_episodes=0, bc_return_mean=bc_score,
+            mean_action_return_mean=math.nan,
         )  # fmt: skip
         self.history.append(p)
         self.version = header.version
@@ -201,7 +202,7 @@ class ObserverPolicyNode(Node):
             header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id,
             reward_model_version=u.version, reward_model_num_policies=self.num_policies, update_index=u.index,
             env_steps=u.env_steps, return_mean=mean, return_std=std, num_episodes=self.cfg.eval_episodes,
-            bc_return_mean=u.bc,
+            bc_return_mean=u.bc, mean_action_return_mean=mean_action,
         )  # fmt: skip
         self.history.append(p)
         self.progress.publish(p)
