@@ -36,6 +36,8 @@ def test_help_lists_every_parameter_with_its_fields_comment():
         ("learner", ["chunk_steps:=0"], "chunk_steps must be >= 1"),
         ("learner", ["env_id:=HalfCheetah-v5", "num_updates:=5", "anneal_updates:=3"], "anneal_updates must be 0"),
         ("observer_policy", ["env_id:=HalfCheetah-v5", "device:=tpu"], "device must be auto, cpu or cuda"),
+        ("observer_policy", ["eval_every:=-1"], "eval_every and wait_for_progress_subscribers must be >= 0"),
+        ("learner", ["q_lr:=2.0"], "q_lr and svi_step must be in (0, 1]"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):

@@ -63,6 +63,15 @@ class GridLearnerConfig:
     random_points: int = 15  # random: interpolation points between uniform and optimal
     seed: int = 0  # seeds the sampled trajectories and qlearning
 
+    def __post_init__(self):
+        self.k()  # the learner's name
+        if self.improvements < 0 or self.trajectory_length < 1 or self.q_passes < 1 or self.random_points < 1:
+            raise ValueError("improvements must be >= 0; trajectory_length, q_passes and random_points >= 1")
+        if not (0 < self.q_lr <= 1 and 0 < self.svi_step <= 1):
+            raise ValueError(f"q_lr and svi_step must be in (0, 1], got {self.q_lr}, {self.svi_step}")
+        if self.svi_model not in ("experience", "true"):
+            raise ValueError(f"svi_model must be experience or true, got {self.svi_model!r}")
+
     def k(self) -> int:
         if self.learner not in LEARNERS:
             raise ValueError(f"learner must be one of {LEARNERS}, got {self.learner!r}")

@@ -160,6 +160,10 @@ class ReplayConfig:
     topics: str = ""  # comma-separated lfl topics to replay ("" = all of them)
     exit_when_done: bool = True  # stop the node after the last message
 
+    def __post_init__(self):
+        if self.rate < 0 or self.start_policy < 0 or self.stop_policy < -1 or self.wait_for_subscribers < 0:
+            raise ValueError("rate, start_policy and wait_for_subscribers must be >= 0, stop_policy >= -1")
+
 
 class BagReplay(Node):
     def __init__(self, **node_kwargs):

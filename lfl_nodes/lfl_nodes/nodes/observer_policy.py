@@ -55,6 +55,11 @@ class ObserverPolicyConfig:
     eval_episodes: int = 10  # MuJoCo: episodes per evaluation (seeds eval_seed, eval_seed + 1, ...)
     eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
     metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and scores to DIR/observer_policy.csv ("" = off)
+
+    def __post_init__(self):
+        if self.eval_every < 0 or self.eval_episodes < 1 or self.wait_for_progress_subscribers < 0:
+            raise ValueError("eval_every and wait_for_progress_subscribers must be >= 0, eval_episodes >= 1")
+
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
 
