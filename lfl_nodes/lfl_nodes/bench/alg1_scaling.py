@@ -5,8 +5,8 @@ policies x pairs per policy in (2,048, 8,192, 32,768, 65,536 = all 32 envs of th
 The data is real: one HalfCheetah PPO learner at the paper's settings records every env of its
 first ``max(policies)`` policies (``PPOConfig.publish_envs=all``); a fit on P policies x E envs uses
 the last P policies and envs 0..E-1 of each. Each fit runs in a fresh process, which reports its
-own peak RSS. Algorithm 1 runs with the HalfCheetah params file's settings (drift policy model)
-and the default ``batch_pairs`` (2,048: the paper's full batch at its size, sampled beyond it).
+own peak RSS. The learner and Algorithm 1 run with the params file's settings (``--params-file``,
+by default the HalfCheetah one) and its ``batch_pairs`` (2,048: the paper's full batch at its size, sampled beyond it).
 """
 
 from __future__ import annotations
@@ -16,12 +16,14 @@ import multiprocessing as mp
 import resource
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from lfl_nodes.bench.results import markdown_table, write_results
+from lfl_nodes.bench.experiment import experiment_from_params
+from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.ppo import PPOConfig, resolve_device, train
 from lfl_nodes.core.trajectory import Trajectory
@@ -30,9 +32,11 @@ PHASES = ("policies", "divergences", "reward_init", "consistency")
 FIELDS = ("observations", "next_observations", "actions", "terminated", "truncated")
 
 
-def record(env_id: str, policies: int, seed: int, path: Path) -> None:
+def record(learner: PPOConfig, policies: int, path: Path) -> None:
     """Run the learner for ``policies`` updates, saving every env's steps of each policy."""
-    cfg = PPOConfig(env_id=env_id, num_updates=policies, anneal_updates=76, publish_envs="all", seed=seed)
+    cfg = replace(
+        learner, num_updates=policies, anneal_updates=max(learner.anneal_updates, policies), publish_envs="all"
+    )
     arrays = {}
     t0 = time.monotonic()
     for u in train(cfg):
@@ -70,7 +74,8 @@ def _fit(path: str, first: int, last: int, envs: int, cfg: Algorithm1Config, out
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="HalfCheetah-v5")
+    ap.add_argument("--params-file", default=str(repo_root() / "lfl_nodes" / "config" / "mujoco_halfcheetah.yaml"),
+                    help="the learner and Algorithm 1 settings (the nodes' params file)")  # fmt: skip
     ap.add_argument("--policies", default="6,11,21", help="observed policies per fit (K + 1)")
     ap.add_argument("--envs", default="1,4,16,32", help="learner envs per policy (x 2,048 pairs each)")
     ap.add_argument("--seed", type=int, default=0)
@@ -78,13 +83,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     policies = [int(x) for x in args.policies.split(",")]
     envs = [int(x) for x in args.envs.split(",")]
-    cfg = Algorithm1Config(policy_model="drift", seed=args.seed)  # config/mujoco_halfcheetah.yaml's fit
+    exp = experiment_from_params(args.params_file, args.seed)
+    cfg, args.env = exp.algorithm1, exp.learner.env_id
     device = str(resolve_device("cpu"))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "steps.npz"
         print(f"recording {max(policies)} policies x {max(envs)} envs of a {args.env} learner ...", flush=True)
-        record(args.env, max(policies), args.seed, path)
+        record(exp.learner, max(policies), path)
         ctx = mp.get_context("spawn")
         grid = [(p, e) for p in policies for e in envs]
         t0 = time.monotonic()
@@ -111,12 +117,12 @@ def main(argv=None) -> int:
     body = (
         f"""# Algorithm 1: fit time and peak memory over the observed data
 
-{args.env} learner at the paper's settings (seed {args.seed}), every env of its first {max(policies)} policies
-recorded; each fit on the last K + 1 policies and the first pairs/2048 envs of each, in a fresh process
-({device}, torch's default threads). Algorithm 1 with the HalfCheetah params file's settings (drift policy
-model, 1000 policy and 1000 consistency steps) and `batch_pairs` {cfg.batch_pairs}: full batches at the
-paper's size, {cfg.batch_pairs} pairs per policy sampled per step beyond it, so the steps cost the same and
-only the held-out checks, the KL pass and the data grow.
+{args.env} learner of `{Path(args.params_file).name}` (seed {args.seed}), every env of its first {max(policies)}
+policies recorded; each fit on the last K + 1 policies and the first pairs/2048 envs of each, in a fresh process
+({device}, torch's default threads). Algorithm 1 with that file's settings ({cfg.policy_model} policy model,
+{cfg.policy_steps} policy and {cfg.consistency_steps} consistency steps), `batch_pairs` {cfg.batch_pairs}: full
+batches at the paper's size, {cfg.batch_pairs} pairs per policy sampled per step beyond it, so the steps
+cost the same and only the held-out checks, the KL pass and the data grow.
 
 {table}
 
