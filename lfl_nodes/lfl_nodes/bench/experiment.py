@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import MISSING, asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -192,7 +192,7 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
     from lfl_nodes.nodes.learner import LearnerNodeConfig  # nodes import rclpy: only when asked
     from lfl_nodes.nodes.observer import ObserverNodeConfig
     from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
-    from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+    from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
 
     names = lambda *classes, prefix="": {prefix + f.name for c in classes for f in fields(c)}  # noqa: E731
     known = {"learner": names(PPOConfig, LearnerNodeConfig),
@@ -205,11 +205,7 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
             raise ParamsFileError(path, f"override {key!r}: no such parameter")
         sections[node][name] = value
 
-    def build(cls, values: dict, prefix: str = ""):
-        kinds = {f.name: type(f.default) for f in fields(cls) if f.default is not MISSING}
-        kw = {n: typed(values[prefix + n], kinds[n], prefix + n) for n in kinds if prefix + n in values}
-        return cls(**kw)
-
+    build = build_config
     learner, node = build(PPOConfig, sections["learner"]), build(LearnerNodeConfig, sections["learner"])
     observer = build(PPOConfig, sections["observer_policy"])
     alg1 = build(Algorithm1Config, sections["observer"], prefix="neural_")

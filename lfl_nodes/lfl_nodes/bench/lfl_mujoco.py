@@ -17,10 +17,10 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from lfl_nodes.bench.experiment import PAPER_TABLE3, ExperimentConfig, experiment_from_params, run_experiment
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
+from lfl_nodes.nodes import params
 
 ORACLE_KEYS = ("oracle_observer", "oracle_observer_mean_action", "oracle_normalized", "oracle_normalized_mean_action",
                "oracle_alg1_seconds")  # fmt: skip
@@ -33,14 +33,12 @@ def curve_lines(results: list[dict], key: str) -> str:
 
 
 def parse_sets(items: list[str]) -> dict:
-    """["observer.neural_state_head=128", ...] -> {"observer.neural_state_head": 128} (YAML-typed values)."""
-    out = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or "." not in key:
-            raise SystemExit(f"error: --set {item!r}: expected SECTION.KEY=VALUE")
-        out[key] = yaml.safe_load(value)
-    return out
+    """["observer.neural_state_head=128", ...] -> {"observer.neural_state_head": 128}."""
+    try:
+        nested = params.parse_sets(items, ("learner", "observer", "observer_policy"))
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
+    return {f"{node}.{k}": v for node, kv in nested.items() for k, v in kv.items()}
 
 
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path) -> list[dict]:

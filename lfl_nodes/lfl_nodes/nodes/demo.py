@@ -88,17 +88,10 @@ def experiment(params_file: Path, sets: dict[str, dict]) -> dict:
 
 
 def parse_sets(items: list[str]) -> dict[str, dict]:
-    """["observer_policy.num_updates=5"] -> {"observer_policy": {"num_updates": 5}} (YAML-typed)."""
-    import yaml
+    """["observer_policy.num_updates=5"] -> {"observer_policy": {"num_updates": 5}}."""
+    from lfl_nodes.nodes.params import parse_sets as parse
 
-    out: dict[str, dict] = {}
-    for item in items:
-        key, eq, value = item.partition("=")
-        node, dot, name = key.partition(".")
-        if not eq or not dot or node not in NODES + ("bag_record",):
-            raise ValueError(f"--set {item!r}: expected NODE.PARAMETER=VALUE, NODE one of {', '.join(NODES)}")
-        out.setdefault(node, {})[name] = yaml.safe_load(value)
-    return out
+    return parse(items, NODES + ("bag_record",))
 
 
 class Watcher:

@@ -36,7 +36,7 @@ from lfl_nodes.core.policy import evaluate
 from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.core.reward_model import RewardFunction
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
-from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
 
 
 def configs(params_file: str, sets: dict) -> tuple[ObserverPolicyConfig, PPOConfig]:
@@ -47,11 +47,7 @@ def configs(params_file: str, sets: dict) -> tuple[ObserverPolicyConfig, PPOConf
     if unknown:
         raise ParamsFileError(params_file or "--set", f"unknown observer_policy parameter(s) {', '.join(unknown)}")
 
-    def build(cls, extra=None):
-        kinds = {f.name: type(f.default) for f in fields(cls)}
-        return cls(**{**(extra or {}), **{k: typed(v, kinds[k], k) for k, v in values.items() if k in kinds}})
-
-    return build(ObserverPolicyConfig), build(PPOConfig, {"num_updates": 30})
+    return build_config(ObserverPolicyConfig, values), build_config(PPOConfig, values, num_updates=30)
 
 
 def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPolicyConfig, ppo: PPOConfig,

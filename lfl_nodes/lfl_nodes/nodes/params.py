@@ -3,6 +3,7 @@ parser, so a file means the same thing to a tool as to the nodes it configures."
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
@@ -45,3 +46,26 @@ def typed(value, kind: type, name: str):
     if not ok:
         raise ValueError(f"{name} must be a {kind.__name__}, got {value!r}")
     return kind(value)
+
+
+def parse_sets(items: list[str], nodes: tuple[str, ...]) -> dict[str, dict]:
+    """Command-line overrides ["node.key=value", ...] -> {node: {key: value}}, values typed as YAML
+    would type them in a params file. Raises ValueError on a malformed item or an unknown node."""
+    import yaml
+
+    out: dict[str, dict] = {}
+    for item in items:
+        key, eq, value = item.partition("=")
+        node, dot, name = key.partition(".")
+        if not eq or not dot or node not in nodes:
+            raise ValueError(f"--set {item!r}: expected NODE.PARAMETER=VALUE, NODE one of {', '.join(nodes)}")
+        out.setdefault(node, {})[name] = yaml.safe_load(value)
+    return out
+
+
+def build_config(cls, values: dict, prefix: str = "", **defaults):
+    """The dataclass ``cls`` from a section's values (fields named ``prefix + field``), each typed as
+    ROS would take it; ``defaults`` stand in for fields the section does not set."""
+    kinds = {f.name: type(f.default) for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+    given = {n: typed(values[prefix + n], kinds[n], prefix + n) for n in kinds if prefix + n in values}
+    return cls(**{**defaults, **given})
