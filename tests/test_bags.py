@@ -310,6 +310,15 @@ def test_mujoco_bag_offline_observer_is_bit_identical_to_live(recorded_mujoco, t
     assert live.policy_indices == offline.policy_indices == [0, 1, 2]
     assert offline.architecture["kind"] == "gaussian_log_density" and offline.architecture["obs_dim"] == 4
     assert weights == live_weights and policy == live_policy and offline.sha256 == live.sha256
+    # The rival reward learner from the same bag, through the CLI: a T-REX model with Algorithm 1's clone.
+    from lfl_nodes.nodes.bag_observer import main as bag_observer
+
+    bag_observer([str(bag), "--out", str(tmp_path / "trex"), "--env-id", MUJOCO_ENV, "--algorithm", "trex_time",
+                  "--trex-pairs", "40", "--trex-steps", "3", *[f"--neural-{k.replace('_', '-')}={v}"
+                                                             for k, v in TINY_ALG1.items()]])  # fmt: skip
+    trex, _, trex_policy = load_checkpoint(tmp_path / "trex" / "checkpoints" / "reward_v0001.json")
+    assert trex.architecture["kind"] == "trex_state" and trex.architecture["trex"]["pairs"] == 40
+    assert trex_policy and trex.policy_indices == [0, 1, 2]
 
 
 def test_sqlite3_recording_of_a_replay_keeps_every_message(recorded, graph, tmp_path):

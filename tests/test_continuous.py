@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from lfl_nodes.bench.experiment import ExperimentConfig, run_experiment
+from lfl_nodes.bench.experiment import ARMS, MODES, PPO_ARMS, ExperimentConfig, run_experiment
 from lfl_nodes.core.algorithm1 import (
     Algorithm1Config,
     DriftGaussian,
@@ -19,6 +19,7 @@ from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
 from lfl_nodes.core.shaping import _states_and_successors
 from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.trex import TrexConfig
 
 SMALL = dict(num_envs=4, num_steps=512, num_minibatches=8, update_epochs=10)
 
@@ -342,51 +343,62 @@ def test_drift_members_are_the_drift_model_at_their_times():
         fit_reward(drifting_policies(), Algorithm1Config(policy_model="linear"))
 
 
-def test_table3_harness_scores_and_measures_the_learners_steps():
+def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
     cfg = ExperimentConfig(
         learner=PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=128, num_minibatches=2, update_epochs=2, seed=0),
         observed=[1, 2, 3], learner_run_updates=8, observer_updates=1, eval_episodes=1,
-        algorithm1=Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10))  # fmt: skip
+        algorithm1=Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10),
+        trex=TrexConfig(pairs=40, steps=5, ensemble=2), corr_segments=20, corr_episodes=1, corr_heldout=1)  # fmt: skip
     r = run_experiment(cfg, progress=lambda m: None)
-    assert r["normalized"] == pytest.approx(
-        (r["observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
-    )
-    assert r["normalized_mean_action"] == pytest.approx((r["observer_mean_action"] - r["learner_first_mean_action"]) / (
-        r["learner_last_mean_action"] - r["learner_first_mean_action"]))  # fmt: skip
-    assert r["bc_mean_action"] != r["bc"] and np.isfinite(r["bc_normalized_mean_action"])
-    assert r["observer_mean_action"] == r["observer_curve"][-1]["mean_action_return"]
-    (point,) = r["observer_curve"]  # the last update is always on the curve
-    assert point["update"] == 1 and point["return"] == r["observer"] and np.isfinite(point["mean_action_return"])
-    assert point["mean_action_return"] != point["return"] and np.isfinite(point["ln_std"])
+    s, n = r["scores"], r["normalized"]
+    assert set(s) == {"learner_first", *ARMS} and set(n) == set(ARMS)
+    for arm in ARMS:
+        for m in MODES:  # each arm against the learner in the same mode
+            first, last = s["learner_first"][m], s["learner_last"][m]
+            assert n[arm][m] == pytest.approx((s[arm][m] - first) / (last - first))
+    assert n["learner_last"] == {"sampled": 1.0, "mean_action": 1.0}
+    assert s["bc"]["mean_action"] != s["bc"]["sampled"]
+    for arm in PPO_ARMS:
+        (point,) = r["curves"][arm]  # the last update is always on the curve
+        assert point["update"] == 1 and point["return"] == s[arm]["sampled"]
+        assert point["mean_action_return"] == s[arm]["mean_action"] and np.isfinite(point["ln_std"])
+    # Same clone, same PPO settings and seed: the arms differ by their reward alone, so the std each
+    # reaches differs, while the true reward's arm matches no learned one.
+    assert len({r["curves"][a][0]["ln_std"] for a in PPO_ARMS}) == len(PPO_ARMS)
+    for name in ("lfl", "trex_time"):
+        assert set(r["reward_corr"][name]) == {"all", "learner", "all_per_step", "own"}
+        assert all(-1 <= v <= 1 for v in r["reward_corr"][name].values())
+    assert 0 <= r["trex"]["losses"]["held_out_accuracy"] <= 1
+    assert r["heldout_policies"] == [0]
     assert len(r["kl_true"]) == len(r["kl_fitted"]) == 2 and all(kl > 0 for kl in r["kl_true"] + r["kl_fitted"])
-    assert set(r["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer"}
-    # Observer-only PPO settings leave the learner (and so the observed data) alone.
-    assert "oracle_observer" not in r
-    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}), progress=lambda m: None)
-    assert (frozen["learner_first"], frozen["learner_last"], frozen["bc"]) == (
-        r["learner_first"],
-        r["learner_last"],
-        r["bc"],
-    )
-    assert frozen["observer_curve"][-1]["ln_std"] != point["ln_std"]
+    assert {"learner", "evaluation", "algorithm1", "trex", "correlation", *PPO_ARMS} == set(r["phase_seconds"])
+    # Observer-only PPO settings leave the learner (and so the observed data) alone; a subset of arms
+    # runs only those.
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward")),
+                            progress=lambda m: None)  # fmt: skip
+    for arm in ("learner_first", "learner_last", "bc"):
+        assert frozen["scores"][arm] == s[arm]
+    assert set(frozen["curves"]) == {"lfl", "zero_reward"} and "trex_time" not in frozen["reward_corr"]
+    assert frozen["curves"]["lfl"][-1]["ln_std"] != r["curves"]["lfl"][-1]["ln_std"]
+    assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
     # The oracle: Algorithm 1 on the real policies measures the learner's own KL (the harness
     # computes it apart, with torch.distributions), is scored like the observer and runs after it.
-    o = run_experiment(replace(cfg, oracle=True), progress=lambda m: None)
-    assert o["observer_curve"] == r["observer_curve"] and o["kl_fitted"] == r["kl_fitted"]
-    assert o["oracle_kl"] == pytest.approx(o["kl_true"], rel=1e-2, abs=1e-7)  # float32 at KL ~ 1e-5
-    assert o["oracle_normalized"] == pytest.approx(
-        (o["oracle_observer"] - r["learner_first"]) / (r["learner_last"] - r["learner_first"])
+    o = run_experiment(replace(cfg, oracle=True, arms=("lfl",)), progress=lambda m: None)
+    assert o["curves"]["lfl"] == r["curves"]["lfl"] and o["kl_fitted"] == r["kl_fitted"]
+    assert o["oracle"]["kl"] == pytest.approx(o["kl_true"], rel=1e-2, abs=1e-7)  # float32 at KL ~ 1e-5
+    first, last = s["learner_first"]["sampled"], s["learner_last"]["sampled"]
+    assert o["oracle"]["normalized"]["sampled"] == pytest.approx(
+        (o["oracle"]["scores"]["sampled"] - first) / (last - first)
     )
-    assert o["oracle_observer"] == o["oracle_curve"][-1]["return"] != o["observer"]
-    assert set(o["phase_seconds"]) == {"learner", "evaluation", "algorithm1", "observer", "oracle"}
-    assert 0 < o["oracle_alg1_seconds"] < o["phase_seconds"]["oracle"]
+    assert 0 < o["oracle"]["alg1_seconds"] < o["phase_seconds"]["oracle"]
     assert (r["learner_ppo"]["num_updates"], r["learner_ppo"]["anneal_updates"]) == (4, 8)
-    assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
     with pytest.raises(ValueError, match="learner_run_updates"):
         run_experiment(replace(cfg, learner_run_updates=3), progress=lambda m: None)  # observed up to 3: needs 4
     with pytest.raises(ValueError, match="clip_obs"):
         run_experiment(replace(cfg, oracle=True, algorithm1=replace(cfg.algorithm1, clip_obs=5.0)),
                        progress=lambda m: None)  # fmt: skip
+    with pytest.raises(ValueError, match="unknown arms"):
+        replace(cfg, arms=("lfl", "gail"))
 
 
 def test_a_fit_started_from_a_prior_is_that_prior_before_any_step():

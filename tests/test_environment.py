@@ -97,6 +97,7 @@ def test_params_files_name_only_real_parameters():
     from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
     from lfl_nodes.core.gridworld_learners import GridLearnerConfig
     from lfl_nodes.core.ppo import PPOConfig
+    from lfl_nodes.core.trex import TrexConfig
     from lfl_nodes.nodes.learner import LearnerNodeConfig
     from lfl_nodes.nodes.observer import ObserverNodeConfig
     from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
@@ -106,7 +107,9 @@ def test_params_files_name_only_real_parameters():
 
     declared = {
         "learner": names(LearnerNodeConfig, GridLearnerConfig, PPOConfig),
-        "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_"),
+        "observer": names(ObserverNodeConfig, TabularAlgorithm1Config)
+        | names(Algorithm1Config, prefix="neural_")
+        | names(TrexConfig, prefix="trex_"),
         "observer_policy": names(ObserverPolicyConfig, PPOConfig),
     }
     files = sorted((ROOT / "lfl_nodes/config").glob("*.yaml"))

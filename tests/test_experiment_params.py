@@ -52,13 +52,14 @@ def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
 
     def fake_run(cfg, progress):  # the harness itself is tested in test_continuous; this is the resume logic
         calls.append(cfg.learner.seed)
-        return {"seed": cfg.learner.seed, "normalized": 1.0, "bc_normalized": 0.5}
+        return {"seed": cfg.learner.seed, "normalized": {"lfl": {"sampled": 1.0, "mean_action": 0.5}}}
 
     monkeypatch.setattr(lfl_mujoco, "run_experiment", fake_run)
     cfgs = [experiment_from_params(CONFIG / "mujoco_reacher.yaml", s) for s in range(2)]
     first = lfl_mujoco.run_seeds(cfgs, tmp_path)
     assert calls == [0, 1] and [r["seed"] for r in first] == [0, 1]
-    assert json.loads((tmp_path / "seed_1.json").read_text())["result"]["seed"] == 1
+    saved = json.loads((tmp_path / "seed_1.json").read_text())
+    assert saved["result"]["seed"] == 1 and {"date", "machine", "commit"} <= set(saved)
     again = lfl_mujoco.run_seeds(cfgs, tmp_path)
     assert calls == [0, 1] and [r["seed"] for r in again] == [0, 1]  # loaded, not rerun
     changed = [experiment_from_params(CONFIG / "mujoco_reacher.yaml", s, {"observer_policy.num_updates": 3})

@@ -171,3 +171,32 @@ def test_learner_publishes_the_envs_of_publish_envs_and_the_observer_pools_them(
     graph.wait_for(lambda: len(obs.buffer.complete) == 4, 30, "2 policies x 2 envs")
     assert sorted(obs.buffer.complete) == [(0, 1), (0, 3), (1, 1), (1, 3)]
     assert [t.num_steps for t in obs.buffer.trajectories()] == [128, 128]  # both envs' 64 steps per policy
+
+
+def test_the_observer_can_run_trex_time_and_the_observer_policy_trains_on_it(graph, tmp_path, capfd):
+    import json
+
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.learner import LearnerNode
+    from lfl_nodes.nodes.observer import ObserverNode
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=3, algorithm="trex_time", trex_pairs=50,
+        trex_steps=5, trex_ensemble=2, neural_policy_steps=10, neural_reward_init_steps=10)))  # fmt: skip
+    policy = graph.add(ObserverPolicyNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, num_envs=2, num_steps=64, num_minibatches=2, num_updates=2, eval_every=1, eval_episodes=1,
+        exit_when_done=True)))  # fmt: skip
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, num_envs=2, num_steps=128, num_minibatches=2, num_updates=3)))  # fmt: skip
+    graph.wait_for(lambda: learner.done, 240, "learner")
+    graph.wait_for(lambda: obs.latest_msg is not None, 120, "a T-REX model")
+    arch = json.loads(obs.latest_msg.architecture_json)
+    assert arch["kind"] == "trex_state" and arch["ensemble"] == 2 and arch["trex"]["pairs"] == 50
+    assert arch["algorithm1"]["policy_steps"] == 10  # the clone's settings
+    graph.wait_for(lambda: policy.done, 120, "observer policy trained on it")
+    assert [p.update_index for p in policy.history] == [1, 2] and policy.version == 1
+    assert "T-REX on 3 policies: preferences done in" in capfd.readouterr().err
+    with __import__("pytest").raises(ValueError, match="algorithm must be one of lfl, trex_time"):
+        ObserverNode(context=graph.context, parameter_overrides=overrides(env_id=ENV, algorithm="gail",
+                                                                          output_dir=str(tmp_path / "o2")))  # fmt: skip

@@ -23,6 +23,7 @@ observer:
     output_dir: out/observer_ant
     fit_every: 5         # one fit once all 5 observed policies are in
     window: 5
+    algorithm: lfl       # or trex_time, the rival (docs/results/table3.md)
     neural_alpha_m: 0.7
     neural_gamma: 0.99
     neural_policy_steps: 1000
@@ -31,6 +32,7 @@ observer:
     neural_clone_window: 0
     neural_state_head: 128
     neural_absorbing_quantile: 0.0
+    trex_absorbing_quantile: 0.0     # the rival's absorbing state as Algorithm 1's
 observer_policy:
   ros__parameters:
     env_id: Ant-v5

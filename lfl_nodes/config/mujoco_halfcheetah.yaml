@@ -19,6 +19,7 @@ observer:
     output_dir: out/observer_halfcheetah
     fit_every: 11        # one fit once all 11 observed policies are in
     window: 11
+    algorithm: lfl       # or trex_time, the rival (docs/results/table3.md)
     neural_alpha_m: 0.7
     neural_gamma: 0.99
     neural_policy_steps: 1000

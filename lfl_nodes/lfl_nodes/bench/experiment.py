@@ -1,6 +1,12 @@
-"""Table 3 harness (spec sec. 5): learner PPO -> recorded trajectories -> Algorithm 1 ->
-observer PPO on the recovered reward, with behaviour cloning of the last policy as baseline,
-all scored by true episodic return on one fixed set of evaluation seeds.
+"""Table 3 harness (spec sec. 5, docs/results/table3.md): learner PPO -> recorded trajectories ->
+reward learners (Algorithm 1 and its rival T-REX-time) -> PPO from the same clone on each arm's
+reward, all scored by true episodic return on one fixed set of evaluation seeds, sampled and on the
+mean action, and each learned reward's return correlated with the true return on held-out segments.
+
+Arms (``ARMS``; every PPO arm has the same data, clone, PPO settings and budget):
+- lfl: Algorithm 1's reward; clone_reward: its step 3 alone (alpha_m ln pi_phi); zero_reward: r = 0;
+  trex_time: T-REX with time-order preferences; true_reward: the environment's reward (a reference);
+- bc: the clone itself; learner_last: the learner's last observed policy (no PPO).
 
 ``experiment_from_params`` reads the experiment from the params file the three nodes run with
 (lfl_nodes/config/mujoco_<env>.yaml): the harness has no settings of its own."""
@@ -16,15 +22,22 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
+from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.normalization import RunningMeanStd
-from lfl_nodes.core.observer import train_observer
+from lfl_nodes.core.observer import reward_function, train_from_clone
+from lfl_nodes.core.policy import run_episodes
 from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
+from lfl_nodes.core.reward_quality import draw_segments, return_correlation
+from lfl_nodes.core.trex import TrexConfig, fit_trex
 
 log = logging.getLogger("lfl.experiment")
 
 PAPER_TABLE3 = {"Reacher-v5": "1.54 +- 0.11", "Hopper-v5": "-0.99 +- 0.78", "HalfCheetah-v5": "1.40 +- 0.25",
                 "Ant-v5": "1.53 +- 0.60"}  # fmt: skip
+PPO_ARMS = ("lfl", "clone_reward", "zero_reward", "trex_time", "true_reward")  # PPO from the clone on each
+ARMS = (*PPO_ARMS, "bc", "learner_last")
+MODES = ("sampled", "mean_action")
 
 
 @dataclass
@@ -32,12 +45,13 @@ class ExperimentConfig:
     learner: PPOConfig = field(default_factory=PPOConfig)
     observed: list[int] = field(default_factory=lambda: list(range(30, 41)))  # HalfCheetah's (paper sec. 6.2)
     algorithm1: Algorithm1Config = field(default_factory=Algorithm1Config)
-    observer_updates: int = 30  # the observer's PPO updates on the recovered reward
+    trex: TrexConfig = field(default_factory=TrexConfig)
+    observer_updates: int = 30  # the observer's PPO updates on each arm's reward
     # The learner's planned run, which its lr / clip decay spans; it is stopped after the last
     # observed update. The authors' learner runs 5M env steps (76 updates of 65,536), so the
     # observed updates sit half-way down the decay. 0 = the decay spans only the run up to the last
-    # observed update (this harness before f141571: the observed improvements then ran at 27 % to
-    # 5 % of the learning rate, and the observed policies were nearly identical).
+    # observed update (the observed improvements then run at 27 % to 5 % of the learning rate, and
+    # the observed policies are nearly identical).
     learner_run_updates: int = 76
     eval_episodes: int = 10
     eval_seed: int = 10_000
@@ -51,11 +65,34 @@ class ExperimentConfig:
     # The observer's PPO as the observer_policy node runs it (from its params-file section); None =
     # the learner's settings with observer_ppo applied, seed + 1.
     observer: PPOConfig | None = None
+    arms: tuple[str, ...] = PPO_ARMS  # the PPO arms to run (bc and learner_last are always scored)
+    # Reward correlation: segments of corr_min..corr_max steps drawn from corr_episodes episodes of
+    # each of corr_heldout unobserved learner policies, the first and last observed ones and every
+    # PPO arm's final policy (sampled actions, seeds corr_seed..).
+    corr_segments: int = 100
+    corr_min: int = 50
+    corr_max: int = 1000
+    corr_episodes: int = 2
+    corr_heldout: int = 4
+    corr_seed: int = 20_000
+
+    def __post_init__(self):
+        unknown = set(self.arms) - set(PPO_ARMS)
+        if unknown:
+            raise ValueError(f"unknown arms {sorted(unknown)}; the PPO arms are {', '.join(PPO_ARMS)}")
+
+
+def heldout_policies(cfg: ExperimentConfig) -> list[int]:
+    """Up to corr_heldout learner updates the observer never sees, evenly spread over the run so far."""
+    unseen = [k for k in range(max(cfg.observed) + 1) if k not in cfg.observed]
+    if len(unseen) <= cfg.corr_heldout:
+        return unseen
+    return [unseen[int(i)] for i in np.linspace(0, len(unseen) - 1, cfg.corr_heldout).round()]
 
 
 def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
-    """One seed. Returns true returns of the learner's first/last observed policy, the observer and
-    behaviour cloning, their normalised scores, and wall time per phase."""
+    """One seed: every arm's true return in both modes, normalised against the learner's first and
+    last observed policies in the same mode, the learned rewards' correlations and wall time per phase."""
     if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
         raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
                          f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
@@ -65,42 +102,58 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
                          f"update + 1 ({n})")  # fmt: skip
     lc = replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
     env = lc.env_id
+    heldout = heldout_policies(cfg)
     phases, observed, snaps = {}, [], {}
     t0 = time.perf_counter()
     for u in train(lc):
         if u.policy_index in cfg.observed:
             observed.append(u.trajectory)
+        if u.policy_index in cfg.observed or u.policy_index in heldout:
             snaps[u.policy_index] = u.policy
         ret = sum(u.episode_returns) / max(len(u.episode_returns), 1)
         progress(f"learner update {u.policy_index + 1}/{lc.num_updates}: train return {ret:.1f}, "
                  f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
     phases["learner"] = time.perf_counter() - t0
 
-    def score(actor, mean, var, count, deterministic=False):
-        return evaluate(actor, (mean, var, count), env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
-                        deterministic)[0]  # fmt: skip
+    def score(snap: PolicySnapshot) -> dict[str, float]:
+        """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
+        whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
+        sampled score alone cannot tell a better mean action from a narrower std."""
+        st = (snap.obs_mean, snap.obs_var, snap.obs_count)
+        return {m: evaluate(snap.actor, st, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
+                            m == "mean_action")[0] for m in MODES}  # fmt: skip
 
     t0 = time.perf_counter()
-    first, last = snaps[min(snaps)], snaps[max(snaps)]
-    j_first = score(first.actor, first.obs_mean, first.obs_var, first.obs_count)
-    j_last = score(last.actor, last.obs_mean, last.obs_var, last.obs_count)
-    # The second score, every policy acting on its mean action (SB3's evaluate_policy default). PPO
-    # on a reward whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean,
-    # so the sampled score alone cannot tell a better mean action from a narrower std.
-    j_first_mean = score(first.actor, first.obs_mean, first.obs_var, first.obs_count, deterministic=True)
-    j_last_mean = score(last.actor, last.obs_mean, last.obs_var, last.obs_count, deterministic=True)
+    first, last = snaps[min(cfg.observed)], snaps[max(cfg.observed)]
+    scores = {"learner_first": score(first), "learner_last": score(last)}
     phases["evaluation"] = time.perf_counter() - t0
+    obs_snaps = [snaps[k] for k in cfg.observed]
+    kl_true = [snapshot_kl(p, q, t.next_observations, lc.hidden, lc.clip_obs)
+               for p, q, t in zip(obs_snaps[:-1], obs_snaps[1:], observed[:-1], strict=True)]  # fmt: skip
 
-    kl_true = [snapshot_kl(snaps[a.policy_index], snaps[b.policy_index], a.next_observations, lc.hidden, lc.clip_obs)
-               for a, b in zip(observed[:-1], observed[1:], strict=True)]  # fmt: skip
     t0 = time.perf_counter()
     model = fit_reward(observed, cfg.algorithm1)
     phases["algorithm1"] = time.perf_counter() - t0
-    st = (model.obs_mean, model.obs_var, model.obs_count)  # the clone's and so the observer's normalisation
-    j_bc = score(model.cloned_policy, *st)
-    j_bc_mean = score(model.cloned_policy, *st, deterministic=True)
-    progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {j_first:.1f}, last {j_last:.1f}, "
-             f"BC {j_bc:.1f}")  # fmt: skip
+    clone_snap = PolicySnapshot(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
+    scores["bc"] = score(clone_snap)
+    progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {scores['learner_first']['sampled']:.1f}, "
+             f"last {scores['learner_last']['sampled']:.1f}, BC {scores['bc']['sampled']:.1f}")  # fmt: skip
+    models = {"lfl": model}
+    if "clone_reward" in cfg.arms:
+        models["clone_reward"] = clone_reward_model(model, observed, cfg.algorithm1.alpha_m,
+                                                    cfg.algorithm1.absorbing_quantile)  # fmt: skip
+    trex_info = {}
+    if "trex_time" in cfg.arms:
+        t0 = time.perf_counter()
+        norm = RunningMeanStd(model.obs_mean.shape[0])
+        norm.mean, norm.var, norm.count = model.obs_mean, model.obs_var, model.obs_count
+        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, norm))
+        phases["trex"] = time.perf_counter() - t0
+        trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
+        progress(f"T-REX in {phases['trex']:.1f} s: held-out preference accuracy "
+                 f"{models['trex_time'].losses['held_out_accuracy']:.3f}")  # fmt: skip
+    rewards = {a: reward_function(m) for a, m in models.items()}
+    rewards |= {"zero_reward": zero_reward, "true_reward": None}
 
     if cfg.observer is not None:
         oc = replace(cfg.observer, num_updates=cfg.observer_updates, anneal_updates=0, **cfg.observer_ppo)
@@ -108,63 +161,96 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
         oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
                      **cfg.observer_ppo)  # fmt: skip
 
-    def observe(reward_model, name):
-        st = (reward_model.obs_mean, reward_model.obs_var, reward_model.obs_count)
-        curve = []
-        for u in train_observer(reward_model, oc):
-            n = u.policy_index + 1
-            if n % 10 == 0 or n == oc.num_updates:
-                # Sampled and mean-action returns with the std: tells narrowing onto the clone's mean
-                # apart from a mean action that gets better.
-                curve.append({"update": n, "return": score(u.after.actor, *st),
-                              "mean_action_return": score(u.after.actor, *st, deterministic=True),
+    def observe(start, reward_fn, name):
+        """PPO from ``start``'s clone on ``reward_fn``: (curve, final policy on the clone's normalisation)."""
+        curve, final = [], None
+        for u in train_from_clone(start, oc, reward_fn):
+            k = u.policy_index + 1
+            final = PolicySnapshot(u.after.actor, start.obs_mean, start.obs_var, start.obs_count)
+            if k % 10 == 0 or k == oc.num_updates:
+                # Both returns with the std: tells narrowing onto the clone's mean apart from a mean
+                # action that gets better.
+                s = score(final)
+                curve.append({"update": k, "return": s["sampled"], "mean_action_return": s["mean_action"],
                               "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
-            progress(f"{name} update {n}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
-        return curve
+            progress(f"{name} update {k}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+        return curve, final
+
+    curves, finals = {}, {}
+    for arm in cfg.arms:
+        t0 = time.perf_counter()
+        curves[arm], finals[arm] = observe(models.get(arm, model), rewards[arm], arm)
+        phases[arm] = time.perf_counter() - t0
+        c = curves[arm][-1]
+        scores[arm] = {"sampled": c["return"], "mean_action": c["mean_action_return"]}
+        progress(f"{arm}: sampled {c['return']:.1f}, mean action {c['mean_action_return']:.1f} "
+                 f"in {phases[arm]:.0f} s")  # fmt: skip
+    normalized = {a: {m: normalized_score(s[m], scores["learner_first"][m], scores["learner_last"][m]) for m in MODES}
+                  for a, s in scores.items() if a != "learner_first"}  # fmt: skip
 
     t0 = time.perf_counter()
-    curve = observe(model, "observer")
-    phases["observer"] = time.perf_counter() - t0
-    j_obs, j_obs_mean = curve[-1]["return"], curve[-1]["mean_action_return"]
+    learned = {a: rewards[a] for a in ("lfl", "trex_time") if a in rewards}
+    corr = reward_correlations(cfg, lc, {**{f"learner_{k}": snaps[k] for k in heldout},
+                                         "learner_first": first, "learner_last": last}, finals, learned)  # fmt: skip
+    phases["correlation"] = time.perf_counter() - t0
     oracle = {}
     if cfg.oracle:
         t0 = time.perf_counter()
         true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()})
-        o_curve = observe(true_model, "oracle observer")
+        o_curve, _ = observe(true_model, reward_function(true_model), "oracle observer")
         phases["oracle"] = time.perf_counter() - t0
-        o, o_mean = o_curve[-1]["return"], o_curve[-1]["mean_action_return"]
-        oracle = {"oracle_observer": o, "oracle_observer_mean_action": o_mean,
-                  "oracle_alg1_seconds": sum(true_model.seconds.values()),
-                  "oracle_normalized": normalized_score(o, j_first, j_last),
-                  "oracle_normalized_mean_action": normalized_score(o_mean, j_first_mean, j_last_mean),
-                  "oracle_curve": o_curve, "oracle_kl": true_model.kl_per_update}  # fmt: skip
+        o = {"sampled": o_curve[-1]["return"], "mean_action": o_curve[-1]["mean_action_return"]}
+        oracle = {"oracle": {"scores": o, "curve": o_curve, "alg1_seconds": sum(true_model.seconds.values()),
+                             "normalized": {m: normalized_score(o[m], scores["learner_first"][m],
+                                                                scores["learner_last"][m]) for m in MODES},
+                             "kl": true_model.kl_per_update}}  # fmt: skip
     return {
         "seed": cfg.learner.seed,
-        "learner_first": j_first,
-        "learner_last": j_last,
-        "learner_first_mean_action": j_first_mean,
-        "learner_last_mean_action": j_last_mean,
-        "observer": j_obs,
-        "observer_mean_action": j_obs_mean,
-        "bc": j_bc,
-        "bc_mean_action": j_bc_mean,
-        "normalized": normalized_score(j_obs, j_first, j_last),
-        "bc_normalized": normalized_score(j_bc, j_first, j_last),
-        "normalized_mean_action": normalized_score(j_obs_mean, j_first_mean, j_last_mean),
-        "bc_normalized_mean_action": normalized_score(j_bc_mean, j_first_mean, j_last_mean),
+        "scores": scores,  # true returns: learner_first and every arm, {"sampled", "mean_action"}
+        "normalized": normalized,
+        "curves": curves,
+        "reward_corr": corr,
+        "trex": trex_info,
         "alg1_seconds": phases["algorithm1"],
         "alg1_phase_seconds": model.seconds,
         "absorbing_reward": model.architecture["absorbing_reward"],
         "phase_seconds": phases,
-        "observer_curve": curve,
         "kl_true": kl_true,  # KL(pi_k || pi_k+1) of the learner's real consecutive observed policies
         "kl_fitted": model.kl_per_update,  # the same, as Algorithm 1's fitted policies have it
+        "heldout_policies": heldout,
         # The PPO settings as run (cfg.learner is the base both derive from: its num_updates and
         # anneal_updates are replaced by the observed window and learner_run_updates).
         "learner_ppo": asdict(lc),
         "observer_ppo": asdict(oc),
         **oracle,
     }
+
+
+def reward_correlations(cfg: ExperimentConfig, lc: PPOConfig, learner: dict[str, PolicySnapshot],
+                        arms: dict[str, PolicySnapshot], rewards: dict) -> dict:  # fmt: skip
+    """Pearson correlation of each learned reward's segment return with the true one: over segments
+    of every source pooled ("all", and "all_per_step" on returns per step, which takes out what the
+    segments' lengths alone explain), of the learner's policies only ("learner": the held-out and
+    the first and last observed) and of the reward's own observer's final rollouts ("own")."""
+    sources = {**learner, **{f"arm_{a}": s for a, s in arms.items()}}
+    episodes = {}
+    for i, (name, snap) in enumerate(sources.items()):
+        _, episodes[name] = run_episodes(snap.actor, (snap.obs_mean, snap.obs_var, snap.obs_count), lc.env_id,
+                                         cfg.corr_episodes, cfg.corr_seed + 100 * i, lc.hidden, lc.clip_obs,
+                                         record=True)  # fmt: skip
+
+    def corr(names: list[str], fn, seed: int, per_step: bool = False) -> float:
+        eps = [e for nm in names for e in episodes[nm]]
+        segs = draw_segments(eps, cfg.corr_segments, cfg.corr_min, cfg.corr_max, np.random.default_rng(seed))
+        return return_correlation(eps, segs, fn, per_step=per_step)
+
+    out = {}
+    for name, fn in rewards.items():
+        out[name] = {"all": corr(list(sources), fn, cfg.corr_seed), "learner": corr(list(learner), fn, cfg.corr_seed),
+                     "all_per_step": corr(list(sources), fn, cfg.corr_seed, per_step=True)}  # fmt: skip
+        if f"arm_{name}" in sources:
+            out[name]["own"] = corr([f"arm_{name}"], fn, cfg.corr_seed)
+    return out
 
 
 def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: int, clip: float) -> float:
@@ -182,10 +268,10 @@ def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: i
 
 
 def experiment_from_params(path: str | Path, seed: int | None = None, overrides: dict | None = None,
-                           oracle: bool = False) -> ExperimentConfig:  # fmt: skip
+                           oracle: bool = False, arms: tuple[str, ...] = PPO_ARMS) -> ExperimentConfig:  # fmt: skip
     """The experiment of a params file: the learner section's PPO and observed window (publish_from,
     publish_every, num_updates, anneal_updates as the planned run), the observer section's
-    Algorithm 1 (neural_*), the observer_policy section's PPO. ``seed`` shifts the learner's, the
+    Algorithm 1 (neural_*) and T-REX (trex_*), the observer_policy section's PPO. ``seed`` shifts the learner's, the
     observer's and Algorithm 1's seeds by the same amount from the file's. ``overrides``:
     {"section.key": value}, applied as if written in the file."""
     from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
@@ -196,7 +282,8 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
 
     names = lambda *classes, prefix="": {prefix + f.name for c in classes for f in fields(c)}  # noqa: E731
     known = {"learner": names(PPOConfig, LearnerNodeConfig),
-             "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_"),
+             "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_")
+                          | names(TrexConfig, prefix="trex_"),
              "observer_policy": names(PPOConfig, ObserverPolicyConfig)}  # fmt: skip
     sections = {node: params_section(path, node, keys) for node, keys in known.items()}
     for key, value in (overrides or {}).items():
@@ -209,6 +296,7 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
     learner, node = build(PPOConfig, sections["learner"]), build(LearnerNodeConfig, sections["learner"])
     observer = build(PPOConfig, sections["observer_policy"])
     alg1 = build(Algorithm1Config, sections["observer"], prefix="neural_")
+    trex = build(TrexConfig, sections["observer"], prefix="trex_")
     if observer.env_id != learner.env_id:
         raise ParamsFileError(
             path, f"observer_policy env_id {observer.env_id!r} is not the learner's {learner.env_id!r}"
@@ -219,10 +307,12 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
         learner=replace(learner, seed=learner.seed + shift),
         observed=observed,
         algorithm1=replace(alg1, seed=alg1.seed + shift),
+        trex=replace(trex, seed=trex.seed + shift),
         observer_updates=observer.num_updates,
         learner_run_updates=learner.anneal_updates,
         eval_episodes=node.eval_episodes,
         eval_seed=node.eval_seed,
         oracle=oracle,
         observer=replace(observer, seed=observer.seed + shift),
+        arms=tuple(arms),
     )

@@ -49,7 +49,7 @@ _NEXT = {"policies": "divergences", "divergences": "reward_init", "reward_init":
 
 # Importers of the fit's results and networks find them here as before.
 __all__ = ["Algorithm1Config", "BatchedGaussian", "DriftGaussian", "FitCancelled", "RewardFunction",
-           "RewardModelResult", "StopCheck", "fit_policies", "fit_reward"]  # fmt: skip
+           "RewardModelResult", "StopCheck", "clone_policy", "fit_policies", "fit_reward"]  # fmt: skip
 
 
 @dataclass
@@ -274,6 +274,22 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         seconds=seconds,
         kl_per_update=((rho_next * mk).sum(1) / mk.sum(1)).tolist(),
     )
+
+
+def clone_policy(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None
+                 ) -> tuple[dict[str, torch.Tensor], RunningMeanStd]:  # fmt: skip
+    """pi_phi alone, fitted as fit_reward fits it (step 1's drift model at t_K, or step 3, whose
+    initial weights then differ from fit_reward's): the cloned-policy state (ppo.GaussianActor)
+    and the normalisation it acts on (the last policy's)."""
+    trajectories = sorted(trajectories, key=lambda t: t.policy_index)
+    torch.manual_seed(cfg.seed)
+    obs = _observe(trajectories, cfg, resolve_device(cfg.device))
+    if cfg.policy_model == "drift":
+        pols, hidden, _, _ = _step1_policies(obs, cfg, should_stop, None)
+        density = pols_member(pols, obs.K, hidden)
+    else:
+        density = _step3_clone(obs, cfg, cfg.policy_hidden, should_stop)
+    return {k: v.cpu() for k, v in density.member_state(0).items()}, obs.norms[-1]
 
 
 def pols_member(pols: BatchedGaussian, j: int, hidden: int) -> BatchedGaussian:

@@ -8,7 +8,7 @@ observer_policy node receives versions online).
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -41,8 +41,13 @@ def reward_function(model: RewardModelResult) -> RewardFunction:
 def train_observer(model: RewardModelResult, cfg: PPOConfig, reward: SwappableReward | None = None
                    ) -> Iterator[UpdateResult]:  # fmt: skip
     """PPO on the recovered reward from the cloned policy; yields after each update."""
-    reward = reward or SwappableReward(reward_function(model))
+    yield from train_from_clone(model, cfg, reward or SwappableReward(reward_function(model)))
+
+
+def train_from_clone(model: RewardModelResult, cfg: PPOConfig, reward_fn: Callable | None) -> Iterator[UpdateResult]:
+    """PPO from ``model``'s cloned policy and normalisation on ``reward_fn`` (None: the environment's
+    true reward, a reference no observer has); yields after each update. Every arm of the Table 3
+    benchmark trains through here, so they differ in their reward alone."""
     stats = (model.obs_mean, model.obs_var, model.obs_count)
-    yield from train(
-        replace(cfg, record_env=-1, publish_envs=""), reward_fn=reward, init_actor=model.cloned_policy, obs_stats=stats
-    )
+    cfg = replace(cfg, record_env=-1, publish_envs="")
+    yield from train(cfg, reward_fn=reward_fn, init_actor=model.cloned_policy, obs_stats=stats)

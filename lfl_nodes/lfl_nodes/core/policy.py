@@ -85,6 +85,16 @@ def evaluate(
 ) -> tuple[float, float]:
     """Mean and std of the TRUE episodic return over ``episodes`` episodes with seeds
     seed, seed + 1, ... (the same set for every policy compared)."""
+    total, _ = run_episodes(actor_state, obs_stats, env_id, episodes, seed, hidden, clip_obs, deterministic)
+    return float(total.mean()), float(total.std())
+
+
+def run_episodes(actor_state, obs_stats, env_id: str, episodes: int = 10, seed: int = 10_000, hidden: int = 64,
+                 clip_obs: float = 10.0, deterministic: bool = False, record: bool = False
+                 ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:  # fmt: skip
+    """True returns of ``episodes`` episodes (seeds seed, seed + 1, ...) and, with ``record``, each
+    episode's steps: observations, next_observations, actions (as sampled, before the env's clip,
+    as the learner records them), rewards (true), terminated (whether it ended by termination)."""
     envs = make_envs(env_id, episodes, 1)
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
@@ -101,13 +111,28 @@ def evaluate(
     obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
     total = np.zeros(episodes)
     active = np.ones(episodes, bool)
+    steps = [[] for _ in range(episodes)]
     while active.any():
         with torch.no_grad():
             x = torch.as_tensor(norm.normalize(obs, clip_obs) if obs_stats is not None else obs, dtype=torch.float32)
             d = actor.dist(x)
             a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
-        obs, r, term, trunc, _ = envs.step(np.clip(a.numpy(), low, high))
+        a = a.numpy()
+        next_obs, r, term, trunc, info = envs.step(np.clip(a, low, high))
         total += r * active
+        if record:
+            # The vector env resets a finished env at once: the true s' of its last step is in info.
+            final = info.get("final_obs", info.get("final_observation"))
+            for i in np.flatnonzero(active):
+                s2 = final[i] if (term[i] or trunc[i]) and final is not None else next_obs[i]
+                steps[i].append((obs[i], s2, a[i], r[i], term[i]))
         active &= ~(term | trunc)
+        obs = next_obs
     envs.close()
-    return float(total.mean()), float(total.std())
+    out = []
+    for ep in steps if record else []:
+        o, o2, act, rew, te = (np.asarray(x) for x in zip(*ep, strict=True))
+        out.append({"observations": o.astype(np.float32), "next_observations": o2.astype(np.float32),
+                    "actions": act.astype(np.float32), "rewards": rew.astype(np.float64),
+                    "terminated": bool(te[-1])})  # fmt: skip
+    return total, out

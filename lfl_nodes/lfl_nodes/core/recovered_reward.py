@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.checkpoint import CheckpointError, decode_tensors, load_checkpoint
-from lfl_nodes.core.reward_model import RewardFunction
+from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 
 
 class RecoveredReward(gym.Wrapper):
@@ -26,9 +26,9 @@ class RecoveredReward(gym.Wrapper):
         super().__init__(env)
         header, weights, _ = load_checkpoint(Path(checkpoint))
         arch = header.architecture
-        if arch.get("kind") != "gaussian_log_density":
+        if arch.get("kind") not in REWARD_KINDS:
             raise CheckpointError(f"{checkpoint}: a {arch.get('kind')!r} reward is not for a Gymnasium env "
-                                  "(only the neural gaussian_log_density one is)")  # fmt: skip
+                                  f"(the neural ones are: {', '.join(REWARD_KINDS)})")  # fmt: skip
         obs_dim, act_dim = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
         if (arch.get("obs_dim"), arch.get("act_dim")) != (obs_dim, act_dim):
             raise CheckpointError(f"{checkpoint}: the model is for (obs, act) = ({arch.get('obs_dim')}, "

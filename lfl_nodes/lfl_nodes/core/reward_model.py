@@ -1,5 +1,6 @@
-"""The reward model of Algorithm 1's steps 3-4, r(s, a) = ln pi_phi(a|s) [+ c(s)], what a fit
-returns, and the runtime reward function the observer's PPO calls."""
+"""The reward models the observer can learn, what a fit returns, and the runtime reward function
+the observer's PPO calls: Algorithm 1's r(s, a) = ln pi_phi(a|s) [+ c(s)] (kind
+``gaussian_log_density``) and T-REX's state-only ensemble (kind ``trex_state``)."""
 
 from __future__ import annotations
 
@@ -27,6 +28,35 @@ class RewardNet(nn.Module):
         return r if self.state is None else r + self.state(obs)[..., 0]
 
 
+class TrexNet(nn.Module):
+    """T-REX's reward: n state-only tanh nets; the reward is their mean."""
+
+    def __init__(self, n: int, obs_dim: int, hidden: int):
+        super().__init__()
+        self.nets = BatchedMLP(n, [obs_dim, hidden, hidden, 1])
+
+    def members(self, obs: torch.Tensor) -> torch.Tensor:
+        """(n, B, d) -> (n, B): each member's reward on its own rows."""
+        return self.nets(obs)[..., 0]
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor | None = None) -> torch.Tensor:
+        """(1, B, d) -> (1, B): the ensemble mean on the same rows."""
+        n = self.nets.W[0].shape[0]
+        return self.members(obs.expand(n, -1, -1)).mean(0, keepdim=True)
+
+
+REWARD_KINDS = ("gaussian_log_density", "trex_state")
+
+
+def reward_net(a: dict) -> nn.Module:
+    """The (untrained) network of a reward architecture header."""
+    if a.get("kind") == "gaussian_log_density":
+        return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
+    if a.get("kind") == "trex_state":
+        return TrexNet(int(a["ensemble"]), a["obs_dim"], a["hidden"])
+    raise ValueError(f"unsupported reward architecture {a.get('kind')!r} (known: {', '.join(REWARD_KINDS)})")
+
+
 @dataclass
 class RewardModelResult:
     reward_state: dict[str, torch.Tensor]  # a RewardNet(1, ...) state dict
@@ -44,14 +74,14 @@ class RewardModelResult:
 
 
 class RewardFunction:
-    """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out."""
+    """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out,
+    (net(s, a) - reward_offset) * reward_scale - absorbing_reward (header fields, default 0, 1, 0)."""
 
     def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, obs_mean, obs_var, obs_count=1.0):
         a = architecture
-        if a.get("kind") != "gaussian_log_density":
-            raise ValueError(f"unsupported reward architecture {a.get('kind')!r}")
-        self.net = RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
+        self.net = reward_net(a)
         self.net.load_state_dict(reward_state)
+        self.offset, self.scale = float(a.get("reward_offset", 0.0)), float(a.get("reward_scale", 1.0))
         self.norm = RunningMeanStd(a["obs_dim"])
         self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
         self.clip = a["clip_obs"]
@@ -63,4 +93,6 @@ class RewardFunction:
         with torch.no_grad():
             x = torch.as_tensor(self.norm.normalize(obs, self.clip))[None]
             r = self.net(x, torch.as_tensor(act, dtype=torch.float32)[None])[0].numpy()
+        if self.offset or self.scale != 1.0:
+            r = (r - self.offset) * self.scale
         return r - self.absorbing if self.absorbing else r

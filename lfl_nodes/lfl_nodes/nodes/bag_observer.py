@@ -13,8 +13,9 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.config_help import field_help
-from lfl_nodes.core.reward_fitting import fit_reward_model
+from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, read_bag
 from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
@@ -32,8 +33,11 @@ def offline_observer(
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
     min_policies: int = 2,
+    algorithm: str = "lfl",
+    trex: TrexConfig | None = None,
 ) -> Path:
-    """Algorithm 1 on a bag's trajectory chunks, validated exactly as the live observer does.
+    """Algorithm 1 (or ``algorithm="trex_time"``: T-REX) on a bag's trajectory chunks, validated
+    exactly as the live observer does.
     Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error.
     Like the live observer, it fits only on at least max(2, min_policies) complete policies."""
     out_dir = Path(out)
@@ -52,7 +56,8 @@ def offline_observer(
     need = max(2, min_policies)
     if len(trajectories) < need:
         raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
-    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural)
+    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural,
+                                               algorithm=algorithm, trex=trex)  # fmt: skip
     header.version = 1
     with built_atomically(out_dir, ".bag_observer.") as tmp:
         save_checkpoint(tmp / "checkpoints", header, weights, policy)
@@ -73,7 +78,7 @@ def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> N
 
 # Observer node parameters that mean nothing offline (DDS timing, the live node's own output):
 # every ObserverNodeConfig field bag_observer has no flag for, so the set follows the dataclass.
-_OFFLINE = {"env_id", "run_id", "env_index", "window", "min_policies"}
+_OFFLINE = {"env_id", "run_id", "env_index", "window", "min_policies", "algorithm"}
 _LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE | {"use_sim_time"}
 
 
@@ -89,8 +94,12 @@ def main(args=None):
     ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
     ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
     ap.add_argument("--env-id", default="gridworld")
+    ap.add_argument("--algorithm", default="lfl", choices=ALGORITHMS,
+                    help="continuous reward learner: lfl (Algorithm 1) or trex_time (T-REX, time-order "
+                         "preferences)")  # fmt: skip
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
+    _add_dataclass_args(ap, TrexConfig, prefix="trex_")
     argv = args if args is not None else sys.argv[1:]
     params_file = ap.parse_known_args(argv)[0].params_file
     if params_file:
@@ -108,11 +117,12 @@ def main(args=None):
             raise SystemExit(1) from None
     ns = vars(ap.parse_args(argv))
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
-    neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
     try:
+        neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
+        trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
         path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu, ns["min_policies"])  # fmt: skip
-    except BagError as e:
+                                neu, ns["min_policies"], ns["algorithm"], trex)  # fmt: skip
+    except (BagError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
     print(f"reward model written: {path}")

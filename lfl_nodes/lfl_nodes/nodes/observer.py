@@ -32,9 +32,10 @@ from lfl_nodes.core.checkpoint import (
 )
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
-from lfl_nodes.core.reward_fitting import fit_reward_model
+from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
+from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     REWARD_MODEL_TOPIC,
@@ -60,11 +61,17 @@ class ObserverNodeConfig:
     fit_period_s: float = 0.0  # also fit on this timer when new data arrived (0 = off)
     window: int = 0  # fit on the last W complete policies (0 = all)
     min_policies: int = 2  # a fit needs at least this many complete policies
+    # The reward learner for continuous actions: lfl (Algorithm 1, neural_* settings) or trex_time
+    # (T-REX with time-order preferences, trex_* settings; its clone fitted as Algorithm 1's).
+    # docs/results/table3.md compares them.
+    algorithm: str = "lfl"
 
     def __post_init__(self):
         for name in ("fit_every", "fit_period_s", "window", "min_policies"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.env_index < -1:
             raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
         out = Path(self.output_dir)
@@ -79,6 +86,7 @@ class ObserverNode(Node):
         self.cfg = declare_config(self, ObserverNodeConfig)
         self.alg_cfg = declare_config(self, TabularAlgorithm1Config)
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
+        self.trex_cfg = declare_config(self, TrexConfig, prefix="trex_")
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.quarantine_dir = out / "quarantine"
@@ -223,10 +231,12 @@ class ObserverNode(Node):
             if done:
                 self.fit_seconds[phase] = seconds
             what = "done in" if done else "running,"
-            self.get_logger().info(f"Algorithm 1 on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s")
+            self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s")
 
+        name = "Algorithm 1" if self.cfg.algorithm == "lfl" else "T-REX"
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
-                                should_stop=self.cancel.is_set, progress=progress)  # fmt: skip
+                                should_stop=self.cancel.is_set, progress=progress, algorithm=self.cfg.algorithm,
+                                trex=self.trex_cfg)  # fmt: skip
 
     def _poll_worker(self) -> None:
         if self.future is None or not self.future.done():

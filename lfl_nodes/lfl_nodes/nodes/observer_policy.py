@@ -34,7 +34,7 @@ from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward
 from lfl_nodes.core.ppo import PPOConfig, evaluate, train
-from lfl_nodes.core.reward_model import RewardFunction
+from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,
@@ -143,7 +143,7 @@ class ObserverPolicyNode(Node):
     # ---- MuJoCo ----------------------------------------------------------------------------
     def _on_continuous_model(self, msg, header, tensors, policy) -> None:
         arch = header.architecture
-        if arch.get("kind") != "gaussian_log_density" or (arch.get("obs_dim"), arch.get("act_dim")) != self.dims:
+        if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != self.dims:
             return self._refuse(msg, f"architecture {arch} does not fit {self.cfg.env_id} (obs, act) = {self.dims}")
         try:  # built here only to refuse a bad model; the child builds its own
             tensors = {k: np.asarray(v) for k, v in tensors.items()}

@@ -34,7 +34,7 @@ from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward
 from lfl_nodes.core.policy import evaluate
 from lfl_nodes.core.ppo import PPOConfig, train
-from lfl_nodes.core.reward_model import RewardFunction
+from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
 from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
 
@@ -57,7 +57,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     if out.exists():
         raise CheckpointError(f"{out}: output directory exists")
     header, weights, policy_bytes = load_checkpoint(Path(checkpoint))
-    if header.architecture.get("kind") != "gaussian_log_density" or not policy_bytes:
+    if header.architecture.get("kind") not in REWARD_KINDS or not policy_bytes:
         raise CheckpointError(f"{checkpoint}: needs a neural reward with its cloned policy")
     env_id = node_cfg.env_id if node_cfg.env_id != "gridworld" else header.env_id
     as_torch = lambda d: {k: torch.as_tensor(v) for k, v in d.items()}  # noqa: E731

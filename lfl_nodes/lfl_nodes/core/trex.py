@@ -1,0 +1,212 @@
+"""T-REX with preferences from time order (Brown, Goo, Nagarajan, Niekum, ICML 2019): the rival
+reward learner that uses the same input as Algorithm 1, the observed policies' state-action stream.
+
+Of two snippets from observed policies k < l, the one from l is preferred, and it starts no
+earlier in its episode than the other (their learner-progress variant: a later snippet of a better
+policy, so that "later in the episode" is not what separates the pair). The reward is state-only,
+an ensemble of nets each fitted on its own pairs with the Bradley-Terry loss on the snippets'
+summed rewards; the reward is the ensemble's mean (their released ensemble wrapper used only the
+last member). Neither their hand-made control cost nor their x-position evaluation is used.
+
+The result is a ``RewardModelResult`` (kind ``trex_state``), so the observer node, its checkpoints
+and the observer's PPO take it as they take Algorithm 1's. Its cloned policy is Algorithm 1's clone
+of the last policy (``algorithm1.clone_policy``), so both reward learners start the observer from
+the same place.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
+from lfl_nodes.core.policy_fits import check_stop
+from lfl_nodes.core.reward_model import RewardModelResult, TrexNet
+from lfl_nodes.core.trajectory import Trajectory
+
+
+@dataclass
+class TrexConfig:
+    """T-REX (time-order preferences) settings; defaults follow the authors' MuJoCo setup where it
+    fits this data (an ensemble of 5 state-only nets, snippets of about 50 steps, thousands of pairs)."""
+
+    ensemble: int = 5  # reward nets, each on its own pairs and initialisation; the reward is their mean
+    hidden: int = 64  # two tanh layers (the size of the learner's and Algorithm 1's networks)
+    snippet_steps: int = 50  # steps per snippet (shorter where an episode is shorter)
+    pairs: int = 6000  # preference pairs per ensemble member
+    steps: int = 2000  # Adam steps (all members at once)
+    batch_pairs: int = 64  # pairs per member in one step
+    learning_rate: float = 1e-4  # Adam
+    weight_decay: float = 1e-4  # L2 on the nets' weights: the pairs are few for a 64-64 net
+    holdout: float = 0.1  # fraction of pairs kept aside for the held-out preference accuracy
+    # As Algorithm 1's: with q in [0, 1] the absorbing state's reward is the q-quantile of r over
+    # the observed states (-1 = off: termination then pays 0 after the standardisation below).
+    absorbing_quantile: float = -1.0
+    clip_obs: float = 10.0  # normalised observations are clipped to +-clip_obs
+    seed: int = 0  # seeds the pairs and the nets
+
+    def __post_init__(self):
+        for name in ("ensemble", "hidden", "snippet_steps", "pairs", "steps", "batch_pairs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.learning_rate <= 0 or self.weight_decay < 0 or not 0 <= self.holdout < 1 or self.clip_obs <= 0:
+            raise ValueError("learning_rate and clip_obs must be > 0, weight_decay >= 0 and holdout in [0, 1)")
+        if self.absorbing_quantile > 1:
+            raise ValueError(f"absorbing_quantile must be <= 1 (or < 0 for off), got {self.absorbing_quantile}")
+
+
+@dataclass
+class _Stream:
+    """One trajectory's steps as rows of the pooled state array, with where each can start a snippet."""
+
+    rank: int  # policy order: a higher rank is preferred
+    rows: np.ndarray  # (T,) row index into the pooled states
+    ep_time: np.ndarray  # (T,) steps since the episode began (-1 where not known)
+    room: np.ndarray  # (T,) steps left in the episode from here, this one included
+
+
+def _stream(t: Trajectory, rank: int, first_row: int) -> _Stream:
+    T = t.num_steps
+    ends = np.flatnonzero(t.terminated | t.truncated)
+    starts = np.concatenate([[0], ends + 1])
+    stops = np.concatenate([ends + 1, [T]])
+    ep_time, room = np.full(T, -1), np.zeros(T, int)
+    for i, (a, b) in enumerate(zip(starts, stops, strict=True)):
+        if a >= b:
+            continue
+        room[a:b] = np.arange(b - a, 0, -1)
+        # The stream's first episode began before the recording did (its time is unknown), unless the
+        # stream holds no episode start at all: then positions stand in for episode time.
+        if i > 0 or len(ends) == 0:
+            ep_time[a:b] = np.arange(b - a)
+    return _Stream(rank, first_row + np.arange(T), ep_time, room)
+
+
+def _fitting(s: _Stream, ok: np.ndarray, L: int) -> np.ndarray:
+    """Indices where ``ok`` and a whole snippet of L steps fits in the episode; where none fits, all ``ok``."""
+    whole = np.flatnonzero(ok & (s.room >= L))
+    return whole if len(whole) else np.flatnonzero(ok)
+
+
+def preference_pairs(trajectories: list[Trajectory], n: int, snippet_steps: int, rng: np.random.Generator
+                     ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """n pairs of snippets over the pooled states of ``trajectories`` (in list order):
+    (n, 2, L) row indices (second snippet preferred: its policy is later and it starts no earlier in
+    its episode) and (n, L) a 0/1 mask (both snippets of a pair have the same length <= L)."""
+    streams, first = [], 0
+    for t in trajectories:
+        streams.append(_stream(t, t.policy_index, first))
+        first += t.num_steps
+    ranks = sorted({s.rank for s in streams})
+    if len(ranks) < 2:
+        raise ValueError("T-REX needs trajectories of at least 2 policies")
+    L = snippet_steps
+    idx, mask = np.zeros((n, 2, L), np.int64), np.zeros((n, L), np.float32)
+    made, tries = 0, 0
+    while made < n:
+        tries += 1
+        if tries > 50 * n:
+            raise ValueError("cannot draw T-REX pairs: no episode holds a snippet whose time is known")
+        lo, hi = sorted(rng.choice(len(ranks), 2, replace=False))
+        a = streams[rng.choice([i for i, s in enumerate(streams) if s.rank == ranks[lo]])]
+        b = streams[rng.choice([i for i, s in enumerate(streams) if s.rank == ranks[hi]])]
+        known_a = _fitting(a, a.ep_time >= 0, L)
+        if not len(known_a):
+            continue
+        i = rng.choice(known_a)
+        later = _fitting(b, b.ep_time >= a.ep_time[i], L)
+        if not len(later):
+            continue
+        j = rng.choice(later)
+        length = int(min(L, a.room[i], b.room[j]))
+        idx[made, 0, :length] = a.rows[i : i + length]
+        idx[made, 1, :length] = b.rows[j : j + length]
+        mask[made, :length] = 1.0
+        made += 1
+    return idx, mask
+
+
+def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorithm1Config | None = None,
+             should_stop: StopCheck = None, clone: tuple | None = None,
+             progress: Callable[[str, float, bool], None] | None = None) -> RewardModelResult:  # fmt: skip
+    """T-REX on K + 1 >= 2 observed policies' trajectories. ``clone``: (cloned-policy state, its
+    RunningMeanStd) to reuse (e.g. an Algorithm 1 fit's on the same data); otherwise it is fitted
+    with ``clone_cfg`` as Algorithm 1 fits it. States are normalised with the last policy's
+    statistics, as Algorithm 1's reward model is."""
+    trajectories = sorted(trajectories, key=lambda t: t.policy_index)
+    if any(t.num_states or t.num_actions for t in trajectories):
+        raise ValueError("T-REX here is for continuous observations")
+    seconds: dict[str, float] = {}
+    t0 = time.perf_counter()
+    if clone is None:
+        clone = clone_policy(trajectories, clone_cfg or Algorithm1Config(), should_stop)
+    cloned, norm = clone
+    seconds["clone"] = time.perf_counter() - t0
+    if progress is not None:
+        progress("clone", seconds["clone"], True)
+    t0 = time.perf_counter()
+    d = trajectories[0].obs_dim
+    states = torch.as_tensor(
+        np.concatenate([norm.normalize(t.observations, cfg.clip_obs) for t in trajectories]), dtype=torch.float32
+    )
+    rng = np.random.default_rng(cfg.seed)
+    n_held = int(round(cfg.pairs * cfg.holdout))
+    pairs = [preference_pairs(trajectories, cfg.pairs, cfg.snippet_steps, rng) for _ in range(cfg.ensemble)]
+    idx = torch.as_tensor(np.stack([p[0] for p in pairs]))  # (E, P, 2, L)
+    mask = torch.as_tensor(np.stack([p[1] for p in pairs]))  # (E, P, L)
+    E, P, _, L = idx.shape
+    torch.manual_seed(cfg.seed)
+    net = TrexNet(E, d, cfg.hidden)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    members = torch.arange(E)[:, None]
+
+    def logits(rows: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """(E, B, 2, L) rows, (E, B, L) mask -> (E, B, 2) summed predicted rewards."""
+        r = net.members(states[rows].reshape(E, -1, d)).reshape(rows.shape)
+        return (r * m[:, :, None]).sum(-1)
+
+    last_report = time.perf_counter()
+    for step in range(cfg.steps):
+        check_stop(should_stop, step)
+        b = torch.randint(n_held, P, (E, cfg.batch_pairs), generator=g)
+        z = logits(idx[members, b], mask[members, b])
+        loss = torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()  # -ln P(later preferred)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if progress is not None and time.perf_counter() - last_report >= 5.0:
+            last_report = time.perf_counter()
+            progress("preferences", last_report - t0, False)
+    with torch.no_grad():
+        z = logits(idx[:, :n_held], mask[:, :n_held]) if n_held else None
+        held_acc = float((z[..., 1] > z[..., 0]).float().mean()) if n_held else float("nan")
+        held_loss = float(torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()) if n_held else float("nan")
+        # The mean of the ensemble, standardised over the observed states: T-REX's level and scale
+        # are arbitrary, and PPO's value fit is easier on a unit-scale reward.
+        r_all = net(states[None])[0]
+        offset, scale = float(r_all.mean()), float(r_all.std().clamp(min=1e-8))
+        absorbing = 0.0
+        if cfg.absorbing_quantile >= 0:
+            absorbing = float(torch.quantile((r_all - offset) / scale, cfg.absorbing_quantile))
+    seconds["preferences"] = time.perf_counter() - t0
+    if progress is not None:
+        progress("preferences", seconds["preferences"], True)
+    arch = {"kind": "trex_state", "obs_dim": d, "act_dim": trajectories[0].act_dim, "hidden": cfg.hidden,
+            "ensemble": E, "clip_obs": cfg.clip_obs, "reward_offset": offset, "reward_scale": 1.0 / scale,
+            "absorbing_reward": absorbing, "improvements": len({t.policy_index for t in trajectories}) - 1}  # fmt: skip
+    return RewardModelResult(
+        reward_state={k: v.detach().clone() for k, v in net.state_dict().items()},
+        architecture=arch,
+        cloned_policy={k: v.cpu() for k, v in cloned.items()},
+        obs_mean=norm.mean.copy(),
+        obs_var=norm.var.copy(),
+        obs_count=float(norm.count),
+        policy_indices=sorted({int(t.policy_index) for t in trajectories}),
+        losses={"preference": float(loss.detach()), "held_out_preference": held_loss, "held_out_accuracy": held_acc},
+        seconds=seconds,
+    )
