@@ -62,7 +62,7 @@ def test_offline_observer_is_bit_identical_to_live(recorded, tmp_path):
 
 
 @pytest.mark.slow
-def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_path):
+def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_path, capsys):
     """--params-file reads the observer section (node-only keys ignored), flags override it, and an
     unknown key is refused with the file's name."""
     from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
@@ -78,6 +78,8 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
         return load_checkpoint(tmp_path / out / "checkpoints" / "reward_v0001.json")[0]
 
     from_file = sha("file")
+    assert "warning: window 3: fitting on the last 3 of 4 complete policies; policies 0 left out" in (
+        capsys.readouterr().err)  # fmt: skip
     tab = TabularAlgorithm1Config(policy_prior=0.5, reward_ridge=1.0)
     ref = load_checkpoint(offline_observer(bag, str(tmp_path / "ref"), window=3, env_id="gridworld", tabular=tab))[0]
     assert from_file.policy_indices == [1, 2, 3] and from_file.sha256 == ref.sha256

@@ -582,3 +582,23 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     with pytest.raises(SystemExit) as e:
         main([str(ckpt), "--out", str(tmp_path / "q")])
     assert e.value.code == 1 and "sha256 mismatch" in capsys.readouterr().err and not (tmp_path / "q").exists()
+
+
+def test_a_learner_without_normalisation_is_standardised_by_its_data_not_clipped_raw():
+    rng = np.random.default_rng(0)
+    trajs = []
+    for k in range(3):  # raw observations far beyond clip_obs (10), actions that follow them
+        s = rng.normal([30.0, 0.0], [20.0, 1.0], (512, 2)).astype(np.float32)
+        a = (0.02 * s[:, :1] + 0.1 * k + rng.normal(0, 0.1, (512, 1))).astype(np.float32)
+        trajs.append(Trajectory(s, s, a, np.zeros(512, bool), np.zeros(512, bool), policy_index=k))
+    model = fit_reward(trajs, Algorithm1Config(policy_steps=200, reward_init_steps=200, consistency_steps=20))
+    pooled = np.concatenate([t.observations for t in trajs]).astype(np.float64)
+    np.testing.assert_allclose(model.obs_mean, pooled.mean(0), rtol=1e-6)
+    np.testing.assert_allclose(model.obs_var, pooled.var(0), rtol=1e-6)
+    # The clone follows the observations where raw clipping at 10 would have made them one state.
+    actor = GaussianActor(2, 1)
+    actor.load_state_dict(model.cloned_policy)
+    s = (np.array([[30.0, 0.0], [60.0, 0.0]]) - model.obs_mean) / np.sqrt(model.obs_var)
+    with torch.no_grad():
+        mu = actor.mean(torch.as_tensor(s, dtype=torch.float32))[:, 0].numpy()
+    assert mu[1] - mu[0] > 0.3  # the data's slope: 0.02 * 30 = 0.6

@@ -181,16 +181,22 @@ def plot(data: dict, out_dir: Path) -> None:
 
 
 def readme_table(data: dict) -> str:
-    rows = ["| env | paper (sampled) | seeds | lfl, sampled | lfl, mean action | best rival, mean action "
-            "| reward corr. lfl / T-REX |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for env, t in data["envs"].items():
+    """The README's results rows: one per env, normalised IQMs over seeds."""
+    rows = ["| env | paper (sampled) | seeds | LfL, sampled | LfL, mean action | best rival, mean action "
+            "| reward corr. LfL / T-REX |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for env in [*ENVS, *(e for e in data["envs"] if e not in ENVS)]:
+        link = f"[{env}](docs/results/analysis_{env}.md)"
+        t = data["envs"].get(env)
+        if t is None:
+            rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | 0 | not run in Table 3 yet | | | |")
+            continue
         n = t["normalized"]
         rivals = [a for a in RIVALS if a in n]
         best = max(rivals, key=lambda a: n[a]["mean_action"]["iqm"]) if rivals else None
         rival = f"{best} {n[best]['mean_action']['iqm']:.2f}" if best else "-"
         c = t["reward_corr"]
-        rows.append(f"| [{env}](docs/results/table3.md) | {PAPER_TABLE3.get(env, '-')} | {t['seeds']} | "
-                    f"{n['lfl']['sampled']['iqm']:.2f} | {n['lfl']['mean_action']['iqm']:.2f} | {rival} | "
+        rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | {t['seeds']} | {n['lfl']['sampled']['iqm']:.2f} | "
+                    f"{n['lfl']['mean_action']['iqm']:.2f} | {rival} | "
                     f"{c.get('lfl', float('nan')):.2f} / {c.get('trex_time', float('nan')):.2f} |")  # fmt: skip
     return "\n".join(rows)
 

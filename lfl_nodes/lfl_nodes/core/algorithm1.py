@@ -27,11 +27,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from lfl_nodes.core.improvements import improvement_targets
 from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.observed import Observed, observe
 from lfl_nodes.core.policy import resolve_device
 from lfl_nodes.core.policy_fits import (
     BatchedGaussian,
@@ -135,63 +135,6 @@ class Algorithm1Config:
                              "model's last policy)")  # fmt: skip
 
 
-def _stats(t: Trajectory) -> RunningMeanStd:
-    n = RunningMeanStd(t.obs_dim)
-    if t.obs_mean.size:
-        n.mean, n.var, n.count = t.obs_mean.astype(np.float64), t.obs_var.astype(np.float64), t.obs_count
-    else:  # the learner had no normalisation: identity
-        n.mean, n.var = np.zeros(t.obs_dim), np.ones(t.obs_dim) - 1e-8
-    return n
-
-
-def _stack(arrays: list[np.ndarray], device: torch.device | None = None, rows: int = 0
-           ) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-    """Pad (B_k, d) arrays to (n, B, d), B = max(B_k, rows), and return the (n, B) validity mask."""
-    B = max(rows, *(a.shape[0] for a in arrays))
-    out = np.zeros((len(arrays), B, arrays[0].shape[1]), np.float32)
-    mask = np.zeros((len(arrays), B), np.float32)
-    for i, a in enumerate(arrays):
-        out[i, : a.shape[0]] = a
-        mask[i, : a.shape[0]] = 1.0
-    out_t, mask_t = torch.as_tensor(out), torch.as_tensor(mask)
-    return (out_t, mask_t) if device is None else (out_t.to(device), mask_t.to(device))
-
-
-@dataclass
-class Observed:
-    """The K + 1 trajectories as padded tensors on the fit's device."""
-
-    trajectories: list[Trajectory]
-    norms: list[RunningMeanStd]  # each policy's own normalisation
-    own_obs: torch.Tensor  # (K + 1, B, d): D_k on pi_k's normalisation
-    acts: torch.Tensor  # (K + 1, B, a)
-    mask: torch.Tensor  # (K + 1, B)
-    live: torch.Tensor  # (K, B): 0 where s' of D_k is terminal
-    clip: float
-    device: torch.device
-
-    @property
-    def K(self) -> int:
-        return len(self.trajectories) - 1
-
-    def normalized(self, which: str, norm_of, first: int = 0, last: int | None = None) -> torch.Tensor:
-        """``which`` (observations | next_observations) of trajectories first..last - 1, each
-        normalised with ``norm_of(k)``'s statistics, as a padded (n, B, d) tensor."""
-        ks = range(first, self.K + 1 if last is None else last)
-        arrays = [norm_of(k).normalize(getattr(self.trajectories[k], which), self.clip) for k in ks]
-        return _stack(arrays, self.device, rows=self.mask.shape[1])[0]
-
-
-def _observe(trajectories: list[Trajectory], cfg: Algorithm1Config, device: torch.device) -> Observed:
-    norms = [_stats(t) for t in trajectories]
-    own, mask = _stack([nm.normalize(t.observations, cfg.clip_obs) for nm, t in zip(norms, trajectories, strict=True)],
-                       device)  # fmt: skip
-    acts, _ = _stack([t.actions for t in trajectories], device)
-    term = _stack([t.terminated[:, None].astype(np.float32) for t in trajectories[:-1]], device, mask.shape[1])[0]
-    term = term[..., 0]
-    return Observed(trajectories, norms, own, acts, mask, 1.0 - term, cfg.clip_obs, device)
-
-
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
                policies: dict[int, dict[str, torch.Tensor]] | None = None,
                progress: Callable[[str, float, bool], None] | None = None) -> RewardModelResult:  # fmt: skip
@@ -234,7 +177,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
 
     should_stop = poll
     t0 = time.perf_counter()
-    obs = _observe(trajectories, cfg, device)
+    obs = observe(trajectories, cfg, device, given=policies is not None)
     pols, hidden, from_step1, info = _step1_policies(obs, cfg, should_stop, policies)
     fit_losses = {f"policies_{k}": v for k, v in info.items()}
     phase_done("policies", t0)
@@ -283,7 +226,7 @@ def clone_policy(trajectories: list[Trajectory], cfg: Algorithm1Config, should_s
     and the normalisation it acts on (the last policy's)."""
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
     torch.manual_seed(cfg.seed)
-    obs = _observe(trajectories, cfg, resolve_device(cfg.device))
+    obs = observe(trajectories, cfg, resolve_device(cfg.device))
     if cfg.policy_model == "drift":
         pols, hidden, _, _ = _step1_policies(obs, cfg, should_stop, None)
         density = pols_member(pols, obs.K, hidden)

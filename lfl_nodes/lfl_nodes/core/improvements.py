@@ -19,7 +19,8 @@ from lfl_nodes.core.policy_fits import (
 )
 
 if TYPE_CHECKING:
-    from lfl_nodes.core.algorithm1 import Algorithm1Config, Observed
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.observed import Observed
 
 
 def improvement_targets(

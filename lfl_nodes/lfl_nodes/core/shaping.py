@@ -12,7 +12,8 @@ from lfl_nodes.core.policy_fits import BatchedMLP, Sampler, StopCheck, fit_loop
 from lfl_nodes.core.reward_model import RewardNet
 
 if TYPE_CHECKING:
-    from lfl_nodes.core.algorithm1 import Algorithm1Config, Observed
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.observed import Observed
 
 
 def fit_consistency(obs: Observed, s_last: torch.Tensor, target: torch.Tensor, reward: RewardNet,

@@ -53,6 +53,11 @@ def offline_observer(
             rejected += 1
             print(f"dropped chunk: {e}", file=sys.stderr)
     trajectories = buffer.trajectories(window)
+    complete = buffer.complete_policies()
+    if 0 < window < len(complete):  # said, not silent: a params file's window may be the live observer's
+        left = complete[: len(complete) - window]
+        print(f"warning: window {window}: fitting on the last {window} of {len(complete)} complete policies; "
+              f"policies {', '.join(map(str, left))} left out (--window 0 uses all)", file=sys.stderr)  # fmt: skip
     need = max(2, min_policies)
     if len(trajectories) < need:
         raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
