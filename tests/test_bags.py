@@ -463,3 +463,45 @@ def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):
     )
     with pytest.raises(BagError, match="not a trajectory file"):  # never unpickled
         import_arrays(src, tmp_path / "bag", "run")
+
+
+def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_path):
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    bag = tmp_path / "bag"
+    shutil.copytree(recorded / "bag", bag)
+    (mcap,) = bag.glob("*.mcap")
+    with mcap.open("rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+    assert chunks and all(c.uncompressed_crc != 0 for c in chunks)
+    raw = next(m.raw for m in read_bag(bag, [TRAJECTORY_TOPIC]))
+    data = bytearray(mcap.read_bytes())
+    at = data.find(raw[-64:-32])  # inside a recorded chunk's observations
+    assert at > 0
+    data[at] ^= 0x01
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)"):
+        list(read_bag(bag))
+
+
+def test_bag_replay_skips_a_message_whose_cdr_does_not_decode(recorded, graph, tmp_path):
+    import struct
+
+    from lfl_nodes.nodes.bag_io import BagWriter
+
+    messages = list(read_bag(recorded / "bag", [TRAJECTORY_TOPIC]))
+    first = messages[0].decode(recorded / "bag")
+    n = struct.pack("<I", int(first.num_steps) * int(first.obs_dim))
+    bad = bytearray(messages[0].raw)
+    at = bad.rfind(n)  # the length of one of its sequences
+    bad[at : at + 4] = struct.pack("<I", 2**31)
+    with BagWriter(tmp_path / "bad") as w:
+        for i, m in enumerate(messages):
+            w.write(m.topic, m.timestamp, bytes(bad) if i == 0 else m.raw)
+    with pytest.raises(BagError, match="does not decode"):
+        list(read_bag(tmp_path / "bad"))[0].decode(tmp_path / "bad")
+    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(
+        bag=str(tmp_path / "bad"), wait_for_subscribers=0)))  # fmt: skip
+    graph.wait_for(lambda: replay.done, 30, "replay")
+    assert replay.skipped == 1 and replay.sent == len(messages) - 1

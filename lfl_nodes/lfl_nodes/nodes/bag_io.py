@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+import struct
 import tempfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -77,6 +79,9 @@ class BagWriter:
             topic: self.writer.add_connection(topic, msgtype, typestore=store)
             for topic, msgtype in (topics or LFL_TOPICS).items()
         }
+        storage = self.writer.storage
+        if hasattr(storage, "close_chunk"):
+            storage.close_chunk = _with_chunk_crc(storage, storage.close_chunk)
         self.count = 0
         self.flushed = 0
 
@@ -110,6 +115,24 @@ class BagWriter:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _with_chunk_crc(storage, close_chunk):
+    """rosbags' MCAP writer leaves each chunk's uncompressed_crc at 0 ("not computed"), so a value
+    changed inside a bag is found by no reader. This fills it in once the chunk is written: the
+    CRC32 of the chunk's uncompressed records, at byte 33 of the chunk record (opcode 1, length 8,
+    start, end and size 8 each), as the MCAP spec defines it; rosbags' and mcap's readers check it."""
+
+    def close() -> None:
+        records = storage.chunk.bio.getvalue()
+        start = storage.bio.tell()
+        close_chunk()
+        end = storage.bio.tell()
+        storage.bio.seek(start + 33)
+        storage.bio.write(struct.pack("<I", zlib.crc32(records)))
+        storage.bio.seek(end)
+
+    return close
 
 
 def storage_file(path: Path) -> Path:

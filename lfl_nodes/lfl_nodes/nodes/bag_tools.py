@@ -20,10 +20,8 @@ from dataclasses import dataclass
 
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 
 import lfl_msgs.msg
-from lfl_msgs.msg import TrajectoryChunk
 from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
@@ -176,6 +174,7 @@ class BagReplay(Node):
             raise ValueError(f"parameter 'topics': {unknown} are not lfl topics {sorted(LFL_TOPICS)}")
         # Filtered up front, so that the recorded rate counts from the first message replayed.
         # read_bag raises BagError with the file and the problem.
+        self.skipped = 0  # messages whose bytes do not decode: logged and left out, never published
         self.messages = [m for m in read_bag(self.cfg.bag, topics) if self._keep(m)]
         self.pubs = {t: self.create_publisher(_msg_class(LFL_TOPICS[t]), t, _qos(t)) for t in topics}
         self.i = 0
@@ -183,12 +182,19 @@ class BagReplay(Node):
         self.t0 = None
         self.done = False
         self.timer = self.create_timer(0.001, self._tick)
-        self.get_logger().info(f"replaying {len(self.messages)} messages from {self.cfg.bag}")
+        skipped = f" ({self.skipped} that do not decode skipped)" if self.skipped else ""
+        self.get_logger().info(f"replaying {len(self.messages)} messages from {self.cfg.bag}{skipped}")
 
     def _keep(self, m) -> bool:
+        try:  # every message is decoded before anything is published (a bad CDR length included)
+            msg = m.decode(self.cfg.bag)
+        except BagError as e:
+            self.skipped += 1
+            self.get_logger().warning(f"skipped: {e}")
+            return False
         if m.topic != TRAJECTORY_TOPIC:
             return True
-        k = deserialize_message(m.raw, TrajectoryChunk).policy_index
+        k = msg.policy_index
         return k >= self.cfg.start_policy and (self.cfg.stop_policy < 0 or k <= self.cfg.stop_policy)
 
     def _tick(self) -> None:
