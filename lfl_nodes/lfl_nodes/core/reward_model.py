@@ -48,8 +48,23 @@ class TrexNet(nn.Module):
 REWARD_KINDS = ("gaussian_log_density", "trex_state")
 
 
+MAX_WIDTH, MAX_ENSEMBLE = 4096, 64  # a header from the network is refused before it sizes an allocation
+
+
+def _size(a: dict, key: str, low: int, high: int, default: int | None = None) -> int:
+    v = a.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high:
+        raise ValueError(f"architecture {key} must be an int in [{low}, {high}], got {v!r}")
+    return v
+
+
 def reward_net(a: dict) -> nn.Module:
-    """The (untrained) network of a reward architecture header."""
+    """The (untrained) network of a reward architecture header (sizes checked first)."""
+    if a.get("kind") in REWARD_KINDS:
+        for key in ("obs_dim", "act_dim", "hidden"):
+            _size(a, key, 1, MAX_WIDTH if key == "hidden" else 65536)
+        _size(a, "state_head", 0, MAX_WIDTH, 0)
+        _size(a, "ensemble", 1, MAX_ENSEMBLE, 1)
     if a.get("kind") == "gaussian_log_density":
         return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
     if a.get("kind") == "trex_state":

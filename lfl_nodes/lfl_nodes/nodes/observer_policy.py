@@ -33,8 +33,8 @@ from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward
-from lfl_nodes.core.ppo import PPOConfig, evaluate, train
-from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
+from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
+from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,
@@ -153,6 +153,19 @@ class ObserverPolicyNode(Node):
             return self._refuse(msg, f"reward tensors do not load ({type(e).__name__}: {e})")
         if len(header.obs_mean) not in (0, self.dims[0]):
             return self._refuse(msg, f"normalisation for {len(header.obs_mean)} dims, the env has {self.dims[0]}")
+        if not all(np.isfinite(v).all() for v in (*tensors.values(), *policy.values())):
+            return self._refuse(msg, "weights that are not finite (NaN or Inf)")
+        if policy:  # checked here, not by a crash of the child that would train from it
+            try:
+                hidden = header.policy_architecture.get("hidden", 64)
+                if not isinstance(hidden, int) or not 1 <= hidden <= MAX_WIDTH:
+                    raise ValueError(f"policy hidden must be an int in [1, {MAX_WIDTH}], got {hidden!r}")
+                with torch.random.fork_rng(devices=[]):
+                    GaussianActor(*self.dims, hidden).load_state_dict(
+                        {k: torch.as_tensor(v) for k, v in policy.items()}
+                    )
+            except (RuntimeError, KeyError, ValueError, TypeError) as e:
+                return self._refuse(msg, f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})")
         model = (header.version, tensors, arch, np.asarray(header.obs_mean), np.asarray(header.obs_var),
                  header.obs_count)  # fmt: skip
         if self.proc is not None:
