@@ -78,6 +78,22 @@ def test_window_and_env_filter():
     assert [t.policy_index for t in buf.trajectories(window=3)] == [2, 3, 4]
 
 
+def test_a_window_bounds_what_the_buffer_keeps_in_memory():
+    buf = TrajectoryBuffer(keep=2)
+    for k in range(6):
+        for env in (0, 1):
+            feed(buf, "r", traj(t=100, policy=k, env=env, seed=k))
+    assert sorted(buf.complete) == [(4, 0), (4, 1), (5, 0), (5, 1)]  # the last 2 policies, both envs
+    assert buf.buffered_steps() == 400 and buf.complete_policies() == [0, 1, 2, 3, 4, 5]
+    assert [t.policy_index for t in buf.trajectories()] == [4, 5] and buf.trajectories()[0].num_steps == 200
+    with pytest.raises(ChunkRejected, match="duplicate"):  # let go of, still complete
+        buf.add("r", 0, True, traj(policy=1, env=0))
+    unbounded = TrajectoryBuffer()
+    for k in range(6):
+        feed(unbounded, "r", traj(t=100, policy=k, seed=k))
+    assert unbounded.buffered_steps() == 600
+
+
 @pytest.mark.parametrize("run_id", ["../../x", "..", ".", "", "r\u00e9sum\u00e9", "x" * 300, "a/b"])
 def test_a_run_id_that_is_no_directory_name_binds_nothing(run_id):
     buf = TrajectoryBuffer()

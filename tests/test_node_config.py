@@ -64,7 +64,9 @@ def test_parameters_are_read_only_and_described(graph, tmp_path):
     from lfl_nodes.nodes.observer import ObserverNode
 
     node = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path))))
-    assert node.describe_parameter("window").description == "fit on the last W complete policies (0 = all)"
+    assert node.describe_parameter("window").description == (
+        "fit on the last W complete policies (0 = all); only these are kept in memory"
+    )
     result = node.set_parameters([Parameter("fit_every", value=5)])[0]
     assert not result.successful and node.get_parameter("fit_every").value == 1
 

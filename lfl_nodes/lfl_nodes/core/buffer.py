@@ -39,9 +39,12 @@ class TrajectoryBuffer:
     (each (policy, env) pair is its own trajectory); otherwise only that env is kept.
     """
 
-    def __init__(self, run_id: str = "", env_index: int = -1, dims: tuple[int, int, int, int] | None = None):
+    def __init__(self, run_id: str = "", env_index: int = -1, dims: tuple[int, int, int, int] | None = None,
+                 keep: int = 0):  # fmt: skip
         """``dims``: the (obs_dim, act_dim, num_states, num_actions) the observed env has, when known
-        (else the first accepted chunk fixes them)."""
+        (else the first accepted chunk fixes them). ``keep`` > 0: only the last ``keep`` complete
+        policies stay in memory (a fit on a window never reads older ones); older ones are still
+        counted as complete and their chunks still refused as duplicates."""
         self.run_id = run_id
         self.env_index = env_index
         self.partial: dict[tuple[int, int], _Partial] = {}
@@ -49,6 +52,8 @@ class TrajectoryBuffer:
         self.rejected: Counter[str] = Counter()
         self.accepted_chunks = 0
         self.dims: tuple[int, int, int, int] | None = dims
+        self.keep = keep
+        self.evicted: set[tuple[int, int]] = set()
 
     def add(self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Trajectory | None:
         """Accept a validated chunk; return the whole trajectory when this chunk completes it.
@@ -81,7 +86,7 @@ class TrajectoryBuffer:
         if self.dims is not None and dims != self.dims:
             raise ChunkRejected("inconsistent_dims", f"(obs, act, states, actions) {dims} != {self.dims}")
         key = (piece.policy_index, piece.env_index)
-        if key in self.complete:
+        if key in self.complete or key in self.evicted:
             raise ChunkRejected("duplicate", f"policy {key[0]} env {key[1]} is already complete")
         part = self.partial.get(key, _Partial())
         if chunk_index < part.next_index:
@@ -101,10 +106,16 @@ class TrajectoryBuffer:
         self.partial.pop(key, None)
         whole = Trajectory.concatenate(part.pieces)
         self.complete[key] = whole
+        if self.keep > 0:
+            old = sorted({p for p, _ in self.complete})[: -self.keep]
+            for k in [k for k in self.complete if k[0] in old]:
+                del self.complete[k]
+                self.evicted.add(k)
         return whole
 
     def complete_policies(self) -> list[int]:
-        return sorted({p for p, _ in self.complete})
+        """Every complete policy, in memory or (with ``keep``) let go."""
+        return sorted({p for p, _ in self.complete} | {p for p, _ in self.evicted})
 
     def partial_policies(self) -> list[int]:
         return sorted({p for p, _ in self.partial})
@@ -117,7 +128,7 @@ class TrajectoryBuffer:
     def trajectories(self, window: int = 0) -> list[Trajectory]:
         """Complete trajectories of the last ``window`` policies (0 = all), in policy order; a
         policy observed on several envs contributes their concatenation."""
-        policies = self.complete_policies()
+        policies = sorted({p for p, _ in self.complete})
         if window > 0:
             policies = policies[-window:]
         return [

@@ -59,7 +59,7 @@ class ObserverNodeConfig:
     output_dir: str = "out/observer"  # chunks/ and checkpoints/ live here
     fit_every: int = 1  # fit after this many newly completed policies (0 = never by count)
     fit_period_s: float = 0.0  # also fit on this timer when new data arrived (0 = off)
-    window: int = 0  # fit on the last W complete policies (0 = all)
+    window: int = 0  # fit on the last W complete policies (0 = all); only these are kept in memory
     min_policies: int = 2  # a fit needs at least this many complete policies
     # The reward learner for continuous actions: lfl (Algorithm 1, neural_* settings) or trex_time
     # (T-REX with time-order preferences, trex_* settings; its clone fitted as Algorithm 1's).
@@ -92,7 +92,8 @@ class ObserverNode(Node):
         self.quarantine_dir = out / "quarantine"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
         self.fit_seconds: dict[str, float] = {}
-        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims())
+        # A fit on the last `window` policies never reads older ones: they stay on disk only.
+        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), keep=self.cfg.window)
         self.version = 0
         self.latest_msg: RewardModel | None = None
         self.fitted_on: tuple[int, ...] = ()
