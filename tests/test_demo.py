@@ -73,6 +73,18 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert names[0] == "algorithm1.csv" and names[1].startswith("learner_") and names[2] == "observer_policy.csv"
 
 
+@pytest.mark.slow
+def test_demo_with_a_stable_baselines3_learner(processes, tmp_path):
+    out = tmp_path / "demo"
+    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", str(CONFIG / "demo_tiny.yaml"),
+                         "--learner", "sb3", "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
+    assert processes.wait(p, timeout=300) == 0, processes.log(p)
+    results = json.loads((out / "results.json").read_text())
+    assert results["learner"] == "sb3" and results["config"]["learner"]["backend"] == "sb3"
+    assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
+    assert "-sb3-" in (out / "learner.log").read_text() and (out / "curves.png").exists()
+
+
 def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
     import re
     import signal

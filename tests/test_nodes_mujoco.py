@@ -4,6 +4,7 @@ the observer policy trains PPO on it and publishes progress, and every process e
 import signal
 import threading
 
+import numpy as np
 import pytest
 from conftest import ROOT
 
@@ -200,3 +201,25 @@ def test_the_observer_can_run_trex_time_and_the_observer_policy_trains_on_it(gra
     with __import__("pytest").raises(ValueError, match="algorithm must be one of lfl, trex_time"):
         ObserverNode(context=graph.context, parameter_overrides=overrides(env_id=ENV, algorithm="gail",
                                                                           output_dir=str(tmp_path / "o2")))  # fmt: skip
+
+
+def test_the_learner_node_runs_stable_baselines3_as_its_backend(graph, tmp_path):
+    from lfl_nodes.nodes.common import overrides
+    from lfl_nodes.nodes.learner import LearnerNode
+    from lfl_nodes.nodes.observer import ObserverNode
+
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, output_dir=str(tmp_path / "obs"), fit_every=0)))  # fmt: skip
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, backend="sb3", num_updates=3, publish_from=1, eval_episodes=2)))  # fmt: skip
+    assert learner.run_id.startswith(f"{ENV}-sb3-")
+    graph.wait_for(lambda: learner.done, 240, "SB3 learner")
+    assert learner.published == 2 and learner.exit_code == 0
+    graph.wait_for(lambda: obs.buffer.complete_policies() == [1, 2], 30, "SB3's rollouts 1 and 2")
+    trajs = obs.buffer.trajectories()
+    assert [t.num_steps for t in trajs] == [2048, 2048]  # SB3's default n_steps, one env
+    assert all(t.obs_mean.size == 0 for t in trajs)  # no VecNormalize: raw observations, no statistics
+    ends = np.flatnonzero(trajs[0].terminated | trajs[0].truncated)
+    assert len(ends) > 0 and trajs[0].terminated[ends].all()  # InvertedPendulum ends by falling
+    with __import__("pytest").raises(ValueError, match="backend must be lfl or sb3"):
+        LearnerNode(context=graph.context, parameter_overrides=overrides(env_id=ENV, backend="cleanrl"))

@@ -83,7 +83,8 @@ def experiment(params_file: Path, sets: dict[str, dict]) -> dict:
     observed = list(range(start, n, every))
     if not observed:
         raise ValueError(f"{params_file}: the learner publishes no policy (num_updates {n}, publish_from {start})")
-    return {"env": env, "grid": False, "learner": "ppo", "observed": observed,
+    learner = "sb3" if sec["learner"].get("backend", "lfl") == "sb3" else "ppo"
+    return {"env": env, "grid": False, "learner": learner, "observed": observed,
             "observer_updates": int(sec["observer_policy"].get("num_updates", 1)), "sections": sec}  # fmt: skip
 
 
@@ -155,12 +156,17 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="out/demo", help="output directory (results.json, curves.png, logs)")
     ap.add_argument("--timeout", type=float, default=1200.0, help="give up after this many seconds")
     ap.add_argument("--record", default="", help="also record every lfl topic to this rosbag2 (MCAP) directory")
+    ap.add_argument("--learner", choices=("ppo", "sb3"), default="ppo",
+                    help="MuJoCo: ppo (this project's, the paper's settings) or sb3 (Stable-Baselines3's PPO with "
+                         "SB3's defaults, one env: learner.backend=sb3)")  # fmt: skip
     args = ap.parse_args(argv)
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     from lfl_nodes.nodes.params import ParamsFileError
 
     try:
         sets = parse_sets(args.set)
+        if args.learner == "sb3":
+            sets.setdefault("learner", {})["backend"] = "sb3"
         if args.seed is not None:
             sets.setdefault("learner", {})["seed"] = args.seed
             sets.setdefault("observer_policy", {})["seed"] = args.seed + 1

@@ -53,12 +53,17 @@ class LearnerNodeConfig:
     eval_episodes: int = 0  # MuJoCo: score each published policy on this many fixed-seed episodes
     eval_seed: int = 10_000  # (0 episodes: LearnerProgress carries the training episodes' returns)
     metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and timings to DIR/learner_<run id>.csv ("" = off)
+    # MuJoCo: lfl (this project's PPO, the PPOConfig parameters) or sb3 (Stable-Baselines3's PPO with
+    # SB3's own defaults on one env; of PPOConfig only env_id, num_updates and seed apply)
+    backend: str = "lfl"
 
     def __post_init__(self):
         if self.chunk_steps < 1:
             raise ValueError(f"chunk_steps must be >= 1, got {self.chunk_steps}")
         if self.publish_every < 1:
             raise ValueError(f"publish_every must be >= 1, got {self.publish_every}")
+        if self.backend not in ("lfl", "sb3"):
+            raise ValueError(f"backend must be lfl or sb3, got {self.backend!r}")
         if self.publish_from < 0 or self.eval_episodes < 0 or self.period_s < 0:
             raise ValueError("publish_from, eval_episodes and period_s must be >= 0")
 
@@ -77,7 +82,7 @@ class LearnerNode(Node):
         else:
             self.learner_cfg = declare_config(self, PPOConfig)
             self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
-            name = "ppo"
+            name = "ppo" if self.cfg.backend == "lfl" else "sb3"
         self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
         self.publisher = TrajectoryPublisher(self, self.run_id, self.cfg.chunk_steps)  # the API any learner uses
         self.pub = self.publisher.pub
@@ -88,9 +93,13 @@ class LearnerNode(Node):
             # (docs/results/ros_overhead.md). The queue only links this node to its own child.
             ctx = multiprocessing.get_context("spawn")
             self.steps = ctx.Queue(maxsize=4)
+            if self.cfg.backend == "sb3":
+                from lfl_nodes.nodes.sb3 import sb3_worker as worker  # SB3 imported only when asked for
+            else:
+                worker = ppo_worker
             self.proc = ctx.Process(
-                target=ppo_worker,
-                name="ppo_learner",
+                target=worker,
+                name=f"{name}_learner",
                 daemon=True,
                 args=(
                     self.learner_cfg,

@@ -1,6 +1,9 @@
 """A Stable-Baselines3 callback that lets an lfl observer watch an SB3 learner:
 
-    from lfl_nodes.nodes.publish import TrajectoryPublisher
+    from lfl_nodes.core.ppo import UpdateResult
+from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.nodes.learner import UpdateProgress
+from lfl_nodes.nodes.publish import TrajectoryPublisher
     from lfl_nodes.nodes.sb3 import LfLCallback
 
     model = PPO("MlpPolicy", env)
@@ -13,14 +16,24 @@ observations the true ones (SB3's terminal_observation at an episode end), actio
 (before clipping to the action space), terminated apart from truncated (TimeLimit.truncated).
 On-policy algorithms only (PPO, A2C): an off-policy one (SAC, TD3) has no rollout per policy
 update and is refused.
+
+``sb3_worker`` is the learner node's ``backend: sb3``: SB3's PPO with SB3's own defaults (not the
+paper's) on one env, in the node's child process, each rollout handed to the node as ours are.
 """
 
 from __future__ import annotations
 
+import math
+import time
+
+import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
+from lfl_nodes.core.ppo import UpdateResult
+from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.nodes.learner import UpdateProgress
 from lfl_nodes.nodes.publish import TrajectoryPublisher
 
 
@@ -72,3 +85,75 @@ class LfLCallback(BaseCallback):
         for e in self.envs:
             self.publisher.publish(self.rollouts, obs[e], nxt[e], act[e], term[e], trunc[e], env_index=e, **self.stats)
         self.rollouts += 1
+
+
+class _Collect:
+    """A TrajectoryPublisher stand-in that keeps what it is given (the worker sends it on)."""
+
+    def __init__(self):
+        self.trajectories = []
+
+    def publish(self, policy_index, observations, next_observations, actions, terminated, truncated, env_index=0,
+                obs_mean=None, obs_var=None, obs_count=0.0):  # fmt: skip
+        f32 = lambda x: np.asarray(x if x is not None else [], np.float32)  # noqa: E731
+        self.trajectories.append(Trajectory(f32(observations), f32(next_observations), f32(actions).reshape(
+            len(observations), -1), np.asarray(terminated, bool), np.asarray(truncated, bool), int(policy_index),
+            int(env_index), obs_mean=f32(obs_mean), obs_var=f32(obs_var), obs_count=float(obs_count)))  # fmt: skip
+
+
+def sb3_score(model, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
+    """Mean and std of the true return of ``model``'s sampled actions on episodes seeded seed, seed + 1, ..."""
+    env = gym.make(env_id)
+    returns = []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed + i)
+        total, done = 0.0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=False)
+            obs, r, term, trunc, _ = env.step(action)
+            total, done = total + float(r), term or trunc
+        returns.append(total)
+    env.close()
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+class _WorkerCallback(LfLCallback):
+    def __init__(self, out, publish_from: int, publish_every: int, eval_episodes: int, eval_seed: int, env_id: str):
+        super().__init__(_Collect(), envs=[0])
+        self.out, self.publish_from, self.publish_every = out, publish_from, publish_every
+        self.eval_episodes, self.eval_seed, self.env_id = eval_episodes, eval_seed, env_id
+        self.t0 = time.perf_counter()
+
+    def _on_rollout_end(self) -> None:
+        k = self.rollouts
+        super()._on_rollout_end()  # the rollout's steps, as LfLCallback publishes them
+        trajs, self.publisher.trajectories = self.publisher.trajectories, []
+        rate = self.num_timesteps / max(time.perf_counter() - self.t0, 1e-9)
+        returns = [float(e["r"]) for e in self.model.ep_info_buffer]
+        if k < self.publish_from or (k - self.publish_from) % self.publish_every:
+            self.out.put(UpdateProgress(k, self.num_timesteps, rate, float(np.mean(returns)) if returns else math.nan,
+                                        {}, {}))  # fmt: skip
+            return
+        step = UpdateResult(policy_index=k, trajectory=trajs[0], policy=None, env_steps=self.num_timesteps,
+                            episode_returns=returns, steps_per_second=rate, rollout_seconds=0.0, update_seconds=0.0,
+                            trajectories=trajs)  # fmt: skip
+        step.evaluation = (sb3_score(self.model, self.env_id, self.eval_episodes, self.eval_seed)
+                           if self.eval_episodes > 0 else None)  # fmt: skip
+        self.out.put(step)
+
+
+def sb3_worker(cfg, publish_from: int, eval_episodes: int, eval_seed: int, out, publish_every: int = 1) -> None:
+    """The learner node's SB3 backend in a child process: ``PPO("MlpPolicy", env)`` with SB3's defaults
+    on ``cfg.env_id`` (one env, ``cfg.seed``) for ``cfg.num_updates`` rollouts; each rollout to be
+    published (with its evaluation) goes to ``out``; None marks the end, an exception a failure."""
+    try:
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+
+        env = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed)
+        model = PPO("MlpPolicy", env, seed=cfg.seed, verbose=0)
+        cb = _WorkerCallback(out, publish_from, publish_every, eval_episodes, eval_seed, cfg.env_id)
+        model.learn(total_timesteps=cfg.num_updates * model.n_steps * env.num_envs, callback=cb)
+    except Exception as e:
+        out.put(RuntimeError(f"{type(e).__name__}: {e}"))
+    out.put(None)
