@@ -48,6 +48,13 @@ def train_from_clone(model: RewardModelResult, cfg: PPOConfig, reward_fn: Callab
     """PPO from ``model``'s cloned policy and normalisation on ``reward_fn`` (None: the environment's
     true reward, a reference no observer has); yields after each update. Every arm of the Table 3
     benchmark trains through here, so they differ in their reward alone."""
-    stats = (model.obs_mean, model.obs_var, model.obs_count)
+    yield from train_policy(cfg, model.cloned_policy, (model.obs_mean, model.obs_var, model.obs_count), reward_fn)
+
+
+def train_policy(cfg: PPOConfig, init_actor: dict, obs_stats: tuple, reward_fn: Callable | None
+                 ) -> Iterator[UpdateResult]:  # fmt: skip
+    """The observer's PPO, the one function the observer_policy node, observer_train and the
+    benchmarks train with: from ``init_actor`` on the frozen ``obs_stats`` (mean, var, count),
+    learning from ``reward_fn``, recording nothing."""
     cfg = replace(cfg, record_env=-1, publish_envs="")
-    yield from train(cfg, reward_fn=reward_fn, init_actor=model.cloned_policy, obs_stats=stats)
+    yield from train(cfg, reward_fn=reward_fn, init_actor=init_actor, obs_stats=obs_stats)
