@@ -48,10 +48,10 @@ def train_from_clone(model: RewardModelResult, cfg: PPOConfig, reward_fn: Callab
     """PPO from ``model``'s cloned policy and normalisation on ``reward_fn`` (None: the environment's
     true reward, a reference no observer has); yields after each update. Every arm of the Table 3
     benchmark trains through here, so they differ in their reward alone."""
-    yield from train_policy(cfg, model.cloned_policy, (model.obs_mean, model.obs_var, model.obs_count), reward_fn)
+    yield from observer_ppo(cfg, model.cloned_policy, (model.obs_mean, model.obs_var, model.obs_count), reward_fn)
 
 
-def train_policy(cfg: PPOConfig, init_actor: dict, obs_stats: tuple, reward_fn: Callable | None
+def observer_ppo(cfg: PPOConfig, init_actor: dict, obs_stats: tuple, reward_fn: Callable | None
                  ) -> Iterator[UpdateResult]:  # fmt: skip
     """The observer's PPO, the one function the observer_policy node, observer_train and the
     benchmarks train with: from ``init_actor`` on the frozen ``obs_stats`` (mean, var, count),

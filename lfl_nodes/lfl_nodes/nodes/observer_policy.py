@@ -32,7 +32,7 @@ from lfl_nodes.core.checkpoint import CheckpointError
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
-from lfl_nodes.core.observer import SwappableReward, train_policy
+from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import (
@@ -286,7 +286,7 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
             return evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs, deterministic)
 
         bc = score(actor)[0]
-        for u in train_policy(cfg, actor, stats, reward_fn):
+        for u in observer_ppo(cfg, actor, stats, reward_fn):
             if stop.is_set():
                 break
             k = u.policy_index + 1

@@ -31,7 +31,7 @@ from lfl_nodes.core.checkpoint import (
     sha256,
 )
 from lfl_nodes.core.metrics import MetricsLog
-from lfl_nodes.core.observer import SwappableReward, train_policy
+from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.policy import evaluate
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
@@ -77,7 +77,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     metrics.write(**curve[0])
     progress(f"clone: true return {curve[0]['return']:.1f}, on the mean action {curve[0]['mean_action_return']:.1f}")
     last = actor
-    for u in train_policy(cfg, actor, stats, SwappableReward(reward, header.version)):
+    for u in observer_ppo(cfg, actor, stats, SwappableReward(reward, header.version)):
         k, last = u.policy_index + 1, u.after.actor
         if k == cfg.num_updates or (node_cfg.eval_every > 0 and k % node_cfg.eval_every == 0):
             curve.append({"update": k, "return": score(last), "mean_action_return": score(last, True)})
