@@ -3,8 +3,9 @@ that policy produced (TrajectoryChunk, no rewards) and its true score (LearnerPr
 
 ``env_id:=gridworld`` runs one of the four grid-world learners (``learner:=spi|svi|qlearning|random``);
 a Gymnasium MuJoCo id (``HalfCheetah-v5`` ...) runs the core PPO (all PPOConfig fields are
-parameters) and publishes the recorded env's steps of each policy. The learner runs in a worker
-thread; the executor only publishes what it hands over.
+parameters; ``backend:=sb3``: Stable-Baselines3's PPO) and publishes the recorded env's steps of
+each policy. The learner runs in a worker thread (grid world) or a child process (PPO); the
+executor only publishes what it hands over.
 """
 
 from __future__ import annotations
@@ -37,8 +38,6 @@ from lfl_nodes.nodes.common import (
 )
 from lfl_nodes.nodes.publish import TrajectoryPublisher
 
-_DONE = object()
-
 
 @dataclass
 class LearnerNodeConfig:
@@ -68,65 +67,28 @@ class LearnerNodeConfig:
             raise ValueError("publish_from, eval_episodes and period_s must be >= 0")
 
 
-class LearnerNode(Node):
-    def __init__(self, **node_kwargs):
-        super().__init__("learner", **node_kwargs)
-        self.cfg = declare_config(self, LearnerNodeConfig)
-        self.grid = self.cfg.env_id == "gridworld"
-        if self.grid:
-            self.learner_cfg = declare_config(self, GridLearnerConfig)
-            self.learner_cfg.k()  # validates the learner name
-            self.world = make_gridworld()
-            self.total = self.learner_cfg.k() + 1
-            name = self.learner_cfg.learner
-        else:
-            self.learner_cfg = declare_config(self, PPOConfig)
-            self.total = len(range(self.cfg.publish_from, self.learner_cfg.num_updates, self.cfg.publish_every))
-            name = "ppo" if self.cfg.backend == "lfl" else "sb3"
-        self.run_id = f"{self.cfg.env_id}-{name}-{uuid.uuid4().hex[:8]}"
-        self.publisher = TrajectoryPublisher(self, self.run_id, self.cfg.chunk_steps)  # the API any learner uses
-        self.pub = self.publisher.pub
-        self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
+class GridBackend:
+    """The grid-world learners (``learner:=spi|svi|qlearning|random``) in a thread of this process:
+    numpy only and fast, so no process of their own."""
+
+    tick_s = 0.01
+
+    def __init__(self, node: LearnerNode):
+        self.cfg = declare_config(node, GridLearnerConfig)
+        self.cfg.k()  # validates the learner name
+        self.world = make_gridworld()
+        self.total, self.name = self.cfg.k() + 1, self.cfg.learner
         self.steps: queue.Queue = queue.Queue(maxsize=4)
-        if not self.grid:
-            # PPO runs in a spawned process: in a thread of this process it ran at half speed
-            # (docs/results/ros_overhead.md). The queue only links this node to its own child.
-            ctx = multiprocessing.get_context("spawn")
-            self.steps = ctx.Queue(maxsize=4)
-            if self.cfg.backend == "sb3":
-                from lfl_nodes.nodes.sb3 import sb3_worker as worker  # SB3 imported only when asked for
-            else:
-                worker = ppo_worker
-            self.proc = ctx.Process(
-                target=worker,
-                name=f"{name}_learner",
-                daemon=True,
-                args=(
-                    self.learner_cfg,
-                    self.cfg.publish_from,
-                    self.cfg.eval_episodes,
-                    self.cfg.eval_seed,
-                    self.steps,
-                    self.cfg.publish_every,
-                ),
-            )
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._learn, name="learner", daemon=True)
-        self.started = False
-        self.done = False
-        self.exit_code = 0
-        self.published = 0
         self.env_steps = 0
-        self.t0 = time.monotonic()
-        self.last_publish = 0.0
-        self.timer = self.create_timer(0.01 if self.grid else 0.05, self._tick)  # PPO: a policy every few seconds
-        self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / f"learner_{self.run_id}.csv" if self.cfg.metrics_dir
-                                  else None)  # fmt: skip
-        self.get_logger().info(f"run {self.run_id}: {self.learner_cfg}")
+
+    def start(self) -> None:
+        self.thread.start()
 
     def _learn(self) -> None:
         try:
-            for step in run_learner(self.world, self.learner_cfg):
+            for step in run_learner(self.world, self.cfg):
                 while not self.stop.is_set():
                     try:
                         self.steps.put(step, timeout=0.1)
@@ -137,7 +99,89 @@ class LearnerNode(Node):
                     return
         except Exception as e:  # reported on the executor thread
             self.steps.put(e)
-        self.steps.put(_DONE)
+        self.steps.put(None)
+
+    def outcome(self, step) -> tuple[list, tuple[float, float, int], int]:
+        """(trajectories to publish, (score, std, episodes), env steps so far) of a policy: the soft score J."""
+        self.env_steps += step.trajectory.num_steps
+        return [step.trajectory], (grid_score(self.world, step.policy), 0.0, 0), self.env_steps
+
+    def eta(self, policy_index: int, elapsed: float) -> float:
+        return 0.0
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.thread.is_alive():
+            self.thread.join(timeout=5)
+
+
+class PPOBackend:
+    """PPO on a Gymnasium env, ours (``backend:=lfl``, every PPOConfig field a parameter) or
+    Stable-Baselines3's (``backend:=sb3``), in a spawned child process: in a thread of this process
+    it ran at half speed (docs/results/ros_overhead.md). The queue only links the node to its child."""
+
+    tick_s = 0.05  # a policy every few seconds
+
+    def __init__(self, node: LearnerNode):
+        self.cfg, n = declare_config(node, PPOConfig), node.cfg
+        self.total = len(range(n.publish_from, self.cfg.num_updates, n.publish_every))
+        self.name = "ppo" if n.backend == "lfl" else "sb3"
+        self.eval_episodes = n.eval_episodes
+        if n.backend == "sb3":
+            from lfl_nodes.nodes.sb3 import sb3_worker as worker  # SB3 imported only when asked for
+        else:
+            worker = ppo_worker
+        ctx = multiprocessing.get_context("spawn")
+        self.steps = ctx.Queue(maxsize=4)
+        args = (self.cfg, n.publish_from, n.eval_episodes, n.eval_seed, self.steps, n.publish_every)
+        self.proc = ctx.Process(target=worker, name=f"{self.name}_learner", daemon=True, args=args)
+
+    def start(self) -> None:
+        self.proc.start()
+
+    def outcome(self, step) -> tuple[list, tuple[float, float, int], int]:
+        """Fixed-seed evaluation episodes, or without them the true returns of the training episodes
+        this policy finished (evaluation only)."""
+        if step.evaluation is not None:
+            return step.trajectories, (*step.evaluation, self.eval_episodes), step.env_steps
+        r = np.asarray(step.episode_returns)
+        score = (float(r.mean()), float(r.std()), len(r)) if len(r) else (math.nan, 0.0, 0)
+        return step.trajectories, score, step.env_steps
+
+    def eta(self, policy_index: int, elapsed: float) -> float:
+        """Seconds left of the run, at the mean pace of its updates so far."""
+        done = policy_index + 1
+        return (self.cfg.num_updates - done) * elapsed / done
+
+    def close(self) -> None:
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(timeout=5)  # close + destroy_node (10 s) stay well inside spin_node's grace
+
+
+class LearnerNode(Node):
+    """Publishes what its backend (GridBackend, PPOBackend) learns: each policy's steps through
+    the TrajectoryPublisher any learner can use, and its true score on LearnerProgress."""
+
+    def __init__(self, **node_kwargs):
+        super().__init__("learner", **node_kwargs)
+        self.cfg = declare_config(self, LearnerNodeConfig)
+        self.backend = GridBackend(self) if self.cfg.env_id == "gridworld" else PPOBackend(self)
+        self.learner_cfg, self.total = self.backend.cfg, self.backend.total
+        self.run_id = f"{self.cfg.env_id}-{self.backend.name}-{uuid.uuid4().hex[:8]}"
+        self.publisher = TrajectoryPublisher(self, self.run_id, self.cfg.chunk_steps)  # the API any learner uses
+        self.pub = self.publisher.pub
+        self.progress = self.create_publisher(LearnerProgress, LEARNER_PROGRESS_TOPIC, PROGRESS_QOS)
+        self.started = False
+        self.done = False
+        self.exit_code = 0
+        self.published = 0
+        self.t0 = time.monotonic()
+        self.last_publish = 0.0
+        self.timer = self.create_timer(self.backend.tick_s, self._tick)
+        self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / f"learner_{self.run_id}.csv" if self.cfg.metrics_dir
+                                  else None)  # fmt: skip
+        self.get_logger().info(f"run {self.run_id}: {self.learner_cfg}")
 
     def _tick(self) -> None:
         if not self.started:
@@ -148,14 +192,11 @@ class LearnerNode(Node):
                 return  # discovery, no fixed sleep
             self.started = True
             self.t0 = time.monotonic()
-            if self.grid:
-                self.thread.start()
-            else:
-                self.proc.start()
+            self.backend.start()
         if time.monotonic() - self.last_publish < self.cfg.period_s:
             return
         try:
-            item = self.steps.get_nowait()
+            item = self.backend.steps.get_nowait()
         except queue.Empty:
             return
         if isinstance(item, UpdateProgress):
@@ -168,7 +209,7 @@ class LearnerNode(Node):
                 f"ETA {self._eta(item.policy_index):.0f} s"
             )
             return
-        if item is _DONE or item is None or isinstance(item, Exception):
+        if item is None or isinstance(item, Exception):
             if isinstance(item, Exception):
                 self.get_logger().error(f"learner failed: {item}")
                 self.exit_code = 1
@@ -178,42 +219,29 @@ class LearnerNode(Node):
 
     def _publish(self, step) -> None:
         stamp = self.get_clock().now().to_msg()
-        trajs = step.trajectories if not self.grid else [step.trajectory]
+        trajs, (score, std, episodes), env_steps = self.backend.outcome(step)
         for traj in trajs:  # MuJoCo: every env of PPOConfig.publish_envs
             self.publisher.publish_trajectory(traj, block=False)  # acks are awaited in _finish
-        if self.grid:
-            self.env_steps += step.trajectory.num_steps
-            score, std, episodes = grid_score(self.world, step.policy), 0.0, 0
-        elif step.evaluation is not None:  # fixed-seed evaluation episodes
-            self.env_steps = step.env_steps
-            (score, std), episodes = step.evaluation, self.cfg.eval_episodes
-        else:  # true returns of the training episodes this policy finished (evaluation only)
-            self.env_steps = step.env_steps
-            r = np.asarray(step.episode_returns)
-            score, std, episodes = (float(r.mean()), float(r.std()), len(r)) if len(r) else (math.nan, 0.0, 0)
-        rate = self.env_steps / max(time.monotonic() - self.t0, 1e-9)
+        rate = env_steps / max(time.monotonic() - self.t0, 1e-9)
         self.progress.publish(LearnerProgress(
             header=Header(stamp=stamp), run_id=self.run_id, env_id=self.cfg.env_id, policy_index=step.policy_index,
-            env_steps=self.env_steps, return_mean=score, return_std=std, num_episodes=episodes, steps_per_second=rate,
+            env_steps=env_steps, return_mean=score, return_std=std, num_episodes=episodes, steps_per_second=rate,
         ))  # fmt: skip
         self.published += 1
         self.last_publish = time.monotonic()
-        if not self.grid:
+        if isinstance(self.backend, PPOBackend):
             r = step.episode_returns
-            self.metrics.write(policy=step.policy_index, env_steps=step.env_steps, published=1,
+            self.metrics.write(policy=step.policy_index, env_steps=env_steps, published=1,
                                train_return=float(np.mean(r)) if r else math.nan, steps_per_second=rate,
                                score=score, loss=step.losses, seconds=step.timings)  # fmt: skip
-        eta = self._eta(step.policy_index) if not self.grid else 0.0
         self.get_logger().info(
             f"policy {step.policy_index} ({self.published}/{self.total}): score {score:.3f}, "
             f"{sum(t.num_steps for t in trajs)} steps published "
-            f"({rate:.0f} steps/s, ETA {eta:.1f} s)"
+            f"({rate:.0f} steps/s, ETA {self._eta(step.policy_index):.1f} s)"
         )
 
     def _eta(self, policy_index: int) -> float:
-        """Seconds left of the PPO run, at the mean pace of its updates so far."""
-        done = policy_index + 1
-        return (self.learner_cfg.num_updates - done) * (time.monotonic() - self.t0) / done
+        return self.backend.eta(policy_index, time.monotonic() - self.t0)
 
     def _finish(self) -> None:
         self.timer.cancel()
@@ -226,13 +254,7 @@ class LearnerNode(Node):
 
     def close(self) -> None:
         self.metrics.close()
-        self.stop.set()
-        if self.thread.is_alive():
-            self.thread.join(timeout=5)
-        proc = getattr(self, "proc", None)
-        if proc is not None and proc.is_alive():
-            proc.terminate()
-            proc.join(timeout=5)  # close + destroy_node (10 s) stay well inside spin_node's grace
+        self.backend.close()
 
 
 @dataclass
