@@ -63,23 +63,169 @@ class ObserverPolicyConfig:
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
 
+class GridPolicy:
+    """Grid world: the soft-optimal policy of each recovered reward under the true dynamics (the
+    paper's observer); milliseconds, so in the callback."""
+
+    def __init__(self, node: ObserverPolicyNode):
+        self.node, self.world = node, make_gridworld()
+        self.policy: np.ndarray | None = None
+
+    def take(self, msg, header, tensors, policy) -> str | None:
+        """Act on a verified model; the reason when it does not fit."""
+        S, A = self.world.num_states, self.world.num_actions
+        arch = header.architecture
+        if arch.get("kind") != "tabular" or (arch.get("num_states"), arch.get("num_actions")) != (S, A):
+            return f"architecture {arch} does not fit the {S}x{A} grid world"
+        reward = tensors.get("reward")
+        if reward is None or reward.shape != (S, A) or not np.all(np.isfinite(reward)):
+            return f"reward tensor must be finite with shape {(S, A)}"
+        self.policy = grid_observer_policy(self.world, reward)
+        score = grid_score(self.world, self.policy)
+        bc = policy.get("policy")
+        bc_ok = bc is not None and bc.shape == (S, A) and np.allclose(bc.sum(axis=1), 1.0)
+        bc_score = grid_score(self.world, bc) if bc_ok else math.nan
+        n = self.node
+        n.version = header.version
+        n.publish_progress(header.run_id, header.version, len(header.policy_indices), len(n.history) + 1, 0,
+                           (score, 0.0), 0, bc_score, math.nan)  # fmt: skip
+        n.get_logger().info(
+            f"reward model v{header.version} (policies {header.policy_indices[0]}..{header.policy_indices[-1]}): "
+            f"observer J = {score:.3f}, behaviour cloning J = {bc_score:.3f}"
+        )
+        return None
+
+    def drain(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class WorkerModel:
+    """A verified reward model as the PPO child gets it (numpy only: torch tensors would travel
+    as shared-memory handles that die with their process)."""
+
+    version: int
+    tensors: dict[str, np.ndarray]
+    architecture: dict
+    obs_mean: np.ndarray
+    obs_var: np.ndarray
+    obs_count: float
+
+    def reward(self) -> RewardFunction:
+        return RewardFunction({k: torch.as_tensor(v) for k, v in self.tensors.items()}, self.architecture,
+                              self.obs_mean, self.obs_var, self.obs_count)  # fmt: skip
+
+
+class PPOPolicy:
+    """MuJoCo: PPO on the recovered reward from the cloned policy in a spawned child process; a
+    newer model goes to the child, which swaps it in between two environment steps."""
+
+    def __init__(self, node: ObserverPolicyNode):
+        self.node = node
+        self.ppo_cfg = declare_config(node, PPOConfig, overrides={"num_updates": 30})
+        probe = gym.make(node.cfg.env_id)
+        self.dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+        probe.close()
+        self.proc = None  # the PPO child, started by the first usable model
+
+    def take(self, msg, header, tensors, policy) -> str | None:
+        arch, dims, node = header.architecture, self.dims, self.node
+        if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != dims:
+            return f"architecture {arch} does not fit {node.cfg.env_id} (obs, act) = {dims}"
+        model = WorkerModel(header.version, {k: np.asarray(v) for k, v in tensors.items()}, arch,
+                            np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)  # fmt: skip
+        try:  # built here only to refuse a bad model; the child builds its own
+            model.reward()
+        except (RuntimeError, KeyError, ValueError, TypeError) as e:
+            return f"reward tensors do not load ({type(e).__name__}: {e})"
+        if len(header.obs_mean) not in (0, dims[0]):
+            return f"normalisation for {len(header.obs_mean)} dims, the env has {dims[0]}"
+        if not all(np.isfinite(v).all() for v in (*tensors.values(), *policy.values())):
+            return "weights that are not finite (NaN or Inf)"
+        if policy:  # checked here, not by a crash of the child that would train from it
+            try:
+                hidden = header.policy_architecture.get("hidden", 64)
+                if not isinstance(hidden, int) or not 1 <= hidden <= MAX_WIDTH:
+                    raise ValueError(f"policy hidden must be an int in [1, {MAX_WIDTH}], got {hidden!r}")
+                with torch.random.fork_rng(devices=[]):
+                    GaussianActor(*dims, hidden).load_state_dict({k: torch.as_tensor(v) for k, v in policy.items()})
+            except (RuntimeError, KeyError, ValueError, TypeError) as e:
+                return f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})"
+        if self.proc is not None:
+            node.version, self.num_policies = header.version, len(header.policy_indices)
+            self.models.put(model)  # the child swaps it in and says so
+            return None
+        if not policy:
+            return "no cloned policy to start from"
+        node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
+        stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
+        evaluation = (node.cfg.eval_every, node.cfg.eval_episodes, node.cfg.eval_seed)
+        cfg = replace(self.ppo_cfg, env_id=node.cfg.env_id)
+        ctx = multiprocessing.get_context("spawn")
+        self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
+        args = (cfg, policy, stats, model, evaluation, self.updates, self.models, self.stop)
+        self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
+        self.proc.start()
+        node.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
+        return None
+
+    def drain(self) -> None:
+        if self.proc is None:
+            return
+        log = self.node.get_logger()
+        while True:
+            try:
+                item = self.updates.get_nowait()
+            except queue.Empty:
+                return
+            if item is None:
+                log.info("observer training done")
+                self.node.done = self.node.cfg.exit_when_done
+            elif isinstance(item, Exception):
+                log.error(f"observer training failed: {item}")
+            elif isinstance(item, Switched):
+                log.info(f"switched to reward model v{item.version}")
+            else:
+                self._on_update(item)
+
+    def _on_update(self, u: ObserverUpdate) -> None:
+        n, node, ev = self.ppo_cfg.num_updates, self.node, u.evaluation
+        node.metrics.write(update=u.index, env_steps=u.env_steps, reward_model=u.version,
+                           steps_per_second=u.steps_per_second, return_mean=ev[0] if ev else math.nan,
+                           mean_action_return=ev[2] if ev else math.nan, loss=u.losses, seconds=u.timings)  # fmt: skip
+        if ev is None:
+            node.get_logger().info(f"observer update {u.index}/{n}: {u.steps_per_second:.0f} steps/s")
+            return
+        mean, std, mean_action = ev
+        node.publish_progress(self.run_id, u.version, self.num_policies, u.index, u.env_steps, (mean, std),
+                              node.cfg.eval_episodes, u.bc, mean_action)  # fmt: skip
+        node.get_logger().info(f"observer update {u.index}/{n}: true return {mean:.1f} +- {std:.1f}, on the mean "
+                               f"action {mean_action:.1f} (BC {u.bc:.1f}); {u.steps_per_second:.0f} steps/s"
+                               )  # fmt: skip
+
+    def close(self) -> None:
+        if self.proc is not None:
+            self.stop.set()  # seen between updates; an update mid-way is not worth waiting for
+            self.proc.join(timeout=10)
+            if self.proc.is_alive():
+                self.proc.terminate()
+                self.proc.join(timeout=5)
+
+
 class ObserverPolicyNode(Node):
+    """Verifies each RewardModel (checksums, run, version) and hands it to its backend (GridPolicy,
+    PPOPolicy); refusals are logged and counted, progress goes out on ObserverProgress."""
+
     def __init__(self, **node_kwargs):
         super().__init__("observer_policy", **node_kwargs)
         self.cfg = declare_config(self, ObserverPolicyConfig)
-        self.grid = self.cfg.env_id == "gridworld"
-        if self.grid:
-            self.world = make_gridworld()
-        else:
-            self.ppo_cfg = declare_config(self, PPOConfig, overrides={"num_updates": 30})
-            probe = gym.make(self.cfg.env_id)
-            self.dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
-            probe.close()
-            self.proc = None  # the PPO child, started by the first usable model
-            self.done = False
+        self.backend = GridPolicy(self) if self.cfg.env_id == "gridworld" else PPOPolicy(self)
+        self.done = False
         self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / "observer_policy.csv" if self.cfg.metrics_dir else None)
         self.version = 0
-        self.policy: np.ndarray | None = None
         self.history: list[ObserverProgress] = []
         self.refused = 0
         self.progress = self.create_publisher(ObserverProgress, OBSERVER_PROGRESS_TOPIC, PROGRESS_QOS)
@@ -87,6 +233,14 @@ class ObserverPolicyNode(Node):
         self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.pending.append, LATCHED_QOS)
         self.create_timer(0.02, self._drain)
         self.get_logger().info(f"waiting for reward models on {REWARD_MODEL_TOPIC}")
+
+    @property
+    def proc(self):  # the PPO child (MuJoCo), None before the first usable model
+        return getattr(self.backend, "proc", None)
+
+    @property
+    def policy(self) -> np.ndarray | None:  # the grid world's current policy
+        return getattr(self.backend, "policy", None)
 
     def _refuse(self, msg: RewardModel, why: str) -> None:
         self.get_logger().error(f"refused reward model v{msg.version} of run {msg.run_id!r}: {why}")
@@ -99,8 +253,7 @@ class ObserverPolicyNode(Node):
             return
         while self.pending:
             self.on_model(self.pending.pop(0))
-        if not self.grid:
-            self._drain_training()
+        self.backend.drain()
 
     def on_model(self, msg: RewardModel) -> None:
         if self.cfg.run_id and msg.run_id != self.cfg.run_id:
@@ -111,131 +264,22 @@ class ObserverPolicyNode(Node):
             header, tensors, policy = msg_to_reward_model(msg)
         except CheckpointError as e:
             return self._refuse(msg, str(e))
-        if not self.grid:
-            return self._on_continuous_model(msg, header, tensors, policy)
-        S, A = self.world.num_states, self.world.num_actions
-        arch = header.architecture
-        if arch.get("kind") != "tabular" or (arch.get("num_states"), arch.get("num_actions")) != (S, A):
-            return self._refuse(msg, f"architecture {arch} does not fit the {S}x{A} grid world")
-        reward = tensors.get("reward")
-        if reward is None or reward.shape != (S, A) or not np.all(np.isfinite(reward)):
-            return self._refuse(msg, f"reward tensor must be finite with shape {(S, A)}")
-        self.policy = grid_observer_policy(self.world, reward)
-        score = grid_score(self.world, self.policy)
-        bc = policy.get("policy")
-        bc_ok = bc is not None and bc.shape == (S, A) and np.allclose(bc.sum(axis=1), 1.0)
-        bc_score = grid_score(self.world, bc) if bc_ok else math.nan
+        why = self.backend.take(msg, header, tensors, policy)
+        if why is not None:
+            self._refuse(msg, why)
+
+    def publish_progress(self, run_id, version, num_policies, update, env_steps, ret, episodes, bc, mean_action):
         p = ObserverProgress(
-            header=Header(stamp=self.get_clock().now().to_msg()), run_id=header.run_id,
-            reward_model_version=header.version,
-            reward_model_num_policies=len(header.policy_indices), update_index=len(self.history) + 1, env_steps=0,
-            return_mean=score, return_std=0.0, num_episodes=0, bc_return_mean=bc_score,
-            mean_action_return_mean=math.nan,
-        )  # fmt: skip
-        self.history.append(p)
-        self.version = header.version
-        self.progress.publish(p)
-        self.get_logger().info(
-            f"reward model v{header.version} (policies {header.policy_indices[0]}..{header.policy_indices[-1]}): "
-            f"observer J = {score:.3f}, behaviour cloning J = {bc_score:.3f}"
-        )
-
-    # ---- MuJoCo ----------------------------------------------------------------------------
-    def _on_continuous_model(self, msg, header, tensors, policy) -> None:
-        arch = header.architecture
-        if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != self.dims:
-            return self._refuse(msg, f"architecture {arch} does not fit {self.cfg.env_id} (obs, act) = {self.dims}")
-        try:  # built here only to refuse a bad model; the child builds its own
-            tensors = {k: np.asarray(v) for k, v in tensors.items()}
-            RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean, header.obs_var,
-                           header.obs_count)  # fmt: skip
-        except (RuntimeError, KeyError, ValueError, TypeError) as e:
-            return self._refuse(msg, f"reward tensors do not load ({type(e).__name__}: {e})")
-        if len(header.obs_mean) not in (0, self.dims[0]):
-            return self._refuse(msg, f"normalisation for {len(header.obs_mean)} dims, the env has {self.dims[0]}")
-        if not all(np.isfinite(v).all() for v in (*tensors.values(), *policy.values())):
-            return self._refuse(msg, "weights that are not finite (NaN or Inf)")
-        if policy:  # checked here, not by a crash of the child that would train from it
-            try:
-                hidden = header.policy_architecture.get("hidden", 64)
-                if not isinstance(hidden, int) or not 1 <= hidden <= MAX_WIDTH:
-                    raise ValueError(f"policy hidden must be an int in [1, {MAX_WIDTH}], got {hidden!r}")
-                with torch.random.fork_rng(devices=[]):
-                    GaussianActor(*self.dims, hidden).load_state_dict(
-                        {k: torch.as_tensor(v) for k, v in policy.items()}
-                    )
-            except (RuntimeError, KeyError, ValueError, TypeError) as e:
-                return self._refuse(msg, f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})")
-        model = (header.version, tensors, arch, np.asarray(header.obs_mean), np.asarray(header.obs_var),
-                 header.obs_count)  # fmt: skip
-        if self.proc is not None:
-            self.version = header.version
-            self.num_policies = len(header.policy_indices)
-            self.models.put(model)  # the child swaps it in and says so
-            return
-        if not policy:
-            return self._refuse(msg, "no cloned policy to start from")
-        self.version = header.version
-        self.num_policies = len(header.policy_indices)
-        self.run_id = header.run_id
-        stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
-        evaluation = (self.cfg.eval_every, self.cfg.eval_episodes, self.cfg.eval_seed)
-        cfg = replace(self.ppo_cfg, env_id=self.cfg.env_id, record_env=-1, publish_envs="")
-        ctx = multiprocessing.get_context("spawn")
-        self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
-        args = (cfg, policy, stats, model, evaluation, self.updates, self.models, self.stop)
-        self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
-        self.proc.start()
-        self.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
-
-    def _drain_training(self) -> None:
-        if self.proc is None:
-            return
-        while True:
-            try:
-                item = self.updates.get_nowait()
-            except queue.Empty:
-                return
-            if item is None:
-                self.get_logger().info("observer training done")
-                self.done = self.cfg.exit_when_done
-            elif isinstance(item, Exception):
-                self.get_logger().error(f"observer training failed: {item}")
-            elif isinstance(item, Switched):
-                self.get_logger().info(f"switched to reward model v{item.version}")
-            else:
-                self._on_update(item)
-
-    def _on_update(self, u: ObserverUpdate) -> None:
-        n = self.ppo_cfg.num_updates
-        ev = u.evaluation
-        self.metrics.write(update=u.index, env_steps=u.env_steps, reward_model=u.version,
-                           steps_per_second=u.steps_per_second, return_mean=ev[0] if ev else math.nan,
-                           mean_action_return=ev[2] if ev else math.nan, loss=u.losses, seconds=u.timings)  # fmt: skip
-        if ev is None:
-            self.get_logger().info(f"observer update {u.index}/{n}: {u.steps_per_second:.0f} steps/s")
-            return
-        mean, std, mean_action = ev
-        p = ObserverProgress(
-            header=Header(stamp=self.get_clock().now().to_msg()), run_id=self.run_id,
-            reward_model_version=u.version, reward_model_num_policies=self.num_policies, update_index=u.index,
-            env_steps=u.env_steps, return_mean=mean, return_std=std, num_episodes=self.cfg.eval_episodes,
-            bc_return_mean=u.bc, mean_action_return_mean=mean_action,
+            header=Header(stamp=self.get_clock().now().to_msg()), run_id=run_id, reward_model_version=version,
+            reward_model_num_policies=num_policies, update_index=update, env_steps=env_steps, return_mean=ret[0],
+            return_std=ret[1], num_episodes=episodes, bc_return_mean=bc, mean_action_return_mean=mean_action,
         )  # fmt: skip
         self.history.append(p)
         self.progress.publish(p)
-        self.get_logger().info(f"observer update {u.index}/{n}: true return {mean:.1f} +- {std:.1f}, on the mean "
-                               f"action {mean_action:.1f} (BC {u.bc:.1f}); {u.steps_per_second:.0f} steps/s"
-                               )  # fmt: skip
 
     def close(self) -> None:
         self.metrics.close()
-        if not self.grid and self.proc is not None:
-            self.stop.set()  # seen between updates; an update mid-way is not worth waiting for
-            self.proc.join(timeout=10)
-            if self.proc.is_alive():
-                self.proc.terminate()
-                self.proc.join(timeout=5)
+        self.backend.close()
 
 
 @dataclass
@@ -259,13 +303,11 @@ class Switched:
 
 def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, models, stop) -> None:
     """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
-    (version, tensors, architecture, obs_mean, obs_var, obs_count), numpy only (torch tensors would
-    travel as shared-memory handles that die with their process). Sends an ObserverUpdate per
+    WorkerModel. Sends an ObserverUpdate per
     update (evaluated every ``evaluation[0]`` and after the last), Switched; None at the end."""
 
-    def load(m):
-        version, tensors, arch, mean, var, count = m
-        return RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, mean, var, count), version
+    def load(m: WorkerModel):
+        return m.reward(), m.version
 
     try:
         reward = SwappableReward(*load(model))
