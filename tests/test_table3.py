@@ -179,7 +179,7 @@ def test_table3_is_built_from_the_saved_seeds_with_the_output_contract(tmp_path)
     assert "lfl mean-action IQM > 1: yes" in md and "lfl reward correlation >= 0.9: **no**" in md
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
-    row = "(docs/results/analysis_Hopper-v5.md) | -0.99 +- 0.78 | 3 | 1.13 | 1.13 | trex_time 0.40 | 0.80 / 0.40 |"
+    row = "Hopper-v5.md) | -0.99 +- 0.78 | 3 | 1.13 | 1.13 | trex_time 0.40 | 0.80 (0.50) / 0.40 (nan) |"
     assert (
         row in text
         and "| [Ant-v5](docs/results/analysis_Ant-v5.md) | 1.53 +- 0.60 | 0 | not run in Table 3 yet" in text

@@ -59,6 +59,8 @@ def env_table(records: list[dict]) -> dict:
     norm = {a: {m: summary([r["normalized"][a][m] for r in results]) for m in MODES} for a in arms}
     corr = {k: float(np.mean([r["reward_corr"][k]["all"] for r in results]))
             for k in ("lfl", "trex_time") if all(k in r["reward_corr"] for r in results)}  # fmt: skip
+    per_step = {k: float(np.mean([r["reward_corr"][k]["all_per_step"] for r in results])) for k in corr
+                if all("all_per_step" in r["reward_corr"][k] for r in results)}  # fmt: skip
     pi = {m: {a: prob_improvement(norm["lfl"][m]["per_seed"], norm[a][m]["per_seed"]) for a in arms if a != "lfl"}
           for m in MODES if "lfl" in arms}  # fmt: skip
     return {
@@ -67,6 +69,7 @@ def env_table(records: list[dict]) -> dict:
         "normalized": norm,
         "learner_first": {m: summary([r["scores"]["learner_first"][m] for r in results]) for m in MODES},
         "reward_corr": corr,
+        "reward_corr_per_step": per_step,  # the same on returns per step (no length effect)
         "reward_corr_detail": [r["reward_corr"] for r in results],
         "prob_improvement": pi.get("mean_action", {}),
         "prob_improvement_sampled": pi.get("sampled", {}),
@@ -117,7 +120,9 @@ def env_markdown(env: str, t: dict) -> str:
     head = ["arm", "return, sampled", "normalised IQM [95 % CI], sampled", "return, mean action",
             "normalised IQM [95 % CI], mean action", "P(lfl > arm) sampled / mean action"]  # fmt: skip
     table = markdown_table(head, rows)
-    corr = "; ".join(f"{k} {v:.2f}" for k, v in t["reward_corr"].items()) or "not measured"
+    ps = t.get("reward_corr_per_step", {})
+    corr = "; ".join(f"{k} {v:.2f} (per step {ps.get(k, float('nan')):.2f})" for k, v in t["reward_corr"].items())
+    corr = corr or "not measured"
     detail = "\n".join(
         f"- seed {i}: " + "; ".join(f"{k}: " + ", ".join(f"{s} {v:.2f}" for s, v in d.items()) for k, d in c.items())
         for i, c in enumerate(t["reward_corr_detail"])
@@ -183,7 +188,7 @@ def plot(data: dict, out_dir: Path) -> None:
 def readme_table(data: dict) -> str:
     """The README's results rows: one per env, normalised IQMs over seeds."""
     rows = ["| env | paper (sampled) | seeds | LfL, sampled | LfL, mean action | best rival, mean action "
-            "| reward corr. LfL / T-REX |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+            "| reward corr. LfL / T-REX (per step) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
     for env in [*ENVS, *(e for e in data["envs"] if e not in ENVS)]:
         link = f"[{env}](docs/results/analysis_{env}.md)"
         t = data["envs"].get(env)
@@ -194,10 +199,12 @@ def readme_table(data: dict) -> str:
         rivals = [a for a in RIVALS if a in n]
         best = max(rivals, key=lambda a: n[a]["mean_action"]["iqm"]) if rivals else None
         rival = f"{best} {n[best]['mean_action']['iqm']:.2f}" if best else "-"
-        c = t["reward_corr"]
+        c, ps = t["reward_corr"], t.get("reward_corr_per_step", {})
+        corr = " / ".join(
+            f"{c[k]:.2f} ({ps.get(k, float('nan')):.2f})" if k in c else "-" for k in ("lfl", "trex_time")
+        )
         rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | {t['seeds']} | {n['lfl']['sampled']['iqm']:.2f} | "
-                    f"{n['lfl']['mean_action']['iqm']:.2f} | {rival} | "
-                    f"{c.get('lfl', float('nan')):.2f} / {c.get('trex_time', float('nan')):.2f} |")  # fmt: skip
+                    f"{n['lfl']['mean_action']['iqm']:.2f} | {rival} | {corr} |")  # fmt: skip
     return "\n".join(rows)
 
 
