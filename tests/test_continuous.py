@@ -366,7 +366,7 @@ def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
     # reaches differs, while the true reward's arm matches no learned one.
     assert len({r["curves"][a][0]["ln_std"] for a in PPO_ARMS}) == len(PPO_ARMS)
     for name in ("lfl", "trex_time"):
-        assert set(r["reward_corr"][name]) == {"all", "learner", "all_per_step", "own"}
+        assert set(r["reward_corr"][name]) == {"all", "learner", "all_per_step", "own", "own_per_step"}
         assert all(-1 <= v <= 1 for v in r["reward_corr"][name].values())
     assert 0 <= r["trex"]["losses"]["held_out_accuracy"] <= 1
     assert r["heldout_policies"] == [0]

@@ -248,8 +248,9 @@ def reward_correlations(cfg: ExperimentConfig, lc: PPOConfig, learner: dict[str,
     for name, fn in rewards.items():
         out[name] = {"all": corr(list(sources), fn, cfg.corr_seed), "learner": corr(list(learner), fn, cfg.corr_seed),
                      "all_per_step": corr(list(sources), fn, cfg.corr_seed, per_step=True)}  # fmt: skip
-        if f"arm_{name}" in sources:
+        if f"arm_{name}" in sources:  # one policy: its segments differ mostly in length, hence per step too
             out[name]["own"] = corr([f"arm_{name}"], fn, cfg.corr_seed)
+            out[name]["own_per_step"] = corr([f"arm_{name}"], fn, cfg.corr_seed, per_step=True)
     return out
 
 
