@@ -50,7 +50,7 @@ def test_bad_params_files_are_refused_with_the_files_name(tmp_path):
 def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
     calls = []
 
-    def fake_run(cfg, progress):  # the harness itself is tested in test_continuous; this is the resume logic
+    def fake_run(cfg, progress, learner=None):  # the harness is tested in test_continuous; this is the resume
         calls.append(cfg.learner.seed)
         return {"seed": cfg.learner.seed, "normalized": {"lfl": {"sampled": 1.0, "mean_action": 0.5}}}
 

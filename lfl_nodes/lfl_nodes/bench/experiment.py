@@ -13,6 +13,7 @@ Arms (``ARMS``; every PPO arm has the same data, clone, PPO settings and budget)
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -29,6 +30,7 @@ from lfl_nodes.core.observer import reward_function, train_from_clone
 from lfl_nodes.core.policy import run_episodes
 from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
 from lfl_nodes.core.reward_quality import draw_segments, return_correlation
+from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig, fit_trex
 
 log = logging.getLogger("lfl.experiment")
@@ -90,30 +92,69 @@ def heldout_policies(cfg: ExperimentConfig) -> list[int]:
     return [unseen[int(i)] for i in np.linspace(0, len(unseen) - 1, cfg.corr_heldout).round()]
 
 
-def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
-    """One seed: every arm's true return in both modes, normalised against the learner's first and
-    last observed policies in the same mode, the learned rewards' correlations and wall time per phase."""
-    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
-        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
-                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
+@dataclass
+class LearnerRun:
+    """What the learner phase leaves for the arms: its observed trajectories (every recorded env of
+    a policy concatenated) and policies, by policy index. Several experiments that differ only after
+    the learner (Algorithm 1, the observer) share one run (bench/ablations.py)."""
+
+    key: str  # learner_key() of the experiments it serves
+    trajectories: dict[int, Trajectory]
+    snaps: dict[int, PolicySnapshot]
+    seconds: float
+
+
+def learner_config(cfg: ExperimentConfig) -> PPOConfig:
+    """The learner's PPO as run: stopped after the last observed update, its decay over the planned run."""
     n = max(cfg.observed) + 1
     if cfg.learner_run_updates and cfg.learner_run_updates < n:
         raise ValueError(f"learner_run_updates ({cfg.learner_run_updates}) must be 0 or at least the last observed "
                          f"update + 1 ({n})")  # fmt: skip
-    lc = replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
-    env = lc.env_id
-    heldout = heldout_policies(cfg)
-    phases, observed, snaps = {}, [], {}
+    return replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
+
+
+def learner_key(cfg: ExperimentConfig) -> str:
+    """Equal for two experiments exactly when their learner runs are the same run."""
+    return json.dumps(asdict(learner_config(cfg)), sort_keys=True)
+
+
+def run_learner(cfg: ExperimentConfig, progress=log.info, keep: set[int] | None = None) -> LearnerRun:
+    """The learner's PPO, keeping the trajectories and policies of the observed and held-out
+    updates (and of ``keep``: other experiments' windows on the same run)."""
+    lc = learner_config(cfg)
+    wanted = set(cfg.observed) | set(heldout_policies(cfg)) | (keep or set())
+    trajs, snaps = {}, {}
     t0 = time.perf_counter()
     for u in train(lc):
-        if u.policy_index in cfg.observed:
-            observed.append(u.trajectory)
-        if u.policy_index in cfg.observed or u.policy_index in heldout:
+        if u.policy_index in wanted:
+            trajs[u.policy_index] = Trajectory.concatenate(u.trajectories)
             snaps[u.policy_index] = u.policy
         ret = sum(u.episode_returns) / max(len(u.episode_returns), 1)
         progress(f"learner update {u.policy_index + 1}/{lc.num_updates}: train return {ret:.1f}, "
                  f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
-    phases["learner"] = time.perf_counter() - t0
+    return LearnerRun(learner_key(cfg), trajs, snaps, time.perf_counter() - t0)
+
+
+def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None) -> dict:
+    """One seed: every arm's true return in both modes, normalised against the learner's first and
+    last observed policies in the same mode, the learned rewards' correlations and wall time per phase.
+    ``learner``: a finished run of this experiment's learner (else it is run here)."""
+    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
+        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
+                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
+    lc = learner_config(cfg)
+    env = lc.env_id
+    heldout = heldout_policies(cfg)
+    if learner is None:
+        learner = run_learner(cfg, progress)
+    elif learner.key != learner_key(cfg):
+        raise ValueError("the learner run given is another experiment's")
+    missing = sorted((set(cfg.observed) | set(heldout)) - set(learner.snaps))
+    if missing:
+        raise ValueError(f"the learner run given did not keep updates {missing}")
+    phases = {"learner": learner.seconds}
+    observed = [learner.trajectories[k] for k in cfg.observed]
+    snaps = learner.snaps
 
     def score(snap: PolicySnapshot) -> dict[str, float]:
         """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward

@@ -14,10 +14,17 @@ import argparse
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
-from lfl_nodes.bench.experiment import PPO_ARMS, ExperimentConfig, experiment_from_params, run_experiment
+from lfl_nodes.bench.experiment import (
+    PPO_ARMS,
+    ExperimentConfig,
+    LearnerRun,
+    experiment_from_params,
+    run_experiment,
+)
 from lfl_nodes.bench.results import repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
 from lfl_nodes.nodes import params
@@ -32,9 +39,11 @@ def parse_sets(items: list[str]) -> dict:
     return {f"{node}.{k}": v for node, kv in nested.items() for k, v in kv.items()}
 
 
-def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None) -> list[dict]:
+def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
+              learner_for: Callable[[ExperimentConfig], LearnerRun] | None = None) -> list[dict]:  # fmt: skip
     """Run (or load, when saved for the same config) one experiment per seed, saving each as it ends
-    with ``meta`` (params file, overrides) and the date, machine and commit it ran at."""
+    with ``meta`` (params file, overrides) and the date, machine and commit it ran at.
+    ``learner_for(cfg)``: a finished learner run for cfg (shared between experiments), else each runs its own."""
     seed_dir.mkdir(parents=True, exist_ok=True)
     results, t_run, ran = [], time.perf_counter(), 0
     for i, cfg in enumerate(cfgs):
@@ -49,7 +58,8 @@ def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = 
                 continue
             logging.info(f"[seed {seed}] {path} is from another experiment: rerunning")
         t0 = time.perf_counter()
-        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"))
+        learner = learner_for(cfg) if learner_for is not None else None
+        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"), learner=learner)
         r["wall_seconds"] = time.perf_counter() - t0
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"config": config, "result": r, **(meta or {}), **stamp()}))

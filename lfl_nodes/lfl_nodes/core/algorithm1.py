@@ -92,6 +92,10 @@ class Algorithm1Config:
     # state, so the paper's reward cannot say which states are better; Theorem 2's r_bar can
     # (its KL term depends on s). c starts at 0, so the initialisation is still ln pi_phi.
     state_head: int = 0
+    # Publish r_phi minus its initialisation ln pi_phi: only what the consistency step (inverting the
+    # improvements) changed, without the clone's log-density, whose maximiser is the clone's mean.
+    # Off: the paper's reward.
+    residual: bool = False
     # Episodic tasks (Hopper): termination leads to an absorbing state whose reward the paper fixes
     # at 0, while the recovered reward's level is arbitrary (a constant moves into the shaping),
     # so a negative level makes falling the best plan. With q in [0, 1], the absorbing state's
@@ -189,10 +193,15 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     fit_losses.update({f"clone_{k}": v for k, v in getattr(density, "fit_info", {}).items()})
     reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
+    init_density = {k: v.detach().clone() for k, v in density.state_dict().items()}
     phase_done("reward_init", t0)
     t0 = time.perf_counter()
     s_last = obs.normalized("observations", lambda k: obs.norms[-1], last=obs.K)
     final = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
+    if cfg.residual:
+        fitted = reward
+        reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, residual=True).to(device)
+        reward.load_state_dict({**fitted.state_dict(), **{f"base.{k}": v for k, v in init_density.items()}})
     phase_done("consistency", t0)
     K, mk = obs.K, obs.mask[: obs.K]
     absorbing = 0.0
@@ -203,7 +212,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": hidden,
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": cfg.clip_obs, "improvements": K,
             "kl_target": cfg.kl_target, "policy_model": "given" if policies is not None else cfg.policy_model,
-            "state_head": cfg.state_head, "absorbing_reward": absorbing}  # fmt: skip
+            "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing}  # fmt: skip
     last = obs.norms[-1]
     return RewardModelResult(
         reward_state={k: v.detach().cpu().clone() for k, v in reward.state_dict().items()},

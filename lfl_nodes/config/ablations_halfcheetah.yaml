@@ -1,0 +1,29 @@
+# Table 3 ablations on HalfCheetah (issue 16 item 6): scripts/bench_ablations <this file>
+# Each variant is mujoco_halfcheetah.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
+# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+params_file: lfl_nodes/config/mujoco_halfcheetah.yaml
+seeds: 3
+variants:
+  state_head:
+    set: {observer.neural_state_head: 128}
+    arms: [lfl]
+    why: a state term c(s) in r, the part of Theorem 2's r_bar that can rank states (ln pi_phi with a
+      state-independent std cannot)
+  residual:
+    set: {observer.neural_residual: true}
+    arms: [lfl]
+    why: the reward without its alpha_m ln pi_phi initialisation (only what inverting the improvements
+      changed), so that nothing pulls the observer onto the clone's mean
+  soft_observer:
+    set: {observer_policy.soft_alpha: 0.7}
+    arms: [lfl, clone_reward]
+    why: the observer optimises the soft objective the reward was inverted under (r - alpha_m ln pi,
+      alpha_m = 0.7), so narrowing the std no longer pays; clone_reward then holds the clone
+  window_20_40:
+    set: {learner.publish_from: 20}
+    arms: [lfl, clone_reward]
+    why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
+  all_envs:
+    set: {learner.publish_envs: all}
+    arms: [lfl, clone_reward]
+    why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)

@@ -1,0 +1,206 @@
+"""Table 3 ablations (issue 16 item 6) -> docs/results/table3_ablations.{md,json}.
+
+An ablation file (lfl_nodes/config/ablations_<env>.yaml) names a params file, a number of seeds
+and variants; each variant is that params file with a few parameters changed (``set``, as
+``bench_lfl_mujoco --set``) and the PPO arms it needs. The baseline is Table 3's own saved seeds
+of the same params file (docs/results/table3_seeds/<env>/). Variants whose learner is the
+baseline's share one learner run per seed (an arm's result does not depend on the other arms
+run beside it: each fit and PPO run seeds itself). A variant that leaves the clone as it was
+(its ``bc`` scores equal the baseline's to the last digit) is compared with the baseline's
+``clone_reward``: the same data, clone, PPO and budget.
+
+Each (variant, seed) is saved as it ends under <results>/table3_ablations/<env>/<variant>/ and a
+rerun resumes; the table is rebuilt from everything saved.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from lfl_nodes.bench.experiment import (
+    MODES,
+    PPO_ARMS,
+    LearnerRun,
+    experiment_from_params,
+    heldout_policies,
+    learner_key,
+    run_learner,
+)
+from lfl_nodes.bench.lfl_mujoco import run_seeds
+from lfl_nodes.bench.results import markdown_table, repo_root, write_results
+from lfl_nodes.bench.table3 import load_seeds, prob_improvement, summary
+
+
+def load_ablations(path: str | Path) -> dict:
+    """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why"}}}."""
+    path = Path(path)
+    try:
+        spec = yaml.safe_load(path.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise SystemExit(f"error: {path}: {e}") from None
+    if not isinstance(spec, dict) or not isinstance(spec.get("variants"), dict) or "params_file" not in spec:
+        raise SystemExit(f"error: {path}: needs params_file and a variants mapping")
+    for name, v in spec["variants"].items():
+        if not isinstance(v, dict) or not isinstance(v.get("set", {}), dict):
+            raise SystemExit(f"error: {path}: variant {name!r} needs a set mapping")
+        bad = set(v.get("arms", ["lfl"])) - set(PPO_ARMS)
+        if bad or not str(name).isidentifier():
+            raise SystemExit(f"error: {path}: variant {name!r}: unknown arms {sorted(bad)} or not a plain name")
+    spec.setdefault("seeds", 3)
+    return spec
+
+
+def variant_configs(spec: dict, name: str, seeds: int) -> list:
+    v = spec["variants"][name]
+    arms = tuple(v.get("arms", ["lfl"]))
+    try:
+        return [experiment_from_params(repo_root() / spec["params_file"], s, v.get("set", {}), arms=arms)
+                for s in range(seeds)]  # fmt: skip
+    except ValueError as e:
+        raise SystemExit(f"error: variant {name}: {e}") from None
+
+
+def run_ablations(spec: dict, out_dir: Path, seeds: int, only: list[str] | None = None) -> None:
+    """Every variant on every seed (variant by variant, so that each row completes in turn)."""
+    learners: dict[str, LearnerRun] = {}
+    names = [n for n in spec["variants"] if not only or n in only]
+    all_cfgs = {n: variant_configs(spec, n, seeds) for n in names}
+
+    def learner_for(cfg):
+        key = learner_key(cfg)
+        if key not in learners:
+            keep = {
+                k
+                for cs in all_cfgs.values()
+                for c in cs
+                if learner_key(c) == key
+                for k in (*c.observed, *heldout_policies(c))
+            }
+            learners[key] = run_learner(cfg, lambda m: logging.info(f"[learner {cfg.learner.seed}] {m}"), keep)
+        return learners[key]
+
+    for name in names:
+        cfgs = all_cfgs[name]
+        logging.info(f"variant {name}: {spec['variants'][name].get('set', {})} on {seeds} seeds")
+        env = cfgs[0].learner.env_id
+        run_seeds(cfgs, out_dir / "table3_ablations" / env / name,
+                  {"params_file": spec["params_file"], "overrides": spec["variants"][name].get("set", {}),
+                   "variant": name}, learner_for=learner_for)  # fmt: skip
+
+
+def _norm(records: list[dict], arm: str, mode: str) -> list[float]:
+    return [r["result"]["normalized"][arm][mode] for r in records]
+
+
+def variant_row(name: str, v: dict, records: list[dict], base: dict[int, dict]) -> dict:
+    """One row: the variant's lfl (and clone_reward: its own, else the baseline's where the clone is
+    the same) against the baseline's lfl on the same seeds."""
+    seeds = [r["result"]["seed"] for r in records]
+    base_recs = [base[s] for s in seeds if s in base]
+    row = {"variant": name, "set": v.get("set", {}), "why": v.get("why", ""), "seeds": seeds,
+           "commits": sorted({r.get("commit", "unknown") for r in records})}  # fmt: skip
+    for mode in MODES:
+        lfl = _norm(records, "lfl", mode)
+        row[f"lfl_{mode}"] = summary(lfl)
+        if "clone_reward" in records[0]["result"]["normalized"]:
+            clone, src = _norm(records, "clone_reward", mode), "own"
+        elif len(base_recs) == len(records) and all(
+            r["result"]["scores"]["bc"] == b["result"]["scores"]["bc"] for r, b in zip(records, base_recs, strict=True)
+        ):
+            clone, src = _norm(base_recs, "clone_reward", mode), "baseline (same clone)"
+        else:
+            clone, src = None, "none"
+        row["clone_reward_source"] = src
+        if clone is not None:
+            row[f"clone_reward_{mode}"] = summary(clone)
+            row[f"p_lfl_gt_clone_{mode}"] = prob_improvement(lfl, clone)
+        row[f"bc_{mode}"] = summary(_norm(records, "bc", mode))
+        if len(base_recs) == len(records):
+            diff = np.subtract(lfl, _norm(base_recs, "lfl", mode))
+            row[f"delta_vs_baseline_{mode}"] = {"per_seed": diff.tolist(), "mean": float(diff.mean())}
+    corr = [r["result"]["reward_corr"]["lfl"] for r in records]
+    row["reward_corr_learner"] = float(np.mean([c["learner"] for c in corr]))
+    row["reward_corr_all_per_step"] = float(np.mean([c["all_per_step"] for c in corr]))
+    row["lfl_final_ln_std"] = float(np.mean([r["result"]["curves"]["lfl"][-1]["ln_std"] for r in records]))
+    clone = row.get("clone_reward_mean_action")
+    row["lfl_beats_clone_both_modes"] = bool(clone) and all(
+        row[f"lfl_{m}"]["iqm"] > row[f"clone_reward_{m}"]["iqm"] for m in MODES
+    )
+    return row
+
+
+def fmt(s: dict | None) -> str:
+    return "-" if not s else f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]"
+
+
+def write_ablations(spec: dict, out_dir: Path) -> Path:
+    """table3_ablations.{md,json}: the baseline row (Table 3's seeds) and one row per saved variant."""
+    cfg0 = variant_configs(spec, next(iter(spec["variants"])), 1)[0]
+    env = cfg0.learner.env_id
+    base_all = {r["result"]["seed"]: r for r in load_seeds(out_dir / "table3_seeds" / env)}
+    seeds = range(int(spec["seeds"]))
+    base_recs = [base_all[s] for s in seeds if s in base_all]
+    rows = []
+    if base_recs:
+        rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
+                                base_recs, base_all))  # fmt: skip
+    for name, v in spec["variants"].items():
+        recs = load_seeds(out_dir / "table3_ablations" / env / name)
+        if recs:
+            rows.append(variant_row(name, v, recs, base_all))
+    header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
+              "clone_reward mean action", "P(lfl > clone) mean action", "lfl - baseline lfl (mean action)",
+              "bc mean action", "corr (learner)", "corr per step", "lfl ln std"]  # fmt: skip
+    table = []
+    for r in rows:
+        d = r.get("delta_vs_baseline_mean_action")
+        table.append([
+            r["variant"], ", ".join(f"`{k}={v}`" for k, v in r["set"].items()) or "-", len(r["seeds"]),
+            fmt(r["lfl_sampled"]), fmt(r["lfl_mean_action"]), fmt(r.get("clone_reward_sampled")),
+            fmt(r.get("clone_reward_mean_action")) + ("" if r["clone_reward_source"] == "own" else " (b)"),
+            f"{r['p_lfl_gt_clone_mean_action']:.2f}" if "p_lfl_gt_clone_mean_action" in r else "-",
+            "-" if d is None or r["variant"] == "baseline" else f"{d['mean']:+.2f}",
+            fmt(r["bc_mean_action"]), f"{r['reward_corr_learner']:.2f}", f"{r['reward_corr_all_per_step']:.2f}",
+            f"{r['lfl_final_ln_std']:.2f}",
+        ])  # fmt: skip
+    why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
+    md = (f"# Table 3 ablations on {env} (issue 16 item 6)\n\n"
+          f"`scripts/bench_ablations {spec['_path']}`. Normalised scores (0 = the learner's first observed "
+          "policy, 1 = its last, each mode against the learner in the same mode), IQM over the seeds "
+          "[95 % bootstrap CI]. (b): the baseline's clone_reward, where the variant's clone is the "
+          "baseline's to the last digit. lfl - baseline lfl: mean over seeds of the paired difference "
+          "(same seeds, same learner). corr: Pearson correlation of lfl's segment returns with the true "
+          "ones on the learner's policies, and over every source per step.\n\n"
+          + markdown_table(header, table) + "\n\n" + why + "\n")  # fmt: skip
+    return write_results("table3_ablations", {"env": env, "ablation_file": spec["_path"], "rows": rows}, md, out_dir)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("ablations", help="e.g. lfl_nodes/config/ablations_halfcheetah.yaml")
+    ap.add_argument("--seeds", type=int, default=0, help="seeds 0..N-1 (default: the file's)")
+    ap.add_argument("--only", default="", help="comma-separated variants to run (default all)")
+    ap.add_argument("--table-only", action="store_true", help="rebuild the table from what is saved")
+    ap.add_argument("--results-dir", default="")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    spec = load_ablations(args.ablations)
+    spec["_path"] = args.ablations
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
+    if not args.table_only:
+        only = [n.strip() for n in args.only.split(",") if n.strip()]
+        unknown = set(only) - set(spec["variants"])
+        if unknown:
+            raise SystemExit(f"error: unknown variants {sorted(unknown)}")
+        run_ablations(spec, out_dir, args.seeds or int(spec["seeds"]), only)
+    print(write_ablations(spec, out_dir).read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,129 @@
+"""Table 3 ablations: shared learner runs, the residual reward, and the ablation table's controls."""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lfl_nodes.bench import ablations
+from lfl_nodes.bench.experiment import ExperimentConfig, learner_key, run_experiment, run_learner
+from lfl_nodes.core.algorithm1 import Algorithm1Config, RewardFunction, fit_reward
+from lfl_nodes.core.controls import clone_reward_model
+from lfl_nodes.core.ppo import PPOConfig
+from lfl_nodes.core.reward_model import reward_net
+from lfl_nodes.core.trex import TrexConfig
+
+CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
+
+
+def tiny(**learner) -> ExperimentConfig:
+    return ExperimentConfig(
+        learner=PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=128, num_minibatches=2, update_epochs=2, seed=0,
+                          **learner),
+        observed=[1, 2, 3], learner_run_updates=8, observer_updates=1, eval_episodes=1, arms=("lfl", "clone_reward"),
+        algorithm1=Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10),
+        trex=TrexConfig(pairs=40, steps=5, ensemble=2), corr_segments=20, corr_episodes=1, corr_heldout=1)  # fmt: skip
+
+
+def test_a_shared_learner_run_gives_the_experiment_it_would_have_run_itself():
+    cfg = tiny()
+    own = run_experiment(cfg, progress=lambda m: None)
+    run = run_learner(cfg, progress=lambda m: None, keep={0, 1, 2, 3, 4})
+    shared = run_experiment(cfg, progress=lambda m: None, learner=run)
+    for key in ("scores", "normalized", "curves", "kl_true", "kl_fitted", "reward_corr"):
+        assert shared[key] == own[key], key
+    # Another Algorithm 1 on the same run: same learner key, so the run serves it too.
+    other = replace(cfg, algorithm1=replace(cfg.algorithm1, consistency_steps=20))
+    assert learner_key(other) == learner_key(cfg)
+    assert run_experiment(other, progress=lambda m: None, learner=run)["scores"]["bc"] == own["scores"]["bc"]
+    with pytest.raises(ValueError, match="another experiment"):
+        run_experiment(replace(cfg, learner=replace(cfg.learner, seed=1)), progress=lambda m: None, learner=run)
+    narrow = run_learner(replace(cfg, corr_heldout=0), progress=lambda m: None)  # keeps no held-out policy
+    with pytest.raises(ValueError, match=r"did not keep updates \[0\]"):
+        run_experiment(cfg, progress=lambda m: None, learner=narrow)
+
+
+def test_every_published_env_of_a_policy_reaches_algorithm_1():
+    one = run_learner(tiny(), progress=lambda m: None)
+    both = run_learner(tiny(publish_envs="all"), progress=lambda m: None)
+    for k in (1, 2, 3):
+        assert len(both.trajectories[k].actions) == 2 * len(one.trajectories[k].actions) == 2 * 128
+        np.testing.assert_array_equal(both.trajectories[k].observations[:128], one.trajectories[k].observations)
+
+
+def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
+    run = run_learner(tiny(), progress=lambda m: None)
+    trajs = [run.trajectories[k] for k in (1, 2, 3)]
+    cfg = Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10)
+    paper, residual = fit_reward(trajs, cfg), fit_reward(trajs, replace(cfg, residual=True))
+    assert residual.architecture["residual"] is True and paper.architecture["residual"] is False
+    clone = clone_reward_model(paper, trajs, cfg.alpha_m, -1.0)  # alpha_m ln pi_phi, the initialisation
+    f_paper, f_res, f_clone = (RewardFunction(m.reward_state, m.architecture, m.obs_mean, m.obs_var, m.obs_count)
+                               for m in (paper, residual, clone))  # fmt: skip
+    t = trajs[-1]
+    want = f_paper(t.observations, t.actions) - f_clone(t.observations, t.actions) / cfg.alpha_m
+    np.testing.assert_allclose(f_res(t.observations, t.actions), want, rtol=1e-4, atol=1e-4)
+    assert np.abs(want).max() > 1e-3  # step 4 changed the reward
+    # Nothing changed by step 4, nothing left: the residual of a reward that was not fitted is 0.
+    none = fit_reward(trajs, replace(cfg, residual=True, consistency_steps=0))
+    f_none = RewardFunction(none.reward_state, none.architecture, none.obs_mean, none.obs_var, none.obs_count)
+    np.testing.assert_allclose(f_none(t.observations, t.actions), 0.0, atol=1e-6)
+    with pytest.raises(ValueError, match="residual must be true or false"):
+        reward_net({**residual.architecture, "residual": "yes"})
+    assert isinstance(reward_net(residual.architecture).base.mean.W[0], torch.Tensor)
+
+
+def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str = "") -> dict:
+    norm = {"lfl": {"sampled": lfl + 0.5, "mean_action": lfl}, "bc": {"sampled": bc, "mean_action": bc}}
+    if clone is not None:
+        norm["clone_reward"] = {"sampled": clone + 0.5, "mean_action": clone}
+    return {
+        "config": {},
+        "commit": "abc",
+        "variant": variant,
+        "result": {
+            "seed": seed,
+            "normalized": norm,
+            "scores": {"bc": {"sampled": bc * 100, "mean_action": bc * 200}},
+            "reward_corr": {"lfl": {"learner": 0.5, "all_per_step": 0.9}},
+            "curves": {"lfl": [{"ln_std": -0.9}]},
+        },
+    }
+
+
+def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clone_is_the_same(tmp_path):
+    spec = ablations.load_ablations(CONFIG / "ablations_halfcheetah.yaml")
+    spec["_path"] = "ablations_halfcheetah.yaml"
+    env = "HalfCheetah-v5"
+    saved = {"table3_seeds": [record(s, 0.6 + s / 10, 0.7, 0.8) for s in range(3)],
+             "table3_ablations/state_head": [record(s, 0.9 + s / 10, None, 0.8) for s in range(3)],  # same clone
+             "table3_ablations/residual": [record(s, 0.9, None, 0.5) for s in range(3)],  # another clone
+             "table3_ablations/soft_observer": [record(s, 0.9, 0.85, 0.8) for s in range(3)]}  # fmt: skip
+    for d, recs in saved.items():
+        out = tmp_path / d / env if d == "table3_seeds" else tmp_path / "table3_ablations" / env / d.split("/")[1]
+        out.mkdir(parents=True)
+        for r in recs:
+            (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
+    ablations.write_ablations(spec, tmp_path)
+    rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
+    assert list(rows) == ["baseline", "state_head", "residual", "soft_observer"]
+    assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
+    assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.7, 0.7, 0.7]
+    assert rows["state_head"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
+    assert rows["state_head"]["lfl_beats_clone_both_modes"] is True
+    assert rows["residual"]["clone_reward_source"] == "none" and not rows["residual"]["lfl_beats_clone_both_modes"]
+    assert rows["soft_observer"]["clone_reward_source"] == "own"
+    assert rows["soft_observer"]["p_lfl_gt_clone_mean_action"] == 1.0
+    md = (tmp_path / "table3_ablations.md").read_text()
+    assert "`observer.neural_state_head=128`" in md and "0.70 [0.70, 0.70] (b)" in md
+
+
+def test_a_bad_ablation_file_is_refused_with_its_name(tmp_path):
+    p = tmp_path / "a.yaml"
+    for text in ("variants: [1]\n", "params_file: x\nvariants:\n  v: {arms: [bogus]}\n", "params_file: [\n"):
+        p.write_text(text)
+        with pytest.raises(SystemExit, match=str(p)):
+            ablations.load_ablations(p)
