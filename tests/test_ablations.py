@@ -9,14 +9,21 @@ import pytest
 import torch
 
 from lfl_nodes.bench import ablations
-from lfl_nodes.bench.experiment import ExperimentConfig, learner_key, run_experiment, run_learner
+from lfl_nodes.bench.experiment import (
+    ExperimentConfig,
+    experiment_from_params,
+    learner_key,
+    run_experiment,
+    run_learner,
+)
 from lfl_nodes.core.algorithm1 import Algorithm1Config, RewardFunction, fit_reward
 from lfl_nodes.core.controls import clone_reward_model
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import reward_net
 from lfl_nodes.core.trex import TrexConfig
 
-CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "lfl_nodes" / "config"
 
 
 def tiny(**learner) -> ExperimentConfig:
@@ -61,7 +68,7 @@ def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
     paper, residual = fit_reward(trajs, cfg), fit_reward(trajs, replace(cfg, residual=True))
     assert residual.architecture["residual"] is True and paper.architecture["residual"] is False
     clone = clone_reward_model(paper, trajs, cfg.alpha_m, -1.0)  # alpha_m ln pi_phi, the initialisation
-    f_paper, f_res, f_clone = (RewardFunction(m.reward_state, m.architecture, m.obs_mean, m.obs_var, m.obs_count)
+    f_paper, f_res, f_clone = (RewardFunction(m.reward_state, m.architecture, m.norm)
                                for m in (paper, residual, clone))  # fmt: skip
     t = trajs[-1]
     want = f_paper(t.observations, t.actions) - f_clone(t.observations, t.actions) / cfg.alpha_m
@@ -69,7 +76,7 @@ def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
     assert np.abs(want).max() > 1e-3  # step 4 changed the reward
     # Nothing changed by step 4, nothing left: the residual of a reward that was not fitted is 0.
     none = fit_reward(trajs, replace(cfg, residual=True, consistency_steps=0))
-    f_none = RewardFunction(none.reward_state, none.architecture, none.obs_mean, none.obs_var, none.obs_count)
+    f_none = RewardFunction(none.reward_state, none.architecture, none.norm)
     np.testing.assert_allclose(f_none(t.observations, t.actions), 0.0, atol=1e-6)
     with pytest.raises(ValueError, match="residual must be true or false"):
         reward_net({**residual.architecture, "residual": "yes"})
@@ -95,8 +102,8 @@ def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str =
 
 
 def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clone_is_the_same(tmp_path):
-    spec = ablations.load_ablations(CONFIG / "ablations_halfcheetah.yaml")
-    spec["_path"] = "ablations_halfcheetah.yaml"
+    spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
+    spec["_path"] = "ablations/halfcheetah.yaml"
     env = "HalfCheetah-v5"
     saved = {"table3_seeds": [record(s, 0.6 + s / 10, 0.7, 0.8) for s in range(3)],
              "table3_ablations/state_head": [record(s, 0.9 + s / 10, None, 0.8) for s in range(3)],  # same clone
@@ -119,6 +126,15 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     assert rows["soft_observer"]["p_lfl_gt_clone_mean_action"] == 1.0
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "`observer.neural_state_head=128`" in md and "0.70 [0.70, 0.70] (b)" in md
+
+
+def test_every_ablation_file_names_real_parameters_and_arms():
+    for path in sorted((CONFIG / "ablations").glob("*.yaml")):
+        spec = ablations.load_ablations(path)
+        for name in spec["variants"]:
+            (cfg,) = ablations.variant_configs(spec, name, 1)  # refuses a parameter no node has
+            base = experiment_from_params(ROOT / spec["params_file"], 0, arms=cfg.arms)
+            assert cfg.arms[0] == "lfl" and cfg != base, (path.name, name)  # lfl runs; the set changes something
 
 
 def test_a_bad_ablation_file_is_refused_with_its_name(tmp_path):

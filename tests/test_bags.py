@@ -312,6 +312,12 @@ def test_mujoco_bag_offline_observer_is_bit_identical_to_live(recorded_mujoco, t
     assert live.policy_indices == offline.policy_indices == [0, 1, 2]
     assert offline.architecture["kind"] == "gaussian_log_density" and offline.architecture["obs_dim"] == 4
     assert weights == live_weights and policy == live_policy and offline.sha256 == live.sha256
+    # Without env_id the env is the one the bag's learner reported; another one is refused.
+    auto = load_checkpoint(offline_observer(str(bag), str(tmp_path / "auto"), neural=Algorithm1Config(**TINY_ALG1)))[0]
+    assert auto.env_id == MUJOCO_ENV and auto.sha256 == offline.sha256
+    with pytest.raises(BagError, match=f"Hopper-v5' given, but the bag's learner ran '{MUJOCO_ENV}'"):
+        offline_observer(str(bag), str(tmp_path / "wrong"), env_id="Hopper-v5", neural=Algorithm1Config(**TINY_ALG1))
+    assert not (tmp_path / "wrong").exists()
     # The rival reward learner from the same bag, through the CLI: a T-REX model with Algorithm 1's clone.
     from lfl_nodes.nodes.bag_observer import main as bag_observer
 
@@ -436,8 +442,9 @@ def test_bag_export_import_round_trip_is_bit_identical(recorded, tmp_path):
         with np.load(f) as x, np.load(g) as y:
             assert sorted(x.files) == sorted(y.files)
             assert all(x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes() for k in x.files), f.name
-    # The imported bag is a dataset like any other: the offline observer fits on it.
-    assert load_checkpoint(offline_observer(str(tmp_path / "bag2"), str(tmp_path / "fit"), env_id="gridworld"))[0]
+    # The imported bag is a dataset like any other: the offline observer fits on it. It has no
+    # learner_progress: discrete trajectories are the grid world's, continuous ones need --env-id.
+    assert load_checkpoint(offline_observer(str(tmp_path / "bag2"), str(tmp_path / "fit")))[0].env_id == "gridworld"
 
 
 def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):

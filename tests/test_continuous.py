@@ -28,8 +28,8 @@ def test_ppo_improves_on_a_cheap_task():
     cfg = PPOConfig(env_id="InvertedPendulum-v5", num_updates=8, seed=0, **SMALL)
     updates = list(train(cfg))
     first, last = updates[0].policy, updates[-1].after
-    j0 = evaluate(first.actor, (first.obs_mean, first.obs_var, first.obs_count), cfg.env_id, episodes=5)[0]
-    j1 = evaluate(last.actor, (last.obs_mean, last.obs_var, last.obs_count), cfg.env_id, episodes=5)[0]
+    j0 = evaluate(first.actor, first.norm, cfg.env_id, episodes=5)[0]
+    j1 = evaluate(last.actor, last.norm, cfg.env_id, episodes=5)[0]
     assert j1 > j0 + 15, (j0, j1)
 
 
@@ -61,7 +61,7 @@ def test_evaluating_between_updates_leaves_the_training_run_unchanged():
     plain = [u.after.actor for u in train(cfg)]
     evaluated = []
     for u in train(cfg):
-        evaluate(u.after.actor, (u.after.obs_mean, u.after.obs_var, u.after.obs_count), cfg.env_id, 2, 7)
+        evaluate(u.after.actor, u.after.norm, cfg.env_id, 2, 7)
         evaluated.append(u.after.actor)
     for x, y in zip(plain, evaluated, strict=True):
         assert all(torch.equal(x[k], y[k]) for k in x)
@@ -125,7 +125,7 @@ def test_algorithm1_recovers_a_soft_improvements_reward_up_to_shaping():
     trajs, m, c = quadratic_bandit(0)
     cfg = Algorithm1Config(gamma=0.0, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, seed=0)
     model = fit_reward(trajs, cfg)
-    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    r = RewardFunction(model.reward_state, model.architecture, model.norm)
     s = np.repeat(np.linspace(-1.2, 1.2, 9)[:, None], 2, axis=1).astype(np.float32)
     grid = np.linspace(-1.5, 1.5, 61).astype(np.float32)
     errors, corrs = [], []
@@ -179,9 +179,8 @@ def test_reward_model_safetensors_round_trip_is_bit_identical(state_head):
     assert encode_tensors(back) == data
     for k, v in tensors.items():
         assert back[k].tobytes() == v.tobytes()
-    r1 = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
-    r2 = RewardFunction({k: torch.as_tensor(v) for k, v in back.items()}, model.architecture, model.obs_mean,
-                        model.obs_var)  # fmt: skip
+    r1 = RewardFunction(model.reward_state, model.architecture, model.norm)
+    r2 = RewardFunction({k: torch.as_tensor(v) for k, v in back.items()}, model.architecture, model.norm)
     s, a = trajs[0].observations[:50], trajs[0].actions[:50]
     assert np.array_equal(r1(s, a), r2(s, a))
 
@@ -195,7 +194,7 @@ def test_absorbing_state_reward_is_a_quantile_of_r_on_the_data():
     rewards = {}
     for q in (-1.0, 0.0, 0.5):
         model = fit_reward(trajs, Algorithm1Config(absorbing_quantile=q, **kw))
-        rewards[q] = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)(s, a)
+        rewards[q] = RewardFunction(model.reward_state, model.architecture, model.norm)(s, a)
         assert (model.architecture["absorbing_reward"] == 0.0) == (q < 0)
     assert rewards[0.0].min() == pytest.approx(0.0, abs=1e-5)
     assert np.mean(rewards[0.5] >= 0) == pytest.approx(0.5, abs=0.01)
@@ -316,7 +315,7 @@ def test_algorithm1_on_given_policies_uses_them_as_step_1_and_the_clone():
     assert all(torch.equal(model.cloned_policy[k], given[2][k]) for k in given[2])
     assert model.kl_per_update == pytest.approx([0.5, 0.5], abs=1e-5)
     assert model.architecture["policy_model"] == "given" and model.architecture["hidden"] == 16
-    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    r = RewardFunction(model.reward_state, model.architecture, model.norm)
     out = r(trajs[0].observations[:5], trajs[0].actions[:5])
     assert out.shape == (5,) and np.all(np.isfinite(out))
     with pytest.raises(ValueError, match=r"no policy for trajectories \[1\]"):
@@ -462,7 +461,7 @@ def test_snapshot_kl_is_kl_of_the_first_from_the_second_each_on_its_own_normalis
 
 
 def _reward_corr(model, m, c):
-    r = RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var)
+    r = RewardFunction(model.reward_state, model.architecture, model.norm)
     grid = np.linspace(-1.5, 1.5, 61).astype(np.float32)
     corrs = []
     for si in np.repeat(np.linspace(-1.2, 1.2, 9)[:, None], 2, axis=1).astype(np.float32):
@@ -501,7 +500,7 @@ def test_algorithm1_device_is_validated_and_a_cuda_fit_matches_the_cpu_one():
     assert all(v.device.type == "cpu" for v in gpu.reward_state.values())
     s = np.random.default_rng(0).uniform(-1, 1, (500, 2)).astype(np.float32)
     a = np.random.default_rng(1).uniform(-1.5, 1.5, (500, 1)).astype(np.float32)
-    r_cpu, r_gpu = (RewardFunction(x.reward_state, x.architecture, x.obs_mean, x.obs_var)(s, a) for x in (cpu, gpu))
+    r_cpu, r_gpu = (RewardFunction(x.reward_state, x.architecture, x.norm)(s, a) for x in (cpu, gpu))
     assert np.corrcoef(r_cpu, r_gpu)[0, 1] > 0.999 and _reward_corr(gpu, m, c) > 0.95
 
 
@@ -521,7 +520,7 @@ def test_the_recovered_reward_as_a_gymnasium_wrapper(tmp_path):
     env = RecoveredReward(gym.make(cfg.env_id), path)
     obs, _ = env.reset(seed=0)
     state = {k: torch.as_tensor(v) for k, v in decode_tensors(weights, header.sha256, "w").items()}
-    model = RewardFunction(state, header.architecture, header.obs_mean, header.obs_var, header.obs_count)
+    model = RewardFunction(state, header.architecture, header.norm)
     for _ in range(5):
         a = env.action_space.sample()
         nxt, r, term, trunc, info = env.step(a)

@@ -123,10 +123,10 @@ def test_the_clone_reward_is_alpha_m_times_the_clones_log_density():
     np.testing.assert_allclose(reward_function(control)(s, a), 0.7 * logp - r_min, rtol=1e-4, atol=1e-4)
     assert control.cloned_policy is model.cloned_policy and control.architecture["state_head"] == 0
     # Through a checkpoint header as any reward model: the kind decides the network.
-    back = RewardFunction(control.reward_state, json.loads(json.dumps(control.architecture)), norm.mean, norm.var)
+    back = RewardFunction(control.reward_state, json.loads(json.dumps(control.architecture)), norm)
     np.testing.assert_allclose(back(s, a), reward_function(control)(s, a))
     with pytest.raises(ValueError, match="known: gaussian_log_density, trex_state"):
-        RewardFunction({}, {"kind": "gail"}, norm.mean, norm.var)
+        RewardFunction({}, {"kind": "gail"}, norm)
 
 
 def _logp(actor, t):

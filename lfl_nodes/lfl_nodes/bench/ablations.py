@@ -1,6 +1,6 @@
 """Table 3 ablations (issue 16 item 6) -> docs/results/table3_ablations.{md,json}.
 
-An ablation file (lfl_nodes/config/ablations_<env>.yaml) names a params file, a number of seeds
+An ablation file (lfl_nodes/config/ablations/<env>.yaml) names a params file, a number of seeds
 and variants; each variant is that params file with a few parameters changed (``set``, as
 ``bench_lfl_mujoco --set``) and the PPO arms it needs. The baseline is Table 3's own saved seeds
 of the same params file (docs/results/table3_seeds/<env>/). Variants whose learner is the
@@ -182,7 +182,7 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("ablations", help="e.g. lfl_nodes/config/ablations_halfcheetah.yaml")
+    ap.add_argument("ablations", help="e.g. lfl_nodes/config/ablations/halfcheetah.yaml")
     ap.add_argument("--seeds", type=int, default=0, help="seeds 0..N-1 (default: the file's)")
     ap.add_argument("--only", default="", help="comma-separated variants to run (default all)")
     ap.add_argument("--table-only", action="store_true", help="rebuild the table from what is saved")

@@ -25,7 +25,6 @@ import torch
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
-from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import reward_function, train_from_clone
 from lfl_nodes.core.policy import run_episodes
 from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
@@ -160,8 +159,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
         whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
         sampled score alone cannot tell a better mean action from a narrower std."""
-        st = (snap.obs_mean, snap.obs_var, snap.obs_count)
-        return {m: evaluate(snap.actor, st, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
+        return {m: evaluate(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
                             m == "mean_action")[0] for m in MODES}  # fmt: skip
 
     t0 = time.perf_counter()
@@ -186,9 +184,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     trex_info = {}
     if "trex_time" in cfg.arms:
         t0 = time.perf_counter()
-        norm = RunningMeanStd(model.obs_mean.shape[0])
-        norm.mean, norm.var, norm.count = model.obs_mean, model.obs_var, model.obs_count
-        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, norm))
+        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm))
         phases["trex"] = time.perf_counter() - t0
         trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
         progress(f"T-REX in {phases['trex']:.1f} s: held-out preference accuracy "
@@ -276,7 +272,7 @@ def reward_correlations(cfg: ExperimentConfig, lc: PPOConfig, learner: dict[str,
     sources = {**learner, **{f"arm_{a}": s for a, s in arms.items()}}
     episodes = {}
     for i, (name, snap) in enumerate(sources.items()):
-        _, episodes[name] = run_episodes(snap.actor, (snap.obs_mean, snap.obs_var, snap.obs_count), lc.env_id,
+        _, episodes[name] = run_episodes(snap.actor, snap.norm, lc.env_id,
                                          cfg.corr_episodes, cfg.corr_seed + 100 * i, lc.hidden, lc.clip_obs,
                                          record=True)  # fmt: skip
 
@@ -302,10 +298,8 @@ def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: i
         with torch.random.fork_rng(devices=[]):  # as evaluate(): leave the global torch RNG alone
             actor = GaussianActor(obs.shape[1], snap.actor["log_std"].shape[0], hidden)
         actor.load_state_dict(snap.actor)
-        norm = RunningMeanStd(obs.shape[1])
-        norm.mean, norm.var = snap.obs_mean, snap.obs_var
         with torch.no_grad():
-            dists.append(actor.dist(torch.as_tensor(norm.normalize(obs, clip))))
+            dists.append(actor.dist(torch.as_tensor(snap.norm.normalize(obs, clip))))
     return float(torch.distributions.kl_divergence(*dists).sum(-1).mean())
 
 

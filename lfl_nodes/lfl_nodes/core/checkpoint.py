@@ -20,6 +20,8 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
+from lfl_nodes.core.normalization import RunningMeanStd
+
 
 class CheckpointError(ValueError):
     """A checkpoint (file or message) is corrupt or inconsistent; the message names it."""
@@ -41,6 +43,11 @@ class RewardHeader:
     sha256: str = ""
     policy_architecture: dict = field(default_factory=dict)
     policy_sha256: str = ""
+
+    @property
+    def norm(self) -> RunningMeanStd:
+        """The statistics the reward model and the cloned policy act on."""
+        return RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
 
 
 def sha256(data: bytes) -> str:

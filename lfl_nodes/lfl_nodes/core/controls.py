@@ -33,7 +33,7 @@ def clone_reward_model(model: RewardModelResult, trajectories: list[Trajectory],
     arch = {"kind": "gaussian_log_density", "obs_dim": a["obs_dim"], "act_dim": a["act_dim"], "hidden": a["hidden"],
             "clip_obs": a["clip_obs"], "state_head": 0, "reward_scale": alpha_m, "absorbing_reward": 0.0}  # fmt: skip
     if absorbing_quantile >= 0:
-        fn = RewardFunction(state, arch, model.obs_mean, model.obs_var, model.obs_count)
+        fn = RewardFunction(state, arch, model.norm)
         r = np.concatenate([fn(t.observations, t.actions) for t in trajectories])
         arch["absorbing_reward"] = float(torch.quantile(torch.as_tensor(r, dtype=torch.float64), absorbing_quantile))
     return RewardModelResult(

@@ -11,10 +11,22 @@ import numpy as np
 
 
 class RunningMeanStd:
+    """Observation statistics (mean, var, count): what a policy acts on, updated as data comes in."""
+
     def __init__(self, dim: int, epsilon: float = 1e-4):
         self.mean = np.zeros(dim, np.float64)
         self.var = np.ones(dim, np.float64)
         self.count = epsilon
+
+    @classmethod
+    def of(cls, mean, var, count: float = 1.0) -> RunningMeanStd:
+        """Statistics held as data (a snapshot, a message, a checkpoint header), copied as float64."""
+        mean, var = np.array(mean, np.float64).reshape(-1), np.array(var, np.float64).reshape(-1)
+        if mean.shape != var.shape:
+            raise ValueError(f"obs mean and var differ in size: {mean.shape[0]} and {var.shape[0]}")
+        out = cls(mean.shape[0])
+        out.mean, out.var, out.count = mean, var, float(count)
+        return out
 
     def update(self, x: np.ndarray) -> None:
         """Fold a batch (B, dim) into the statistics."""

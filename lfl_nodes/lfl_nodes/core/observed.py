@@ -19,17 +19,15 @@ def _norms(trajectories: list[Trajectory], given: bool = False) -> list[RunningM
     ``given``: the learner's real policies are used, which ran on raw observations: identity."""
     out, pooled = [], None
     for t in trajectories:
-        n = RunningMeanStd(t.obs_dim)
-        if t.obs_mean.size:
-            n.mean, n.var, n.count = t.obs_mean.astype(np.float64), t.obs_var.astype(np.float64), t.obs_count
+        if t.norm is not None:
+            out.append(t.norm)
         elif given:
-            n.mean, n.var = np.zeros(t.obs_dim), np.ones(t.obs_dim) - 1e-8
+            out.append(RunningMeanStd.of(np.zeros(t.obs_dim), np.ones(t.obs_dim) - 1e-8, 1e-4))
         else:
             if pooled is None:
                 x = np.concatenate([u.observations for u in trajectories]).astype(np.float64)
-                pooled = (x.mean(0), x.var(0), float(len(x)))
-            n.mean, n.var, n.count = pooled[0].copy(), pooled[1].copy(), pooled[2]
-        out.append(n)
+                pooled = RunningMeanStd.of(x.mean(0), x.var(0), float(len(x)))
+            out.append(RunningMeanStd.of(pooled.mean, pooled.var, pooled.count))
     return out
 
 

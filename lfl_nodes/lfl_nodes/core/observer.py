@@ -13,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.ppo import PPOConfig, UpdateResult, train
 from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult
 
@@ -35,7 +36,7 @@ class SwappableReward:
 
 
 def reward_function(model: RewardModelResult) -> RewardFunction:
-    return RewardFunction(model.reward_state, model.architecture, model.obs_mean, model.obs_var, model.obs_count)
+    return RewardFunction(model.reward_state, model.architecture, model.norm)
 
 
 def train_observer(model: RewardModelResult, cfg: PPOConfig, reward: SwappableReward | None = None
@@ -48,13 +49,13 @@ def train_from_clone(model: RewardModelResult, cfg: PPOConfig, reward_fn: Callab
     """PPO from ``model``'s cloned policy and normalisation on ``reward_fn`` (None: the environment's
     true reward, a reference no observer has); yields after each update. Every arm of the Table 3
     benchmark trains through here, so they differ in their reward alone."""
-    yield from observer_ppo(cfg, model.cloned_policy, (model.obs_mean, model.obs_var, model.obs_count), reward_fn)
+    yield from observer_ppo(cfg, model.cloned_policy, model.norm, reward_fn)
 
 
-def observer_ppo(cfg: PPOConfig, init_actor: dict, obs_stats: tuple, reward_fn: Callable | None
+def observer_ppo(cfg: PPOConfig, init_actor: dict, norm: RunningMeanStd, reward_fn: Callable | None
                  ) -> Iterator[UpdateResult]:  # fmt: skip
     """The observer's PPO, the one function the observer_policy node, observer_train and the
-    benchmarks train with: from ``init_actor`` on the frozen ``obs_stats`` (mean, var, count),
-    learning from ``reward_fn``, recording nothing."""
+    benchmarks train with: from ``init_actor`` on the frozen statistics ``norm``, learning from
+    ``reward_fn``, recording nothing."""
     cfg = replace(cfg, record_env=-1, publish_envs="")
-    yield from train(cfg, reward_fn=reward_fn, init_actor=init_actor, obs_stats=obs_stats)
+    yield from train(cfg, reward_fn=reward_fn, init_actor=init_actor, obs_norm=norm)

@@ -72,10 +72,14 @@ class PolicySnapshot:
     obs_var: np.ndarray
     obs_count: float
 
+    @property
+    def norm(self) -> RunningMeanStd:
+        return RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
+
 
 def evaluate(
     actor_state: dict[str, torch.Tensor],
-    obs_stats: tuple[np.ndarray, np.ndarray, float] | None,
+    norm: RunningMeanStd | None,
     env_id: str,
     episodes: int = 10,
     seed: int = 10_000,
@@ -85,16 +89,17 @@ def evaluate(
 ) -> tuple[float, float]:
     """Mean and std of the TRUE episodic return over ``episodes`` episodes with seeds
     seed, seed + 1, ... (the same set for every policy compared)."""
-    total, _ = run_episodes(actor_state, obs_stats, env_id, episodes, seed, hidden, clip_obs, deterministic)
+    total, _ = run_episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, deterministic)
     return float(total.mean()), float(total.std())
 
 
-def run_episodes(actor_state, obs_stats, env_id: str, episodes: int = 10, seed: int = 10_000, hidden: int = 64,
-                 clip_obs: float = 10.0, deterministic: bool = False, record: bool = False
+def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes: int = 10, seed: int = 10_000,
+                 hidden: int = 64, clip_obs: float = 10.0, deterministic: bool = False, record: bool = False
                  ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:  # fmt: skip
     """True returns of ``episodes`` episodes (seeds seed, seed + 1, ...) and, with ``record``, each
     episode's steps: observations, next_observations, actions (as sampled, before the env's clip,
-    as the learner records them), rewards (true), terminated (whether it ended by termination)."""
+    as the learner records them), rewards (true), terminated (whether it ended by termination).
+    ``norm``: the statistics the policy acts on (None: raw observations)."""
     envs = make_envs(env_id, episodes, 1)
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
@@ -104,9 +109,6 @@ def run_episodes(actor_state, obs_stats, env_id: str, episodes: int = 10, seed: 
     with torch.random.fork_rng(devices=[]):
         actor = GaussianActor(obs_dim, act_dim, hidden)
     actor.load_state_dict(actor_state)
-    norm = RunningMeanStd(obs_dim)
-    if obs_stats is not None:
-        norm.mean, norm.var, norm.count = np.asarray(obs_stats[0]), np.asarray(obs_stats[1]), float(obs_stats[2])
     gen = torch.Generator().manual_seed(seed)
     obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
     total = np.zeros(episodes)
@@ -114,7 +116,7 @@ def run_episodes(actor_state, obs_stats, env_id: str, episodes: int = 10, seed: 
     steps = [[] for _ in range(episodes)]
     while active.any():
         with torch.no_grad():
-            x = torch.as_tensor(norm.normalize(obs, clip_obs) if obs_stats is not None else obs, dtype=torch.float32)
+            x = torch.as_tensor(norm.normalize(obs, clip_obs) if norm is not None else obs, dtype=torch.float32)
             d = actor.dist(x)
             a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
         a = a.numpy()

@@ -135,13 +135,13 @@ def train(
     cfg: PPOConfig,
     reward_fn: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray] | None = None,
     init_actor: dict[str, torch.Tensor] | None = None,
-    obs_stats: tuple[np.ndarray, np.ndarray, float] | None = None,
+    obs_norm: RunningMeanStd | None = None,
 ) -> Iterator[UpdateResult]:
     """Run PPO for ``cfg.num_updates`` updates, yielding after each.
 
     reward_fn(obs_raw (B, d), action (B, a), next_obs_raw (B, d)) -> (B,) replaces the env reward
     for learning; it is called once per rollout with its T * N steps.
-    init_actor: actor state dict to start from. obs_stats: (mean, var, count) to use, frozen.
+    init_actor: actor state dict to start from. obs_norm: the statistics to use, frozen.
     """
     horizon = cfg.anneal_updates or cfg.num_updates
     if horizon < cfg.num_updates:
@@ -156,13 +156,13 @@ def train(
     rng = np.random.default_rng(cfg.seed)
     envs = make_envs(cfg.env_id, cfg.num_envs, cfg.env_workers or auto_workers(cfg.num_envs))
     try:
-        yield from _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_stats)
+        yield from _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm)
     finally:
         envs.close()
         torch.set_num_threads(threads)
 
 
-def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_stats) -> Iterator[UpdateResult]:
+def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm) -> Iterator[UpdateResult]:
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -177,11 +177,8 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_stats) ->
         agent.to(device)
     # fused: one kernel for all parameters (about 5 % of the update phase here); the same maths.
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
-    norm = RunningMeanStd(obs_dim)
-    frozen = obs_stats is not None
-    if frozen:
-        norm.mean, norm.var, norm.count = (np.asarray(obs_stats[0], np.float64), np.asarray(obs_stats[1], np.float64),
-                                           float(obs_stats[2]))  # fmt: skip
+    frozen = obs_norm is not None
+    norm = RunningMeanStd.of(obs_norm.mean, obs_norm.var, obs_norm.count) if frozen else RunningMeanStd(obs_dim)
 
     def normalize(x: np.ndarray) -> torch.Tensor:
         if cfg.norm_obs:

@@ -34,8 +34,7 @@ class RecoveredReward(gym.Wrapper):
             raise CheckpointError(f"{checkpoint}: the model is for (obs, act) = ({arch.get('obs_dim')}, "
                                   f"{arch.get('act_dim')}), the env has ({obs_dim}, {act_dim})")  # fmt: skip
         tensors = decode_tensors(weights, header.sha256, str(checkpoint))
-        self.reward_fn = RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.obs_mean,
-                                        header.obs_var, header.obs_count)  # fmt: skip
+        self.reward_fn = RewardFunction({k: torch.as_tensor(v) for k, v in tensors.items()}, arch, header.norm)
         self.header = header
         self._obs: np.ndarray | None = None
 

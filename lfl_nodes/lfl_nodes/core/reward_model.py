@@ -95,18 +95,23 @@ class RewardModelResult:
     # fitted policies say consecutive policies differ by (a regression output with one_sample).
     kl_per_update: list[float] = field(default_factory=list)
 
+    @property
+    def norm(self) -> RunningMeanStd:
+        return RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
+
 
 class RewardFunction:
     """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out,
     (net(s, a) - reward_offset) * reward_scale - absorbing_reward (header fields, default 0, 1, 0)."""
 
-    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, obs_mean, obs_var, obs_count=1.0):
+    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, norm: RunningMeanStd):
         a = architecture
         self.net = reward_net(a)
         self.net.load_state_dict(reward_state)
         self.offset, self.scale = float(a.get("reward_offset", 0.0)), float(a.get("reward_scale", 1.0))
-        self.norm = RunningMeanStd(a["obs_dim"])
-        self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
+        if norm.mean.shape != (a["obs_dim"],):
+            raise ValueError(f"normalisation of {norm.mean.shape[0]} dims for a reward of obs_dim {a['obs_dim']}")
+        self.norm = norm
         self.clip = a["clip_obs"]
         # Living a step earns r - r_abs, and termination 0, which is the same objective as an absorbing
         # state paying r_abs forever: sum_{t<T} g^t r_t + g^T r_abs / (1 - g) = sum_{t<T} g^t (r_t - r_abs) + const.

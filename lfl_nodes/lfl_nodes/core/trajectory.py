@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from lfl_nodes.core.normalization import RunningMeanStd
+
 # Bounds no real task reaches (Humanoid: 348 obs) but a hostile 1 KB chunk would: an observer
 # sizes its fits from the first chunk it accepts.
 MAX_DIM = 65_536
@@ -59,6 +61,11 @@ class Trajectory:
     obs_mean: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obs_var: np.ndarray = field(default_factory=lambda: np.zeros(0))
     obs_count: float = 0.0
+
+    @property
+    def norm(self) -> RunningMeanStd | None:
+        """The statistics the policy acted on; None where the learner sent none (raw observations)."""
+        return RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count) if self.obs_mean.size else None
 
     @property
     def num_steps(self) -> int:

@@ -17,10 +17,26 @@ from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, read_bag
-from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
+from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
 from lfl_nodes.nodes.observer import ObserverNodeConfig
 from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+
+
+def bag_env_id(bag: str, run_id: str) -> str:
+    """The env the bag's learner said it ran (its lfl/learner_progress messages of ``run_id``); "" if none."""
+    ids = set()
+    for m in read_bag(bag, [LEARNER_PROGRESS_TOPIC]):
+        try:
+            msg = m.decode(bag)
+        except BagError as e:
+            print(f"skipped: {e}", file=sys.stderr)
+            continue
+        if msg.run_id == run_id and msg.env_id:
+            ids.add(str(msg.env_id))
+    if len(ids) > 1:
+        raise BagError(bag, f"run {run_id!r}: learner_progress names several envs {sorted(ids)}")
+    return ids.pop() if ids else ""
 
 
 def offline_observer(
@@ -39,7 +55,8 @@ def offline_observer(
     """Algorithm 1 (or ``algorithm="trex_time"``: T-REX) on a bag's trajectory chunks, validated
     exactly as the live observer does.
     Writes <out>/checkpoints/reward_v0001.* and returns the header path; leaves nothing on error.
-    Like the live observer, it fits only on at least max(2, min_policies) complete policies."""
+    Like the live observer, it fits only on at least max(2, min_policies) complete policies.
+    ``env_id`` "": the env the bag's learner reported; one given must be that env."""
     out_dir = Path(out)
     if out_dir.exists():
         raise BagError(out, "output directory exists")
@@ -61,6 +78,12 @@ def offline_observer(
     need = max(2, min_policies)
     if len(trajectories) < need:
         raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
+    found = bag_env_id(bag, buffer.run_id)
+    if env_id and found and env_id != found:
+        raise BagError(bag, f"env_id {env_id!r} given, but the bag's learner ran {found!r}")
+    env_id = env_id or found or ("gridworld" if trajectories[0].num_states else "")
+    if not env_id:
+        raise BagError(bag, f"no env_id: the bag has no learner_progress of run {buffer.run_id!r}; pass --env-id")
     header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural,
                                                algorithm=algorithm, trex=trex)  # fmt: skip
     header.version = 1
@@ -98,7 +121,8 @@ def main(args=None):
     ap.add_argument("--env-index", type=int, default=-1)
     ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
     ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
-    ap.add_argument("--env-id", default="gridworld")
+    ap.add_argument("--env-id", default="",
+                    help="the learner's env (default: the one the bag's learner_progress names)")  # fmt: skip
     ap.add_argument("--algorithm", default="lfl", choices=ALGORITHMS,
                     help="continuous reward learner: lfl (Algorithm 1) or trex_time (T-REX, time-order "
                          "preferences)")  # fmt: skip

@@ -282,7 +282,7 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
                 continue
             p = step.policy
             step.evaluation = (
-                evaluate(p.actor, (p.obs_mean, p.obs_var, p.obs_count), cfg.env_id, eval_episodes, eval_seed,
+                evaluate(p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed,
                          cfg.hidden, cfg.clip_obs) if eval_episodes > 0 else None
             )  # fmt: skip
             # Torch tensors would travel as shared-memory handles that die with this process

@@ -32,6 +32,7 @@ from lfl_nodes.core.checkpoint import CheckpointError
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
@@ -115,8 +116,8 @@ class WorkerModel:
     obs_count: float
 
     def reward(self) -> RewardFunction:
-        return RewardFunction({k: torch.as_tensor(v) for k, v in self.tensors.items()}, self.architecture,
-                              self.obs_mean, self.obs_var, self.obs_count)  # fmt: skip
+        norm = RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
+        return RewardFunction({k: torch.as_tensor(v) for k, v in self.tensors.items()}, self.architecture, norm)
 
 
 class PPOPolicy:
@@ -161,7 +162,7 @@ class PPOPolicy:
         if not policy:
             return "no cloned policy to start from"
         node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
-        stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
+        stats = header.norm
         evaluation = (node.cfg.eval_every, node.cfg.eval_episodes, node.cfg.eval_seed)
         cfg = replace(self.ppo_cfg, env_id=node.cfg.env_id)
         ctx = multiprocessing.get_context("spawn")

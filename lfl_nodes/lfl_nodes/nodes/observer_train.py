@@ -19,7 +19,6 @@ import sys
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from lfl_nodes.core.checkpoint import (
@@ -62,9 +61,9 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     env_id = node_cfg.env_id if node_cfg.env_id != "gridworld" else header.env_id
     as_torch = lambda d: {k: torch.as_tensor(v) for k, v in d.items()}  # noqa: E731
     reward = RewardFunction(as_torch(decode_tensors(weights, header.sha256, str(checkpoint))), header.architecture,
-                            header.obs_mean, header.obs_var, header.obs_count)  # fmt: skip
+                            header.norm)  # fmt: skip
     actor = as_torch(decode_tensors(policy_bytes, header.policy_sha256, f"{checkpoint} policy"))
-    stats = (np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)
+    stats = header.norm
     cfg = replace(ppo, env_id=env_id, record_env=-1, publish_envs="")
 
     def score(a, deterministic=False):
@@ -90,7 +89,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     data = encode_tensors({k: v.detach().cpu().numpy() for k, v in last.items()})
     atomic_write(out / "policy.safetensors", data)
     meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
-            "obs_mean": list(map(float, stats[0])), "obs_var": list(map(float, stats[1])), "obs_count": stats[2],
+            "obs_mean": stats.mean.tolist(), "obs_var": stats.var.tolist(), "obs_count": stats.count,
             "ppo": asdict(cfg), "curve": curve}  # fmt: skip
     atomic_write(out / "policy.json", json.dumps(meta, indent=1).encode())
     _plot(curve, out / "curve.png", env_id)

@@ -1,4 +1,4 @@
-# Table 3 ablations on HalfCheetah (issue 16 item 6): scripts/bench_ablations <this file>
+# Table 3 ablations on HalfCheetah: scripts/bench_ablations lfl_nodes/config/ablations/halfcheetah.yaml
 # Each variant is mujoco_halfcheetah.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
 # PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_halfcheetah.yaml
@@ -19,11 +19,11 @@ variants:
     arms: [lfl, clone_reward]
     why: the observer optimises the soft objective the reward was inverted under (r - alpha_m ln pi,
       alpha_m = 0.7), so narrowing the std no longer pays; clone_reward then holds the clone
-  window_20_40:
-    set: {learner.publish_from: 20}
-    arms: [lfl, clone_reward]
-    why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
   all_envs:
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)
+  window_20_40:
+    set: {learner.publish_from: 20}
+    arms: [lfl, clone_reward]
+    why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
