@@ -3,11 +3,13 @@ independent MCAP reader decodes it; bad bags are refused by name with nothing le
 
 import os
 import shutil
+import signal
 import subprocess
 import sys
 
 import numpy as np
 import pytest
+import rclpy
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -512,3 +514,80 @@ def test_bag_replay_skips_a_message_whose_cdr_does_not_decode(recorded, graph, t
         bag=str(tmp_path / "bad"), wait_for_subscribers=0)))  # fmt: skip
     graph.wait_for(lambda: replay.done, 30, "replay")
     assert replay.skipped == 1 and replay.sent == len(messages) - 1
+
+
+@pytest.mark.parametrize("point", ["receive:7", "store_chunk:7", "checkpoint:1"])
+def test_an_observer_killed_anywhere_restarts_with_what_it_stored_and_ends_at_the_same_model(
+    recorded, graph, processes, tmp_path, point
+):
+    """kill -9 (a failpoint, core/faults.py) as a chunk arrives, while a chunk is being stored and while
+    a checkpoint is being written: the restarted observer keeps every chunk it had stored, uses and
+    leaves no half-written file, never reuses a version, and once the bag is replayed again it fits
+    the model of an observer that was never killed."""
+    reference = load_checkpoint(offline_observer(str(recorded / "bag"), str(tmp_path / "ref")))[0]
+    out = tmp_path / "o"
+    argv = [sys.executable, "-c", "from lfl_nodes.nodes.observer import main; main()", "--ros-args",
+            "-p", f"output_dir:={out}"]  # fmt: skip
+
+    def replay_bag() -> None:
+        replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(bag=str(recorded / "bag"))))
+        graph.wait_for(lambda: replay.done, 60, "replay")
+
+    processes.env["LFL_KILL_AT"] = point
+    killed = processes.start(argv, "observer_killed")
+    replay_bag()
+    assert processes.wait(killed, 60) == -signal.SIGKILL, processes.log(killed)
+    stored = {p.name for p in (out / "chunks").rglob("*.safetensors")}
+    assert len(stored) == {"receive": 6, "store_chunk": 6}.get(point.split(":")[0], len(stored)) > 0
+    assert list(out.rglob(".*.tmp")) or point.startswith("receive")  # a kill mid-write leaves its temporary
+
+    # The dead reader stays matched until its lease runs out; a replay that started now would count it.
+    probe = graph.add(rclpy.create_node("probe", context=graph.context))
+    graph.wait_for(lambda: probe.count_subscribers(TRAJECTORY_TOPIC) == 0, 60, "the killed reader to expire")
+    del processes.env["LFL_KILL_AT"]
+    restarted = processes.start(argv, "observer_restarted")
+    processes.wait_for_line(restarted, "restored")
+    graph.wait_for(lambda: probe.count_subscribers(TRAJECTORY_TOPIC) == 1, 30, "the restarted observer")
+    replay_bag()
+
+    def final():
+        heads = sorted((out / "checkpoints").glob("reward_v*.json"))
+        return heads and load_checkpoint(heads[-1])[0].policy_indices == [0, 1, 2, 3]
+
+    try:
+        graph.wait_for(final, 60, "a fit on all four policies")
+    except TimeoutError as e:
+        raise TimeoutError(f"{e}:\n{processes.log(restarted)}") from None
+    restarted.send_signal(signal.SIGINT)
+    processes.wait(restarted, 30)
+    log = processes.log(restarted)
+    heads = sorted((out / "checkpoints").glob("reward_v*.json"))
+    assert load_checkpoint(heads[-1])[0].sha256 == reference.sha256
+    assert stored <= {p.name for p in (out / "chunks").rglob("*.safetensors")}  # nothing stored was lost
+    assert not list(out.rglob(".*.tmp")) and "Traceback" not in log
+    if point.startswith("checkpoint"):  # the half-written v1: its payloads quarantined, its number never reused
+        quarantined = {p.name for p in (out / "quarantine").iterdir()}
+        assert "reward_v0001" in log and "checkpoints_reward_v0001.safetensors" in quarantined
+        assert not (out / "checkpoints" / "reward_v0001.json").exists() and heads[0].name == "reward_v0002.json"
+
+
+def test_a_learner_killed_mid_publish_loses_only_what_was_never_acknowledged(graph, processes, tmp_path):
+    """kill -9 of the learner as it publishes policy 1's second chunk: policy 0, acknowledged, is
+    complete and stored; policy 1 stays partial and is never fitted; a new learner run is another run
+    (refused and counted, the stored one kept), and nothing crashes."""
+    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path / "o"))))
+    argv = [sys.executable, "-c", "from lfl_nodes.nodes.learner import main; main()", "--ros-args",
+            "-p", "learner:=spi", "-p", "seed:=0", "-p", "chunk_steps:=300",
+            "-p", "wait_for_subscribers:=1"]  # fmt: skip
+    processes.env["LFL_KILL_AT"] = "publish:6"
+    killed = processes.start(argv, "learner_killed")
+    assert processes.wait(killed, 60) == -signal.SIGKILL, processes.log(killed)
+    graph.wait_for(lambda: obs.buffer.complete_policies() == [0], 10, "policy 0 complete")
+    run = obs.buffer.run_id
+    assert len(list((tmp_path / "o" / "chunks" / run).glob("p000000_*.safetensors"))) == 4
+    assert obs.buffer.partial_policies() in ([], [1]) and obs.fitted_on == () and obs.future is None
+    del processes.env["LFL_KILL_AT"]
+    again = processes.start(argv, "learner_again")
+    assert processes.wait(again, 60) == 0, processes.log(again)
+    graph.wait_for(lambda: obs.buffer.rejected["foreign_run"] == 16, 10, "the new run's 16 chunks refused")
+    assert obs.buffer.run_id == run and obs.buffer.complete_policies() == [0] and obs.fitted_on == ()

@@ -160,3 +160,14 @@ def test_a_stored_chunk_changed_on_disk_is_refused(tmp_path):
     with pytest.raises(CheckpointError, match="sha256 mismatch") as e:
         load_chunk(path)
     assert path.name in str(e.value)
+
+
+def test_a_quarantined_checkpoints_number_is_never_reused(tmp_path):
+    """Quarantine keeps the version inside the file's name; a restart with nothing newer still skips it."""
+    from lfl_nodes.core.checkpoint import highest_version
+
+    (tmp_path / "checkpoints_reward_v0003.json").write_text("{")
+    (tmp_path / "checkpoints_reward_v0002_policy.safetensors").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("reward_v9999 is not a checkpoint file name")
+    assert highest_version(tmp_path) == 3
+    assert highest_version(tmp_path / "missing") == 0

@@ -20,6 +20,7 @@ from safetensors import SafetensorError
 from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
+from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.normalization import RunningMeanStd
 
 
@@ -71,7 +72,9 @@ def decode_tensors(data: bytes, expected_sha256: str, what: str) -> dict[str, np
         raise CheckpointError(f"{what}: not a valid safetensors payload ({e})") from e
 
 
-def atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes, crash_point: str = "") -> None:
+    """Write to a temporary name, fsync, rename into place: a reader sees the whole file or none.
+    ``crash_point``: the failpoint (core/faults.py) between the write and the rename."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -79,6 +82,8 @@ def atomic_write(path: Path, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
+        if crash_point:
+            kill_point(crash_point)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -107,7 +112,7 @@ def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, polic
         atomic_write(directory / f"{stem}_policy.safetensors", policy)
     path = directory / f"{stem}.json"
     fields = asdict(header)
-    atomic_write(path, json.dumps({**fields, "header_sha256": header_digest(fields)}, indent=1).encode())
+    atomic_write(path, json.dumps({**fields, "header_sha256": header_digest(fields)}, indent=1).encode(), "checkpoint")
     return path
 
 
@@ -177,7 +182,8 @@ def highest_version(directory: Path) -> int:
     """The highest version any file in ``directory`` is named for, readable or not: a new
     checkpoint takes the next one, so a corrupt file never has its number reused."""
 
+    # Quarantined files keep the number inside their name (checkpoints_reward_v0003.json).
     versions = [
-        int(m.group(1)) for p in Path(directory).glob("reward_v*") if (m := re.match(r"reward_v(\d{4})", p.name))
+        int(m.group(1)) for p in Path(directory).glob("*reward_v*") if (m := re.search(r"reward_v(\d{4})", p.name))
     ]
     return max(versions, default=0)

@@ -43,7 +43,7 @@ def save_chunk(directory: Path, run_id: str, chunk_index: int, last_chunk: bool,
         / _safe_run(run_id)
         / f"p{piece.policy_index:06d}_e{piece.env_index:03d}_c{chunk_index:05d}.safetensors"
     )
-    atomic_write(path, data)
+    atomic_write(path, data, "store_chunk")
     return path
 
 

@@ -30,6 +30,7 @@ from lfl_nodes.core.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
@@ -142,6 +143,13 @@ class ObserverNode(Node):
             for tmp in d.rglob(".*.tmp") if d.exists() else ():
                 tmp.unlink()
                 self.get_logger().warning(f"removed the half-written {tmp}")
+        # Payloads whose header was never written (the header goes last): a checkpoint cut short.
+        headed = {p.stem for p in self.ckpt_dir.glob("reward_v*.json")}
+        orphans = [
+            p for p in self.ckpt_dir.glob("reward_v*.safetensors") if p.stem.removesuffix("_policy") not in headed
+        ]
+        if orphans:
+            self._quarantine(sorted(orphans), CheckpointError("payloads without their header (a write cut short)"))
         self.version = max(highest_version(self.ckpt_dir), highest_version(self.quarantine_dir))
         for ckpt in reversed(checkpoint_headers(self.ckpt_dir)):
             try:
@@ -180,6 +188,7 @@ class ObserverNode(Node):
 
     # ---- input -----------------------------------------------------------------------------
     def on_chunk(self, msg: TrajectoryChunk) -> None:
+        kill_point("receive")
         try:
             piece = chunk_to_trajectory(msg)
             done = self.buffer.add(msg.run_id, msg.chunk_index, msg.last_chunk, piece)

@@ -28,6 +28,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 
 from lfl_msgs.msg import TrajectoryChunk
+from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.trajectory import Trajectory, check_run_id
 from lfl_nodes.nodes.common import TRAJECTORY_QOS, TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
@@ -73,6 +74,7 @@ class TrajectoryPublisher:
         policy_index = t.policy_index
         msgs = trajectory_to_chunks(t, self.run_id, self.chunk_steps, self.node.get_clock().now().to_msg())
         for m in msgs:
+            kill_point("publish")
             self.pub.publish(m)
         self.published_chunks += len(msgs)
         if block and not self.flush():
