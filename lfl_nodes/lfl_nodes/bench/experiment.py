@@ -13,6 +13,7 @@ Arms (``ARMS``; every PPO arm has the same data, clone, PPO settings and budget)
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
@@ -24,11 +25,11 @@ import torch
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
-from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import reward_function, train_from_clone
 from lfl_nodes.core.policy import run_episodes
 from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
 from lfl_nodes.core.reward_quality import draw_segments, return_correlation
+from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig, fit_trex
 
 log = logging.getLogger("lfl.experiment")
@@ -90,37 +91,75 @@ def heldout_policies(cfg: ExperimentConfig) -> list[int]:
     return [unseen[int(i)] for i in np.linspace(0, len(unseen) - 1, cfg.corr_heldout).round()]
 
 
-def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
-    """One seed: every arm's true return in both modes, normalised against the learner's first and
-    last observed policies in the same mode, the learned rewards' correlations and wall time per phase."""
-    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
-        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
-                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
+@dataclass
+class LearnerRun:
+    """What the learner phase leaves for the arms: its observed trajectories (every recorded env of
+    a policy concatenated) and policies, by policy index. Several experiments that differ only after
+    the learner (Algorithm 1, the observer) share one run (bench/ablations.py)."""
+
+    key: str  # learner_key() of the experiments it serves
+    trajectories: dict[int, Trajectory]
+    snaps: dict[int, PolicySnapshot]
+    seconds: float
+
+
+def learner_config(cfg: ExperimentConfig) -> PPOConfig:
+    """The learner's PPO as run: stopped after the last observed update, its decay over the planned run."""
     n = max(cfg.observed) + 1
     if cfg.learner_run_updates and cfg.learner_run_updates < n:
         raise ValueError(f"learner_run_updates ({cfg.learner_run_updates}) must be 0 or at least the last observed "
                          f"update + 1 ({n})")  # fmt: skip
-    lc = replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
-    env = lc.env_id
-    heldout = heldout_policies(cfg)
-    phases, observed, snaps = {}, [], {}
+    return replace(cfg.learner, num_updates=n, anneal_updates=cfg.learner_run_updates)
+
+
+def learner_key(cfg: ExperimentConfig) -> str:
+    """Equal for two experiments exactly when their learner runs are the same run."""
+    return json.dumps(asdict(learner_config(cfg)), sort_keys=True)
+
+
+def run_learner(cfg: ExperimentConfig, progress=log.info, keep: set[int] | None = None) -> LearnerRun:
+    """The learner's PPO, keeping the trajectories and policies of the observed and held-out
+    updates (and of ``keep``: other experiments' windows on the same run)."""
+    lc = learner_config(cfg)
+    wanted = set(cfg.observed) | set(heldout_policies(cfg)) | (keep or set())
+    trajs, snaps = {}, {}
     t0 = time.perf_counter()
     for u in train(lc):
-        if u.policy_index in cfg.observed:
-            observed.append(u.trajectory)
-        if u.policy_index in cfg.observed or u.policy_index in heldout:
+        if u.policy_index in wanted:
+            trajs[u.policy_index] = Trajectory.concatenate(u.trajectories)
             snaps[u.policy_index] = u.policy
         ret = sum(u.episode_returns) / max(len(u.episode_returns), 1)
         progress(f"learner update {u.policy_index + 1}/{lc.num_updates}: train return {ret:.1f}, "
                  f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
-    phases["learner"] = time.perf_counter() - t0
+    return LearnerRun(learner_key(cfg), trajs, snaps, time.perf_counter() - t0)
+
+
+def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None) -> dict:
+    """One seed: every arm's true return in both modes, normalised against the learner's first and
+    last observed policies in the same mode, the learned rewards' correlations and wall time per phase.
+    ``learner``: a finished run of this experiment's learner (else it is run here)."""
+    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
+        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
+                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
+    lc = learner_config(cfg)
+    env = lc.env_id
+    heldout = heldout_policies(cfg)
+    if learner is None:
+        learner = run_learner(cfg, progress)
+    elif learner.key != learner_key(cfg):
+        raise ValueError("the learner run given is another experiment's")
+    missing = sorted((set(cfg.observed) | set(heldout)) - set(learner.snaps))
+    if missing:
+        raise ValueError(f"the learner run given did not keep updates {missing}")
+    phases = {"learner": learner.seconds}
+    observed = [learner.trajectories[k] for k in cfg.observed]
+    snaps = learner.snaps
 
     def score(snap: PolicySnapshot) -> dict[str, float]:
         """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
         whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
         sampled score alone cannot tell a better mean action from a narrower std."""
-        st = (snap.obs_mean, snap.obs_var, snap.obs_count)
-        return {m: evaluate(snap.actor, st, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
+        return {m: evaluate(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
                             m == "mean_action")[0] for m in MODES}  # fmt: skip
 
     t0 = time.perf_counter()
@@ -145,9 +184,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info) -> dict:
     trex_info = {}
     if "trex_time" in cfg.arms:
         t0 = time.perf_counter()
-        norm = RunningMeanStd(model.obs_mean.shape[0])
-        norm.mean, norm.var, norm.count = model.obs_mean, model.obs_var, model.obs_count
-        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, norm))
+        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm))
         phases["trex"] = time.perf_counter() - t0
         trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
         progress(f"T-REX in {phases['trex']:.1f} s: held-out preference accuracy "
@@ -235,7 +272,7 @@ def reward_correlations(cfg: ExperimentConfig, lc: PPOConfig, learner: dict[str,
     sources = {**learner, **{f"arm_{a}": s for a, s in arms.items()}}
     episodes = {}
     for i, (name, snap) in enumerate(sources.items()):
-        _, episodes[name] = run_episodes(snap.actor, (snap.obs_mean, snap.obs_var, snap.obs_count), lc.env_id,
+        _, episodes[name] = run_episodes(snap.actor, snap.norm, lc.env_id,
                                          cfg.corr_episodes, cfg.corr_seed + 100 * i, lc.hidden, lc.clip_obs,
                                          record=True)  # fmt: skip
 
@@ -261,10 +298,8 @@ def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: i
         with torch.random.fork_rng(devices=[]):  # as evaluate(): leave the global torch RNG alone
             actor = GaussianActor(obs.shape[1], snap.actor["log_std"].shape[0], hidden)
         actor.load_state_dict(snap.actor)
-        norm = RunningMeanStd(obs.shape[1])
-        norm.mean, norm.var = snap.obs_mean, snap.obs_var
         with torch.no_grad():
-            dists.append(actor.dist(torch.as_tensor(norm.normalize(obs, clip))))
+            dists.append(actor.dist(torch.as_tensor(snap.norm.normalize(obs, clip))))
     return float(torch.distributions.kl_divergence(*dists).sum(-1).mean())
 
 

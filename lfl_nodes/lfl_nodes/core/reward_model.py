@@ -15,16 +15,21 @@ from lfl_nodes.core.policy_fits import BatchedGaussian, BatchedMLP
 
 
 class RewardNet(nn.Module):
-    """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members."""
+    """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members.
+    ``residual``: minus a second, fixed log-density ``base`` (the initialisation's pi_phi), so that
+    r is what step 4 changed."""
 
     def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, state_head: int = 0,
-                 density: BatchedGaussian | None = None):  # fmt: skip
+                 density: BatchedGaussian | None = None, residual: bool = False):  # fmt: skip
         super().__init__()
         self.density = density if density is not None else BatchedGaussian(n, obs_dim, act_dim, hidden)
         self.state = BatchedMLP(n, [obs_dim, state_head, 1], out_std=0.0) if state_head else None
+        self.base = BatchedGaussian(n, obs_dim, act_dim, hidden).requires_grad_(False) if residual else None
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         r = self.density.log_prob(obs, act)
+        if self.base is not None:
+            r = r - self.base.log_prob(obs, act)
         return r if self.state is None else r + self.state(obs)[..., 0]
 
 
@@ -66,7 +71,10 @@ def reward_net(a: dict) -> nn.Module:
         _size(a, "state_head", 0, MAX_WIDTH, 0)
         _size(a, "ensemble", 1, MAX_ENSEMBLE, 1)
     if a.get("kind") == "gaussian_log_density":
-        return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)))
+        residual = a.get("residual", False)
+        if not isinstance(residual, bool):
+            raise ValueError(f"architecture residual must be true or false, got {residual!r}")
+        return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)), residual=residual)
     if a.get("kind") == "trex_state":
         return TrexNet(int(a["ensemble"]), a["obs_dim"], a["hidden"])
     raise ValueError(f"unsupported reward architecture {a.get('kind')!r} (known: {', '.join(REWARD_KINDS)})")
@@ -87,18 +95,23 @@ class RewardModelResult:
     # fitted policies say consecutive policies differ by (a regression output with one_sample).
     kl_per_update: list[float] = field(default_factory=list)
 
+    @property
+    def norm(self) -> RunningMeanStd:
+        return RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
+
 
 class RewardFunction:
     """r(s, a) of a fitted model for the observer's PPO: raw observations in, (N,) rewards out,
     (net(s, a) - reward_offset) * reward_scale - absorbing_reward (header fields, default 0, 1, 0)."""
 
-    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, obs_mean, obs_var, obs_count=1.0):
+    def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, norm: RunningMeanStd):
         a = architecture
         self.net = reward_net(a)
         self.net.load_state_dict(reward_state)
         self.offset, self.scale = float(a.get("reward_offset", 0.0)), float(a.get("reward_scale", 1.0))
-        self.norm = RunningMeanStd(a["obs_dim"])
-        self.norm.mean, self.norm.var, self.norm.count = np.asarray(obs_mean), np.asarray(obs_var), obs_count
+        if norm.mean.shape != (a["obs_dim"],):
+            raise ValueError(f"normalisation of {norm.mean.shape[0]} dims for a reward of obs_dim {a['obs_dim']}")
+        self.norm = norm
         self.clip = a["clip_obs"]
         # Living a step earns r - r_abs, and termination 0, which is the same objective as an absorbing
         # state paying r_abs forever: sum_{t<T} g^t r_t + g^T r_abs / (1 - g) = sum_{t<T} g^t (r_t - r_abs) + const.
