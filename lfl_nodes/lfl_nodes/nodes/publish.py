@@ -34,6 +34,17 @@ from lfl_nodes.nodes.common import TRAJECTORY_QOS, TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
 
 
+def steps_to_trajectory(policy_index: int, observations, next_observations, actions, terminated, truncated,
+                        env_index: int = 0, obs_mean=None, obs_var=None, obs_count: float = 0.0
+                        ) -> Trajectory:  # fmt: skip
+    """A learner's arrays (T rows each; actions may be flat for one dimension) as a Trajectory."""
+    f32 = lambda x: np.asarray(x if x is not None else [], np.float32)  # noqa: E731
+    acts = f32(actions)
+    return Trajectory(f32(observations), f32(next_observations), acts[:, None] if acts.ndim == 1 else acts,
+                      np.asarray(terminated, bool), np.asarray(truncated, bool), int(policy_index), int(env_index),
+                      obs_mean=f32(obs_mean), obs_var=f32(obs_var), obs_count=float(obs_count))  # fmt: skip
+
+
 class TrajectoryPublisher:
     def __init__(self, node: Node, run_id: str = "", chunk_steps: int = 2048, topic: str = TRAJECTORY_TOPIC,
                  ack_timeout_s: float = 60.0):  # fmt: skip
@@ -59,13 +70,8 @@ class TrajectoryPublisher:
         """One policy's steps on one env (arrays of T rows); returns the number of chunks sent.
         Raises TrajectoryError (naming the field) on inconsistent input, before anything is sent;
         TimeoutError when ``block`` and the observer did not acknowledge within ack_timeout_s."""
-        f32 = lambda x: np.asarray(x, np.float32)  # noqa: E731
-        t = Trajectory(f32(observations), f32(next_observations), f32(actions), np.asarray(terminated, bool),
-                       np.asarray(truncated, bool), int(policy_index), int(env_index),
-                       obs_mean=f32(obs_mean if obs_mean is not None else []),
-                       obs_var=f32(obs_var if obs_var is not None else []), obs_count=float(obs_count))  # fmt: skip
-        if t.actions.ndim == 1:  # one action dimension given flat
-            t.actions = t.actions[:, None]
+        t = steps_to_trajectory(policy_index, observations, next_observations, actions, terminated, truncated,
+                                env_index, obs_mean, obs_var, obs_count)  # fmt: skip
         return self.publish_trajectory(t, block)
 
     def publish_trajectory(self, t: Trajectory, block: bool = True) -> int:

@@ -32,9 +32,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
 from lfl_nodes.core.ppo import UpdateResult
-from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.learner import UpdateProgress
-from lfl_nodes.nodes.publish import TrajectoryPublisher
+from lfl_nodes.nodes.publish import TrajectoryPublisher, steps_to_trajectory
 
 
 class LfLCallback(BaseCallback):
@@ -93,12 +92,8 @@ class _Collect:
     def __init__(self):
         self.trajectories = []
 
-    def publish(self, policy_index, observations, next_observations, actions, terminated, truncated, env_index=0,
-                obs_mean=None, obs_var=None, obs_count=0.0):  # fmt: skip
-        f32 = lambda x: np.asarray(x if x is not None else [], np.float32)  # noqa: E731
-        self.trajectories.append(Trajectory(f32(observations), f32(next_observations), f32(actions).reshape(
-            len(observations), -1), np.asarray(terminated, bool), np.asarray(truncated, bool), int(policy_index),
-            int(env_index), obs_mean=f32(obs_mean), obs_var=f32(obs_var), obs_count=float(obs_count)))  # fmt: skip
+    def publish(self, *steps, **kw) -> None:  # TrajectoryPublisher.publish's arguments
+        self.trajectories.append(steps_to_trajectory(*steps, **kw))
 
 
 def sb3_score(model, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
