@@ -117,6 +117,8 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     ablations.write_ablations(spec, tmp_path)
     rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
     assert list(rows) == ["baseline", "state_head", "residual", "soft_observer"]
+    not_run = json.loads((tmp_path / "table3_ablations.json").read_text())["not_run"]
+    assert [r["variant"] for r in not_run] == ["all_envs", "window_20_40"]
     assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
     assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.7, 0.7, 0.7]
     assert rows["state_head"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
@@ -126,6 +128,7 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     assert rows["soft_observer"]["p_lfl_gt_clone_mean_action"] == 1.0
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "`observer.neural_state_head=128`" in md and "0.70 [0.70, 0.70] (b)" in md
+    assert "Not run yet: `all_envs` (`learner.publish_envs=all`)" in md
 
 
 def test_every_ablation_file_names_real_parameters_and_arms():

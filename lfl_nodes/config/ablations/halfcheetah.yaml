@@ -12,8 +12,8 @@ variants:
   residual:
     set: {observer.neural_residual: true}
     arms: [lfl]
-    why: the reward without its alpha_m ln pi_phi initialisation (only what inverting the improvements
-      changed), so that nothing pulls the observer onto the clone's mean
+    why: r_phi minus its initialisation ln pi_phi (what the consistency step changed), so that nothing
+      pulls the observer onto the clone's mean
   soft_observer:
     set: {observer_policy.soft_alpha: 0.7}
     arms: [lfl, clone_reward]

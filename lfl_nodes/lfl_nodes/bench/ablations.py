@@ -149,10 +149,13 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
     if base_recs:
         rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
                                 base_recs, base_all))  # fmt: skip
+    not_run = []
     for name, v in spec["variants"].items():
         recs = load_seeds(out_dir / "table3_ablations" / env / name)
         if recs:
             rows.append(variant_row(name, v, recs, base_all))
+        else:
+            not_run.append({"variant": name, "set": v.get("set", {}), "why": v.get("why", "")})
     header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
               "clone_reward mean action", "P(lfl > clone) mean action", "lfl - baseline lfl (mean action)",
               "bc mean action", "corr (learner)", "corr per step", "lfl ln std"]  # fmt: skip
@@ -169,6 +172,12 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
             f"{r['lfl_final_ln_std']:.2f}",
         ])  # fmt: skip
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
+    if not_run:
+        why += (
+            "\n\nNot run yet: "
+            + ", ".join(f"`{r['variant']}` ({', '.join(f'`{k}={v}`' for k, v in r['set'].items())})" for r in not_run)
+            + "."
+        )
     md = (f"# Table 3 ablations on {env} (issue 16 item 6)\n\n"
           f"`scripts/bench_ablations {spec['_path']}`. Normalised scores (0 = the learner's first observed "
           "policy, 1 = its last, each mode against the learner in the same mode), IQM over the seeds "
@@ -177,7 +186,8 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
           "(same seeds, same learner). corr: Pearson correlation of lfl's segment returns with the true "
           "ones on the learner's policies, and over every source per step.\n\n"
           + markdown_table(header, table) + "\n\n" + why + "\n")  # fmt: skip
-    return write_results("table3_ablations", {"env": env, "ablation_file": spec["_path"], "rows": rows}, md, out_dir)
+    data = {"env": env, "ablation_file": spec["_path"], "rows": rows, "not_run": not_run}
+    return write_results("table3_ablations", data, md, out_dir)
 
 
 def main(argv=None) -> int:
