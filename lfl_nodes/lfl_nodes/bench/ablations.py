@@ -33,7 +33,7 @@ from lfl_nodes.bench.experiment import (
 )
 from lfl_nodes.bench.lfl_mujoco import run_seeds
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
-from lfl_nodes.bench.table3 import load_seeds, prob_improvement, summary
+from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, prob_improvement, summary
 
 
 def load_ablations(path: str | Path) -> dict:
@@ -135,7 +135,7 @@ def variant_row(name: str, v: dict, records: list[dict], base: dict[int, dict]) 
 
 
 def fmt(s: dict | None) -> str:
-    return "-" if not s else f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]"
+    return "-" if not s else fmt_iqm(s)
 
 
 def write_ablations(spec: dict, out_dir: Path) -> Path:
