@@ -208,7 +208,7 @@ def _assert_same_message(theirs, mine, where: str) -> None:
             a = np.frombuffer(a, b.dtype) if isinstance(a, bytes | bytearray) else np.asarray(a, b.dtype)
             assert a.shape == b.shape and np.array_equal(a, b), f"{where}.{name}"
         else:
-            assert a == b, (f"{where}.{name}", a, b)
+            assert a == b or (isinstance(b, float) and np.isnan(a) and np.isnan(b)), (f"{where}.{name}", a, b)
 
 
 def _expect_refusal(bag, tmp_path, problem, names_storage_file=True):
@@ -257,6 +257,37 @@ def test_message_that_does_not_decode_is_refused(tmp_path):
         c = w.add_connection(TRAJECTORY_TOPIC, "lfl_msgs/msg/TrajectoryChunk", typestore=lfl_typestore())
         w.write(c, 1, b"\x00\x01\x00\x00garbage")
     _expect_refusal(bag, tmp_path, "does not decode")
+
+
+def test_a_message_recorded_with_an_older_definition_is_named_as_such(tmp_path):
+    # LearnerProgress before it carried the mean-action score: its bytes are 8 shorter.
+    from lfl_nodes.nodes.bag_io import installed_msgdef
+    from lfl_nodes.nodes.bag_observer import bag_env_id
+
+    msgtype = "lfl_msgs/msg/LearnerProgress"
+    current = installed_msgdef(msgtype).split("=" * 80)[0]
+    assert "mean_action_return_mean" in current
+    old = get_typestore(Stores.ROS2_JAZZY)
+    old.register(get_types_from_msg(current.replace("float64 mean_action_return_mean\n", ""), msgtype))
+    Header, Time = old.types["std_msgs/msg/Header"], old.types["builtin_interfaces/msg/Time"]
+    msg = old.types[msgtype](header=Header(stamp=Time(sec=1, nanosec=0), frame_id=""), run_id="r", env_id="Hopper-v5",
+                             policy_index=3, env_steps=5, return_mean=1.5, return_std=0.1, num_episodes=10,
+                             steps_per_second=100.0)  # fmt: skip
+    bag = tmp_path / "bag"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        c = w.add_connection("lfl/learner_progress", msgtype, typestore=old)
+        w.write(c, 1, old.serialize_cdr(msg, msgtype))
+    (m,) = read_bag(bag)
+    with pytest.raises(BagError, match="recorded with another definition of lfl_msgs/msg/LearnerProgress"):
+        m.decode(bag)
+    assert bag_env_id(str(bag), "r") == ""  # skipped with that line, not a crash: --env-id then names the env
+    # A bag this installation writes carries the definition it decodes with.
+    from lfl_nodes.nodes.bag_io import BagWriter
+
+    with BagWriter(tmp_path / "new") as w:
+        w.write("lfl/learner_progress", 1, bytes(old.serialize_cdr(msg, msgtype)) + bytes(8))
+    (m,) = read_bag(tmp_path / "new")
+    assert m.msgdef == installed_msgdef(msgtype) and m.decode(tmp_path / "new").env_id == "Hopper-v5"
 
 
 MUJOCO_ENV = "InvertedPendulum-v5"

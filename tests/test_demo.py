@@ -22,6 +22,7 @@ def test_demo_gridworld_processes(processes, tmp_path, learner):
     assert processes.wait(p, timeout=180) == 0, processes.log(p)
     results = json.loads((out / "results.json").read_text())
     assert KEYS <= set(results) and results["env"] == "gridworld" and results["observer_mean_action"] is None
+    assert results["normalized_mean_action"] is None and results["learner_last_mean_action"] is None
     assert results["observer"] > results["learner_last"] and results["normalized"] > 1.0
     assert (out / "curves.png").stat().st_size > 10_000
     log = processes.log(p)
@@ -65,8 +66,14 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert (out / "curves.png").exists() and list((out / "observer" / "checkpoints").glob("reward_v0001*"))
     # The run says what it was (config, seed, commit), echoes its progress and leaves its metrics.
     assert results["config"]["observer_policy"]["num_updates"] == 2 and results["seed"] == 0 and results["commit"]
-    assert results["observer_mean_action"] > 0  # ObserverProgress carries the mean-action score
     log = processes.log(p)
+    # Both modes for every row, each normalised against the learner in the same mode.
+    ma = {k: results[f"{k}_mean_action"] for k in ("learner_first", "learner_last", "observer", "bc")}
+    assert all(v > 0 for v in ma.values()), ma
+    lo, hi = ma["learner_first"], ma["learner_last"]
+    assert results["normalized_mean_action"] == pytest.approx((ma["observer"] - lo) / (hi - lo))
+    assert results["bc_normalized_mean_action"] == pytest.approx((ma["bc"] - lo) / (hi - lo))
+    assert "mean action" in next(line for line in log.splitlines() if "true score" in line)  # console table
     assert "[observer] Algorithm 1 on 2 policies: consistency done in" in log
     assert "[observer_policy] observer update 2/2: true return" in log
     names = sorted(f.name for f in (out / "metrics").glob("*.csv"))
@@ -83,6 +90,7 @@ def test_demo_with_a_stable_baselines3_learner(processes, tmp_path):
     assert results["learner"] == "sb3" and results["config"]["learner"]["backend"] == "sb3"
     assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
     assert "-sb3-" in (out / "learner.log").read_text() and (out / "curves.png").exists()
+    assert results["learner_first_mean_action"] > 0 and results["normalized_mean_action"] is not None
 
 
 def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
@@ -107,3 +115,27 @@ def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
     for pid in pids:  # reaped by the demo: gone
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+
+
+@pytest.mark.slow
+def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
+    params = tmp_path / "sb3_tiny.yaml"
+    params.write_text(
+        (CONFIG / "demo_tiny.yaml").read_text().replace("    seed: 0\n", "    backend: sb3\n    seed: 0\n", 1)
+    )
+    argv = [sys.executable, "-m", "lfl_nodes.bench.sb3_learner", "--params-file", str(params), "--seeds", "1",
+            "--results-dir", str(tmp_path / "results"), "--work-dir", str(tmp_path / "work")]  # fmt: skip
+    p = processes.start(argv, "bench")
+    assert processes.wait(p, timeout=400) == 0, processes.log(p)
+    data = json.loads((tmp_path / "results" / "sb3_learner.json").read_text())
+    (run,) = data["runs"]
+    assert run["env"] == "InvertedPendulum-v5" and run["seed"] == 0 and data["commit"]
+    for k in ("learner_first", "learner_last", "observer", "bc"):  # the output contract, both modes
+        assert run[k] > 0 and run[f"{k}_mean_action"] > 0, k
+    lo, hi = run["learner_first_mean_action"], run["learner_last_mean_action"]
+    assert run["normalized_mean_action"] == pytest.approx((run["observer_mean_action"] - lo) / (hi - lo))
+    assert (tmp_path / "results" / "sb3_learner.png").stat().st_size > 10_000
+    # The same experiment again: loaded, not rerun.
+    p = processes.start(argv, "bench_again")
+    assert processes.wait(p, timeout=120) == 0, processes.log(p)
+    assert "loaded from" in processes.log(p) and "running the three nodes" not in processes.log(p)

@@ -8,3 +8,4 @@ float64 return_mean        # mean true episodic return of this policy (grid worl
 float64 return_std
 uint32 num_episodes        # episodes the mean is over (0: exact value, e.g. the grid world's J)
 float64 steps_per_second
+float64 mean_action_return_mean  # the same policy acting on its mean action (MuJoCo; NaN in the grid world)

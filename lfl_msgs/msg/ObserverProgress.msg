@@ -10,3 +10,4 @@ float64 return_std
 uint32 num_episodes
 float64 bc_return_mean       # baseline: true return of the cloned last observed policy (NaN: none)
 float64 mean_action_return_mean  # the same policy acting on its mean action (MuJoCo; NaN in the grid world)
+float64 bc_mean_action_return_mean  # the clone acting on its mean action (MuJoCo; NaN: none, grid world)

@@ -7,6 +7,7 @@ raises ``BagError`` naming the bag and the problem.
 
 from __future__ import annotations
 
+import functools
 import shutil
 import sqlite3
 import struct
@@ -148,14 +149,25 @@ class BagMessage:
     timestamp: int
     raw: bytes
     source: Path | None = None  # the storage file it came from
+    msgdef: str = ""  # the definition of msgtype the bag was recorded with ("": not known)
 
     def decode(self, path):
         """Deserialise with the lfl typestore; BagError (naming the storage file) on bytes that do not decode."""
         try:
             return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
         except Exception as e:  # rosbags raises assorted errors on bad CDR
+            # Never decoded with the bag's own definition: its bytes would then be replayed in a
+            # layout no current subscriber reads.
+            older = self.msgdef and self.msgdef != installed_msgdef(self.msgtype)
+            why = f" (recorded with another definition of {self.msgtype}, e.g. an older lfl_msgs)" if older else ""
             raise BagError(self.source or path, f"a {self.msgtype} message on {self.topic} at t={self.timestamp} "
-                                 f"does not decode ({type(e).__name__}: {e})") from e  # fmt: skip
+                                 f"does not decode{why} ({type(e).__name__}: {e})") from e  # fmt: skip
+
+
+@functools.cache
+def installed_msgdef(msgtype: str) -> str:
+    """The definition of ``msgtype`` as this installation writes it into a bag."""
+    return lfl_typestore().generate_msgdef(msgtype, ros_version=2)[0]
 
 
 def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagMessage]:
@@ -177,7 +189,7 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
                 raise BagError(source, f"unknown message type(s) {unknown}")
             conns = [c for c in reader.connections if topics is None or c.topic in topics]
             for conn, timestamp, raw in reader.messages(connections=conns):
-                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source)
+                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data)
     except ReaderError as e:
         raise BagError(source, f"unreadable ({e})") from e
     except BagError:

@@ -62,6 +62,23 @@ def _shown(path: Path) -> str:
         return str(path)
 
 
+def _scores(returns: dict[str, float], suffix: str) -> dict:
+    """results.json's scores of one mode: each return and its normalised value (0 = the learner's first
+    observed policy, 1 = its last); None where not measured or the learner did not change. The
+    observer's normalised score keeps the historical key ``normalized``."""
+    val = {k: v if math.isfinite(v) else None for k, v in returns.items()}
+    out = {f"{k}{suffix}": v for k, v in val.items()}
+    lo, hi = val["learner_first"], val["learner_last"]
+    for k, v in val.items():
+        key = f"normalized{suffix}" if k == "observer" else f"{k}_normalized{suffix}"
+        out[key] = normalized_score(v, lo, hi) if None not in (v, lo, hi) and hi != lo else None
+    return out
+
+
+def _cell(v: float | None) -> str:
+    return "-" if v is None else f"{v:.3f}" if abs(v) < 1e4 else f"{v:.4g}"
+
+
 def ros_params(**kv) -> list[str]:
     out = []
     for k, v in kv.items():
@@ -285,21 +302,19 @@ def main(argv=None) -> int:
 
     final = watcher.final_progress(0 if grid else run["observer_updates"])
     ks = sorted(watcher.learner)
-    first, last = watcher.learner[ks[0]].return_mean, watcher.learner[ks[-1]].return_mean
+    first, last = watcher.learner[ks[0]], watcher.learner[ks[-1]]
     wall = time.monotonic() - t0
+    # A narrower std alone wins sampled returns: the mean action says whether the policy is better.
+    # Each mode is normalised against the learner in the same mode (None: not measured, grid world).
+    sampled = {"learner_first": first.return_mean, "learner_last": last.return_mean,
+               "observer": final.return_mean, "bc": final.bc_return_mean}  # fmt: skip
+    mean_action = {"learner_first": first.mean_action_return_mean, "learner_last": last.mean_action_return_mean,
+                   "observer": final.mean_action_return_mean, "bc": final.bc_mean_action_return_mean}  # fmt: skip
     results = {
         "env": run["env"],
         "learner": run["learner"],
-        "learner_first": first,
-        "learner_last": last,
-        "observer": final.return_mean,
-        "bc": final.bc_return_mean,
-        # A narrower std alone wins sampled returns: the mean action says whether the policy is better.
-        "observer_mean_action": final.mean_action_return_mean if math.isfinite(final.mean_action_return_mean)
-        else None,
-        "normalized": normalized_score(final.return_mean, first, last),
-        "bc_normalized": normalized_score(final.bc_return_mean, first, last) if math.isfinite(final.bc_return_mean)
-        else None,
+        **_scores(sampled, ""),
+        **_scores(mean_action, "_mean_action"),
         "reward_model_version": final.reward_model_version,
         "observed_policies": len(ks),
         "wall_seconds": wall,
@@ -307,7 +322,7 @@ def main(argv=None) -> int:
         "params_file": _shown(Path(args.params_file)),
         "config": run["sections"],  # every node's parameters as run (file + --set)
         "commit": _commit(),
-    }  # fmt: skip
+    }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     fits = out / "observer" / "metrics" / "algorithm1.csv"
     if fits.exists():  # every run's metrics in one place
@@ -315,11 +330,16 @@ def main(argv=None) -> int:
         shutil.copy(fits, out / "metrics" / "algorithm1.csv")
     plot_curves(watcher, out / "curves.png", f"LfL on {run['env']} ({run['learner']} learner)", grid)
     rclpy.try_shutdown()
-    rows = [("learner, first observed policy", first), ("learner, last observed policy", last),
-            ("observer (LfL)", final.return_mean), ("behaviour cloning", final.bc_return_mean)]  # fmt: skip
-    print(f"\n{'':34s}{'true score':>12s}{'normalised':>12s}")
-    for name, v in rows:
-        print(f"{name:34s}{v:12.3f}{normalized_score(v, first, last):12.2f}")
+    names = {"learner_first": "learner, first observed policy", "learner_last": "learner, last observed policy",
+             "observer": "observer (LfL)", "bc": "behaviour cloning"}  # fmt: skip
+    heads = ("true score", "normalised") + (() if grid else ("mean action", "normalised"))
+    print("\n" + " " * 34 + "".join(f"{h:>12s}" for h in heads))
+    for k, name in names.items():
+        cells = [results[k], results["normalized" if k == "observer" else f"{k}_normalized"]]
+        if not grid:
+            cells += [results[f"{k}_mean_action"], results["normalized_mean_action" if k == "observer"
+                                                            else f"{k}_normalized_mean_action"]]  # fmt: skip
+        print(f"{name:34s}" + "".join(f"{_cell(v):>12s}" for v in cells))
     print(f"\nresults: {out / 'results.json'}, plot: {out / 'curves.png'}; total time {wall:.1f} s")
     return 0
 

@@ -101,10 +101,11 @@ class GridBackend:
             self.steps.put(e)
         self.steps.put(None)
 
-    def outcome(self, step) -> tuple[list, tuple[float, float, int], int]:
-        """(trajectories to publish, (score, std, episodes), env steps so far) of a policy: the soft score J."""
+    def outcome(self, step) -> tuple[list, tuple[float, float, int, float], int]:
+        """(trajectories to publish, (score, std, episodes, mean-action score), env steps so far) of a
+        policy: the soft score J (no mean action in the grid world)."""
         self.env_steps += step.trajectory.num_steps
-        return [step.trajectory], (grid_score(self.world, step.policy), 0.0, 0), self.env_steps
+        return [step.trajectory], (grid_score(self.world, step.policy), 0.0, 0, math.nan), self.env_steps
 
     def eta(self, policy_index: int, elapsed: float) -> float:
         return 0.0
@@ -139,13 +140,14 @@ class PPOBackend:
     def start(self) -> None:
         self.proc.start()
 
-    def outcome(self, step) -> tuple[list, tuple[float, float, int], int]:
-        """Fixed-seed evaluation episodes, or without them the true returns of the training episodes
-        this policy finished (evaluation only)."""
+    def outcome(self, step) -> tuple[list, tuple[float, float, int, float], int]:
+        """Fixed-seed evaluation episodes (sampled and mean action), or without them the true returns
+        of the training episodes this policy finished (evaluation only; no mean-action score)."""
         if step.evaluation is not None:
-            return step.trajectories, (*step.evaluation, self.eval_episodes), step.env_steps
+            mean, std, mean_action = step.evaluation
+            return step.trajectories, (mean, std, self.eval_episodes, mean_action), step.env_steps
         r = np.asarray(step.episode_returns)
-        score = (float(r.mean()), float(r.std()), len(r)) if len(r) else (math.nan, 0.0, 0)
+        score = (float(r.mean()), float(r.std()), len(r), math.nan) if len(r) else (math.nan, 0.0, 0, math.nan)
         return step.trajectories, score, step.env_steps
 
     def eta(self, policy_index: int, elapsed: float) -> float:
@@ -202,7 +204,8 @@ class LearnerNode(Node):
         if isinstance(item, UpdateProgress):
             self.metrics.write(policy=item.policy_index, env_steps=item.env_steps, published=0,
                                train_return=item.train_return, steps_per_second=item.steps_per_second,
-                               loss=item.losses, seconds=item.timings)  # fmt: skip
+                               score=math.nan, mean_action_score=math.nan, loss=item.losses,
+                               seconds=item.timings)  # fmt: skip
             self.get_logger().info(
                 f"update {item.policy_index + 1}/{self.learner_cfg.num_updates} (policy {item.policy_index}, not "
                 f"observed): train return {item.train_return:.1f}, {item.steps_per_second:.0f} steps/s, "
@@ -219,13 +222,14 @@ class LearnerNode(Node):
 
     def _publish(self, step) -> None:
         stamp = self.get_clock().now().to_msg()
-        trajs, (score, std, episodes), env_steps = self.backend.outcome(step)
+        trajs, (score, std, episodes, mean_action), env_steps = self.backend.outcome(step)
         for traj in trajs:  # MuJoCo: every env of PPOConfig.publish_envs
             self.publisher.publish_trajectory(traj, block=False)  # acks are awaited in _finish
         rate = env_steps / max(time.monotonic() - self.t0, 1e-9)
         self.progress.publish(LearnerProgress(
             header=Header(stamp=stamp), run_id=self.run_id, env_id=self.cfg.env_id, policy_index=step.policy_index,
             env_steps=env_steps, return_mean=score, return_std=std, num_episodes=episodes, steps_per_second=rate,
+            mean_action_return_mean=mean_action,
         ))  # fmt: skip
         self.published += 1
         self.last_publish = time.monotonic()
@@ -233,9 +237,11 @@ class LearnerNode(Node):
             r = step.episode_returns
             self.metrics.write(policy=step.policy_index, env_steps=env_steps, published=1,
                                train_return=float(np.mean(r)) if r else math.nan, steps_per_second=rate,
-                               score=score, loss=step.losses, seconds=step.timings)  # fmt: skip
+                               score=score, mean_action_score=mean_action, loss=step.losses,
+                               seconds=step.timings)  # fmt: skip
+        ma = "" if math.isnan(mean_action) else f" (mean action {mean_action:.3f})"
         self.get_logger().info(
-            f"policy {step.policy_index} ({self.published}/{self.total}): score {score:.3f}, "
+            f"policy {step.policy_index} ({self.published}/{self.total}): score {score:.3f}{ma}, "
             f"{sum(t.num_steps for t in trajs)} steps published "
             f"({rate:.0f} steps/s, ETA {self._eta(step.policy_index):.1f} s)"
         )
@@ -280,11 +286,10 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
                 out.put(UpdateProgress(step.policy_index, step.env_steps, step.steps_per_second,
                                        float(np.mean(r)) if r else math.nan, step.losses, step.timings))  # fmt: skip
                 continue
-            p = step.policy
-            step.evaluation = (
-                evaluate(p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed,
-                         cfg.hidden, cfg.clip_obs) if eval_episodes > 0 else None
-            )  # fmt: skip
+            p, step.evaluation = step.policy, None
+            if eval_episodes > 0:  # both modes: a narrower std alone wins sampled returns
+                args = (p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed, cfg.hidden, cfg.clip_obs)
+                step.evaluation = (*evaluate(*args), evaluate(*args, deterministic=True)[0])
             # Torch tensors would travel as shared-memory handles that die with this process
             # (FileNotFoundError in the parent): send numpy and plain values only.
             step.policy = step.after = None

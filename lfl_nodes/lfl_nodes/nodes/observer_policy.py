@@ -202,10 +202,10 @@ class PPOPolicy:
             return
         mean, std, mean_action = ev
         node.publish_progress(self.run_id, u.version, self.num_policies, u.index, u.env_steps, (mean, std),
-                              node.cfg.eval_episodes, u.bc, mean_action)  # fmt: skip
+                              node.cfg.eval_episodes, u.bc[0], mean_action, u.bc[1])  # fmt: skip
         node.get_logger().info(f"observer update {u.index}/{n}: true return {mean:.1f} +- {std:.1f}, on the mean "
-                               f"action {mean_action:.1f} (BC {u.bc:.1f}); {u.steps_per_second:.0f} steps/s"
-                               )  # fmt: skip
+                               f"action {mean_action:.1f} (BC {u.bc[0]:.1f}, mean action {u.bc[1]:.1f}); "
+                               f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
 
     def close(self) -> None:
         if self.proc is not None:
@@ -269,11 +269,13 @@ class ObserverPolicyNode(Node):
         if why is not None:
             self._refuse(msg, why)
 
-    def publish_progress(self, run_id, version, num_policies, update, env_steps, ret, episodes, bc, mean_action):
+    def publish_progress(self, run_id, version, num_policies, update, env_steps, ret, episodes, bc, mean_action,
+                         bc_mean_action=math.nan):  # fmt: skip
         p = ObserverProgress(
             header=Header(stamp=self.get_clock().now().to_msg()), run_id=run_id, reward_model_version=version,
             reward_model_num_policies=num_policies, update_index=update, env_steps=env_steps, return_mean=ret[0],
             return_std=ret[1], num_episodes=episodes, bc_return_mean=bc, mean_action_return_mean=mean_action,
+            bc_mean_action_return_mean=bc_mean_action,
         )  # fmt: skip
         self.history.append(p)
         self.progress.publish(p)
@@ -291,7 +293,7 @@ class ObserverUpdate:
     env_steps: int
     steps_per_second: float
     version: int  # the reward model it trained on
-    bc: float  # the cloned policy's true return (sampled)
+    bc: tuple[float, float]  # the cloned policy's true return: sampled, mean action
     losses: dict[str, float]
     timings: dict[str, float]
     evaluation: tuple[float, float, float] | None = None  # true return mean, std; mean-action return
@@ -328,7 +330,7 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
         def score(a, deterministic=False):
             return evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs, deterministic)
 
-        bc = score(actor)[0]
+        bc = score(actor)[0], score(actor, deterministic=True)[0]
         for u in observer_ppo(cfg, actor, stats, reward_fn):
             if stop.is_set():
                 break

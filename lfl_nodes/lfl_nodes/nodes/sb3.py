@@ -96,15 +96,16 @@ class _Collect:
         self.trajectories.append(steps_to_trajectory(*steps, **kw))
 
 
-def sb3_score(model, env_id: str, episodes: int, seed: int) -> tuple[float, float]:
-    """Mean and std of the true return of ``model``'s sampled actions on episodes seeded seed, seed + 1, ..."""
+def sb3_score(model, env_id: str, episodes: int, seed: int, deterministic: bool = False) -> tuple[float, float]:
+    """Mean and std of the true return of ``model``'s sampled (or, ``deterministic``, mean) actions on
+    episodes seeded seed, seed + 1, ..."""
     env = gym.make(env_id)
     returns = []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         total, done = 0.0, False
         while not done:
-            action, _ = model.predict(obs, deterministic=False)
+            action, _ = model.predict(obs, deterministic=deterministic)
             obs, r, term, trunc, _ = env.step(action)
             total, done = total + float(r), term or trunc
         returns.append(total)
@@ -132,8 +133,10 @@ class _WorkerCallback(LfLCallback):
         step = UpdateResult(policy_index=k, trajectory=trajs[0], policy=None, env_steps=self.num_timesteps,
                             episode_returns=returns, steps_per_second=rate, rollout_seconds=0.0, update_seconds=0.0,
                             trajectories=trajs)  # fmt: skip
-        step.evaluation = (sb3_score(self.model, self.env_id, self.eval_episodes, self.eval_seed)
-                           if self.eval_episodes > 0 else None)  # fmt: skip
+        step.evaluation = None
+        if self.eval_episodes > 0:  # both modes, as the project's learner
+            args = (self.model, self.env_id, self.eval_episodes, self.eval_seed)
+            step.evaluation = (*sb3_score(*args), sb3_score(*args, deterministic=True)[0])
         self.out.put(step)
 
 

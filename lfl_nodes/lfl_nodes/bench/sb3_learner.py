@@ -1,0 +1,189 @@
+"""The observer on a learner this project did not write: Stable-Baselines3's PPO (SB3's defaults)
+observed live over DDS -> docs/results/sb3_learner.{md,json,png}.
+
+Each run is ``scripts/demo --params-file <file> --seed <n>`` with a params file whose learner is
+``backend: sb3`` (lfl_nodes/config/sb3_<env>.yaml): the learner node runs SB3 and publishes
+its rollouts through LfLCallback, and the project's observer and observer_policy nodes, in
+their own processes, fit the reward and train on it. Every score is the true return on fixed
+evaluation seeds, sampled and on the mean action, each normalised against the learner's first
+and last observed policies in the same mode. Each run's result is saved as it finishes
+(``<results-dir>/sb3_learner/<env>/seed_<n>.json``); a rerun with the same experiment resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from lfl_nodes.bench.results import markdown_table, repo_root, stamp, write_results
+from lfl_nodes.bench.table3 import iqm
+
+DEFAULT_PARAMS = ("lfl_nodes/config/sb3_halfcheetah.yaml", "lfl_nodes/config/sb3_hopper.yaml")
+ROWS = ("learner_first", "learner_last", "observer", "bc")
+KEYS = (*ROWS, "normalized", *(f"{k}_mean_action" for k in ROWS), "normalized_mean_action")
+
+
+def expected_config(params_file: str, seed: int) -> dict:
+    """The node sections the demo will run with (the file, the learner's seed and SB3), as its
+    results.json records them."""
+    from lfl_nodes.nodes.demo import experiment
+
+    run = experiment(_path(params_file), {"learner": {"seed": seed}, "observer_policy": {"seed": seed + 1}})
+    if run["learner"] != "sb3":
+        raise ValueError(f"{params_file}: the learner section must say backend: sb3")
+    return json.loads(json.dumps(run["sections"]))
+
+
+def _path(params_file: str) -> Path:
+    """A params file as given, or relative to the checkout (the defaults)."""
+    p = Path(params_file)
+    return p if p.is_absolute() or p.exists() else repo_root() / p
+
+
+def run_one(params_file: str, seed: int, out: Path, timeout_s: float) -> dict:
+    """One live run of the three nodes (the demo), its results.json."""
+    cmd = [sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", str(_path(params_file)), "--seed", str(seed),
+           "--out", str(out), "--timeout", str(timeout_s)]  # fmt: skip
+    with open(out.parent / f"{out.name}.console.log", "w") as log:
+        r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
+    if r.returncode != 0:
+        raise RuntimeError(f"demo exited {r.returncode}: see {out.parent / (out.name + '.console.log')} and {out}")
+    return json.loads((out / "results.json").read_text())
+
+
+def run_all(params_files: list[str], seeds: int, seed_dir: Path, work: Path, timeout_s: float) -> list[dict]:
+    """Run (or load, when saved for the same experiment) every (params file, seed)."""
+    jobs = [(f, s, expected_config(f, s)) for f in params_files for s in range(seeds)]
+    records, t_run, ran = [], time.perf_counter(), 0
+    for i, (f, s, config) in enumerate(jobs):
+        env = config["learner"]["env_id"]
+        path = seed_dir / env / f"seed_{s}.json"
+        if path.exists() and json.loads(path.read_text()).get("config") == config:
+            logging.info(f"[{env} seed {s}] loaded from {path} (same experiment)")
+            records.append(json.loads(path.read_text()))
+            continue
+        out = work / env / f"seed_{s}"
+        if out.exists():  # a run cut short: the demo never resumes an observer directory
+            shutil.rmtree(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        logging.info(f"[{env} seed {s}] running the three nodes with an SB3 learner (logs in {out})")
+        res = run_one(f, s, out, timeout_s)
+        record = {"config": res["config"], "params_file": f, "result": {k: res.get(k) for k in
+                  (*KEYS, "env", "seed", "wall_seconds", "observed_policies", "bc_normalized",
+                   "bc_normalized_mean_action")}, **stamp()}  # fmt: skip
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2))
+        tmp.replace(path)
+        records.append(record)
+        ran += 1
+        eta = (time.perf_counter() - t_run) / ran * (len(jobs) - i - 1)
+        r = record["result"]
+        logging.info(f"[{env} seed {s}] normalised observer {r['normalized']:.2f} sampled, "
+                     f"{r['normalized_mean_action']:.2f} mean action; clone {r['bc_normalized']:.2f} / "
+                     f"{r['bc_normalized_mean_action']:.2f} in {r['wall_seconds']:.0f} s "
+                     f"({i + 1}/{len(jobs)} runs, ETA {eta / 60:.0f} min)")  # fmt: skip
+    return records
+
+
+def _agg(values: list[float]) -> str:
+    x = np.asarray(values, np.float64)
+    return f"{x.mean():.2f} +- {x.std():.2f} (IQM {iqm(x):.2f})"
+
+
+def write_tables(records: list[dict], out_dir: Path) -> Path:
+    runs = [{"env": r["result"]["env"], "seed": r["result"]["seed"], **{k: r["result"][k] for k in KEYS},
+             "bc_normalized": r["result"]["bc_normalized"],
+             "bc_normalized_mean_action": r["result"]["bc_normalized_mean_action"],
+             "wall_seconds": r["result"]["wall_seconds"], "run_commit": r["commit"]} for r in records]  # fmt: skip
+    envs = sorted({r["env"] for r in runs})
+    rows = [[r["env"], r["seed"], f"{r['learner_first']:.1f} -> {r['learner_last']:.1f}",
+             f"{r['observer']:.1f} (**{r['normalized']:.2f}**)", f"{r['bc']:.1f} ({r['bc_normalized']:.2f})",
+             f"{r['learner_first_mean_action']:.1f} -> {r['learner_last_mean_action']:.1f}",
+             f"{r['observer_mean_action']:.1f} (**{r['normalized_mean_action']:.2f}**)",
+             f"{r['bc_mean_action']:.1f} ({r['bc_normalized_mean_action']:.2f})", f"{r['wall_seconds']:.0f}",
+             r["run_commit"]] for r in runs]  # fmt: skip
+    head = ["env", "seed", "learner first -> last, sampled", "observer, sampled", "clone, sampled",
+            "learner first -> last, mean action", "observer, mean action", "clone, mean action", "seconds",
+            "commit"]  # fmt: skip
+    agg = []
+    for env in envs:
+        rs = [r for r in runs if r["env"] == env]
+        agg.append(
+            f"- **{env}**, {len(rs)} seeds: observer {_agg([r['normalized'] for r in rs])} sampled, "
+            f"{_agg([r['normalized_mean_action'] for r in rs])} on the mean action; the clone "
+            f"{_agg([r['bc_normalized'] for r in rs])} / {_agg([r['bc_normalized_mean_action'] for r in rs])}"
+        )
+    files = sorted({r["params_file"] for r in records})
+    body = f"""# The observer on a Stable-Baselines3 learner, live over DDS
+
+`scripts/bench_sb3_learner` ({", ".join(f"`{f}`" for f in files)}): SB3's `PPO("MlpPolicy", env)`
+with SB3's defaults (one env, 2048 steps per rollout) in the learner node, each observed rollout
+published through `LfLCallback`; the project's observer and observer_policy nodes in their own
+processes (the demo's pipeline). Normalised: 0 = the learner's first observed policy, 1 = its last,
+each mode against the learner in the same mode. A narrower action std alone wins sampled returns;
+the mean-action columns say whether the policy is better. ![sb3_learner](sb3_learner.png)
+
+{markdown_table(head, rows)}
+
+{chr(10).join(agg)}
+"""
+    md = write_results("sb3_learner", {"runs": runs, "params_files": files}, body, out_dir)
+    _plot(runs, envs, out_dir / "sb3_learner.png")
+    return md
+
+
+def _plot(runs: list[dict], envs: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(envs), figsize=(5 * len(envs), 3.6), squeeze=False)
+    for ax, env in zip(axes[0], envs, strict=True):
+        rs = [r for r in runs if r["env"] == env]
+        for j, key in enumerate(("normalized", "bc_normalized")):
+            for m, suffix in enumerate(("", "_mean_action")):  # sampled, mean action
+                ax.scatter(2 * j + m + np.linspace(-0.15, 0.15, len(rs)), [r[key + suffix] for r in rs])
+        ax.set_xticks(range(4), ["observer\nsampled", "observer\nmean action", "clone\nsampled", "clone\nmean action"])
+        ax.axhline(1.0, color="k", lw=0.8, ls="--")
+        ax.axhline(0.0, color="gray", lw=0.8, ls=":")
+        ax.set_title(f"{env}: SB3 learner")
+        ax.set_ylabel("normalised (1 = learner's last)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--params-file", action="append", default=[],
+                    help=f"a params file with backend: sb3 (repeatable; default {', '.join(DEFAULT_PARAMS)})"
+                    )  # fmt: skip
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 (the learner's; the observer policy's + 1)")
+    ap.add_argument("--timeout", type=float, default=3600.0, help="give up on one run after this many seconds")
+    ap.add_argument("--results-dir", default="", help="default docs/results")
+    ap.add_argument("--work-dir", default="out/bench_sb3_learner", help="the runs' logs and checkpoints")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    files = args.params_file or list(DEFAULT_PARAMS)
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
+    try:
+        records = run_all(files, args.seeds, out_dir / "sb3_learner", Path(args.work_dir), args.timeout)
+    except (ValueError, RuntimeError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    print(write_tables(records, out_dir).read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
