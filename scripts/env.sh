@@ -7,6 +7,10 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 # Other hosts only as named unicast peers (opt-in): LFL_PEERS="host1;host2".
 if [ -n "${LFL_PEERS:-}" ]; then export ROS_STATIC_PEERS="$LFL_PEERS"; fi
 export RMW_IMPLEMENTATION="${RMW_IMPLEMENTATION:-rmw_fastrtps_cpp}"
+# A killed reader is dropped after a 5 s participant lease, not 20 s (a profile of your own wins).
+if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
+  export FASTRTPS_DEFAULT_PROFILES_FILE="$LFL_ROOT/lfl_nodes/lfl_nodes/nodes/fastdds_profile.xml"
+fi
 # shellcheck disable=SC1091
 source "$LFL_ROOT/.venv/bin/activate"
 export AMENT_PREFIX_PATH="$LFL_ROOT/.venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import pytest
 
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+from lfl_nodes.nodes.common import apply_network_rule
+
+apply_network_rule()  # localhost discovery and the project's DDS profile, before any participant
 
 ROOT = Path(__file__).resolve().parents[1]
 PROCS = Path(__file__).resolve().parent / "procs"

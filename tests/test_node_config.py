@@ -3,6 +3,7 @@
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -86,6 +87,27 @@ def test_an_inherited_subnet_discovery_range_is_overridden(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env={**env, "LFL_PEERS": "10.0.0.2;10.0.0.3"})  # fmt: skip
     assert "range LOCALHOST 10.0.0.2;10.0.0.3" in r.stdout, r.stdout + r.stderr
+
+
+def test_a_killed_observer_stops_counting_as_a_subscriber_within_the_projects_lease(graph, processes, tmp_path):
+    """A node process loads the project's Fast DDS profile (5 s participant lease) even when it
+    inherits none, so a publisher stops counting a killed reader within seconds (Fast DDS's default
+    lease is 20 s: a publisher started meanwhile would wait on it). The bound is DDS's protocol
+    timer, not a speed."""
+    import rclpy
+
+    from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
+
+    for var in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        processes.env.pop(var, None)
+    observer = processes.start([sys.executable, "-c", "from lfl_nodes.nodes.observer import main; main()",
+                                "--ros-args", "-p", f"output_dir:={tmp_path / 'o'}"], "observer")  # fmt: skip
+    probe = graph.add(rclpy.create_node("probe", context=graph.context))
+    graph.wait_for(lambda: probe.count_subscribers(TRAJECTORY_TOPIC) == 1, 60, "the observer's subscription")
+    observer.kill()
+    killed_at = time.monotonic()
+    graph.wait_for(lambda: probe.count_subscribers(TRAJECTORY_TOPIC) == 0, 60, "the killed reader to expire")
+    assert time.monotonic() - killed_at < 12, "the reader outlived the project's 5 s lease"
 
 
 def test_bag_observer_flags_are_spelt_like_the_parameters_with_their_help():

@@ -30,7 +30,7 @@ from rclpy.executors import SingleThreadedExecutor
 
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
-from lfl_nodes.nodes.common import overrides
+from lfl_nodes.nodes.common import apply_network_rule, overrides
 
 SUBSCRIBER = """
 import rclpy, sys
@@ -201,7 +201,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-pin", action="store_true", help="do not pin each arm's PPO to its own core")
     ap.add_argument("--results-dir", default="")
     args = ap.parse_args(argv)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    apply_network_rule()  # localhost discovery, the project's DDS profile
     placements = core_pairs(args.rounds, not args.no_pin)
     domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
     cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates, torch_threads=1)

@@ -24,7 +24,7 @@ from rclpy.duration import Duration
 from lfl_msgs.msg import TrajectoryChunk
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.trajectory import Trajectory
-from lfl_nodes.nodes.common import TRAJECTORY_QOS
+from lfl_nodes.nodes.common import TRAJECTORY_QOS, apply_network_rule
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
 
 TOPIC = "lfl/bench/transport"
@@ -95,7 +95,7 @@ def main(argv=None) -> int:
         subscriber(args)
         return 0
 
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    apply_network_rule()  # localhost discovery, the project's DDS profile
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"lfl_bench_transport_{os.getpid()}.json"
     expect = json.dumps({"burst": args.chunks, "paced": args.paced, "step": args.steps})
     sub = subprocess.Popen(

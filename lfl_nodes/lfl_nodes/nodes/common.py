@@ -9,6 +9,7 @@ import os
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -113,13 +114,19 @@ def _default_of(f: dataclasses.Field):
 SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
 
 
+FASTDDS_PROFILE = Path(__file__).with_name("fastdds_profile.xml")
+
+
 def apply_network_rule() -> None:
     """Automatic discovery on this host only, forced (an inherited SUBNET would multicast out of the
     machine's interface). Other hosts are reached only as named unicast peers: LFL_PEERS="h1;h2"
-    becomes ROS_STATIC_PEERS."""
+    becomes ROS_STATIC_PEERS. Call before the first rclpy.init: Fast DDS reads the profile once."""
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     if os.environ.get("LFL_PEERS"):
         os.environ["ROS_STATIC_PEERS"] = os.environ["LFL_PEERS"]
+    # A dead reader is dropped after a 5 s lease, not Fast DDS's 20 s; a user's own profile wins.
+    if not (os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE")):
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
 
 
 def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:

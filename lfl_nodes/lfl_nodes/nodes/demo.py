@@ -29,6 +29,7 @@ from lfl_nodes.nodes.common import (
     OBSERVER_PROGRESS_TOPIC,
     PROGRESS_QOS,
     REWARD_MODEL_TOPIC,
+    apply_network_rule,
 )
 from lfl_nodes.nodes.demo_console import LogEcho, plot_curves
 
@@ -177,7 +178,7 @@ def main(argv=None) -> int:
                     help="MuJoCo: ppo (this project's, the paper's settings) or sb3 (Stable-Baselines3's PPO with "
                          "SB3's defaults, one env: learner.backend=sb3)")  # fmt: skip
     args = ap.parse_args(argv)
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    apply_network_rule()  # localhost discovery, the project's DDS profile
     from lfl_nodes.nodes.params import ParamsFileError
 
     try:
