@@ -16,6 +16,8 @@ from lfl_nodes.core.algorithm1 import (
     fit_reward,
 )
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
+from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
 from lfl_nodes.core.shaping import _states_and_successors
 from lfl_nodes.core.trajectory import Trajectory
@@ -65,6 +67,18 @@ def test_evaluating_between_updates_leaves_the_training_run_unchanged():
         evaluated.append(u.after.actor)
     for x, y in zip(plain, evaluated, strict=True):
         assert all(torch.equal(x[k], y[k]) for k in x)
+
+
+def test_evaluating_both_modes_at_once_gives_the_numbers_of_two_evaluations():
+    """evaluate_both steps sampled and mean-action episodes in one vector env; Hopper's episodes end
+    at different steps, so a mode whose episodes are done keeps stepping beside the other."""
+    torch.manual_seed(0)
+    actor = GaussianActor(11, 3, 64).state_dict()
+    norm = RunningMeanStd.of(np.zeros(11), np.ones(11), 1.0)
+    both = evaluate_both(actor, norm, "Hopper-v5", 3, 7)
+    assert both == {"sampled": evaluate(actor, norm, "Hopper-v5", 3, 7),
+                    "mean_action": evaluate(actor, norm, "Hopper-v5", 3, 7, deterministic=True)}  # fmt: skip
+    assert both["sampled"] != both["mean_action"]
 
 
 def test_soft_objective_pays_entropy_and_a_frozen_std_stays_put():

@@ -55,9 +55,12 @@ def test_parallel_envs_leave_no_shared_file_and_no_process():
     assert after == before
 
 
-def test_ppo_is_the_same_with_env_workers_and_deterministic_for_a_seed():
+@pytest.mark.parametrize("threads", [0, 1])
+def test_ppo_is_the_same_with_env_workers_and_deterministic_for_a_seed(threads):
+    """With env workers the minibatch updates run the critic's forward and backward on a second
+    thread (one torch thread each); the weights match the one-process run's bit for bit."""
     cfg = PPOConfig(env_id="Hopper-v5", num_envs=8, num_steps=256, num_minibatches=4, update_epochs=2, num_updates=2,
-                    seed=3)  # fmt: skip
+                    seed=3, torch_threads=threads)  # fmt: skip
     one, two, again = (list(train(replace(cfg, env_workers=w))) for w in (1, 2, 2))
     for x, y, z in zip(one, two, again, strict=True):
         assert x.episode_returns and x.episode_returns == y.episode_returns == z.episode_returns

@@ -26,8 +26,8 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.observer import reward_function, train_from_clone
-from lfl_nodes.core.policy import run_episodes
-from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, evaluate, train
+from lfl_nodes.core.policy import evaluate_both, run_episodes
+from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, train
 from lfl_nodes.core.reward_quality import draw_segments, return_correlation
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig, fit_trex
@@ -159,8 +159,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
         whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
         sampled score alone cannot tell a better mean action from a narrower std."""
-        return {m: evaluate(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs,
-                            m == "mean_action")[0] for m in MODES}  # fmt: skip
+        ev = evaluate_both(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)
+        return {m: ev[m][0] for m in MODES}
 
     t0 = time.perf_counter()
     first, last = snaps[min(cfg.observed)], snaps[max(cfg.observed)]

@@ -93,6 +93,14 @@ def evaluate(
     return float(total.mean()), float(total.std())
 
 
+def evaluate_both(actor_state, norm: RunningMeanStd | None, env_id: str, episodes: int = 10, seed: int = 10_000,
+                  hidden: int = 64, clip_obs: float = 10.0) -> dict[str, tuple[float, float]]:  # fmt: skip
+    """evaluate() on sampled actions and on the mean action, {"sampled": (mean, std), "mean_action":
+    (mean, std)}: the numbers of two evaluate() calls, from one vector env of 2 x episodes."""
+    totals = _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, (False, True), False)[0]
+    return {m: (float(t.mean()), float(t.std())) for m, t in zip(("sampled", "mean_action"), totals, strict=True)}
+
+
 def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes: int = 10, seed: int = 10_000,
                  hidden: int = 64, clip_obs: float = 10.0, deterministic: bool = False, record: bool = False
                  ) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:  # fmt: skip
@@ -100,7 +108,16 @@ def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes
     episode's steps: observations, next_observations, actions (as sampled, before the env's clip,
     as the learner records them), rewards (true), terminated (whether it ended by termination).
     ``norm``: the statistics the policy acts on (None: raw observations)."""
-    envs = make_envs(env_id, episodes, 1)
+    totals, out = _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, (deterministic,), record)
+    return totals[0], out
+
+
+def _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, modes: tuple[bool, ...], record: bool):
+    """The same episodes once per mode (True: the mean action), all modes in one vector env. Each
+    mode's rows get their own forward pass and noise generator, so a mode's returns do not depend
+    on which other modes run beside it."""
+    E = episodes
+    envs = make_envs(env_id, E * len(modes), 1)
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -109,23 +126,27 @@ def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes
     with torch.random.fork_rng(devices=[]):
         actor = GaussianActor(obs_dim, act_dim, hidden)
     actor.load_state_dict(actor_state)
-    gen = torch.Generator().manual_seed(seed)
-    obs, _ = envs.reset(seed=[seed + i for i in range(episodes)])
-    total = np.zeros(episodes)
-    active = np.ones(episodes, bool)
-    steps = [[] for _ in range(episodes)]
+    gens = [torch.Generator().manual_seed(seed) for _ in modes]
+    obs, _ = envs.reset(seed=[seed + i for i in range(E)] * len(modes))
+    total = np.zeros(E * len(modes))
+    active = np.ones(E * len(modes), bool)
+    steps = [[] for _ in range(E)]
     while active.any():
+        parts = []
         with torch.no_grad():
-            x = torch.as_tensor(norm.normalize(obs, clip_obs) if norm is not None else obs, dtype=torch.float32)
-            d = actor.dist(x)
-            a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
-        a = a.numpy()
+            for m, (deterministic, gen) in enumerate(zip(modes, gens, strict=True)):
+                o = obs[m * E : (m + 1) * E]
+                d = actor.dist(torch.as_tensor(norm.normalize(o, clip_obs) if norm is not None else o,
+                                               dtype=torch.float32))  # fmt: skip
+                a = d.mean if deterministic else d.mean + d.stddev * torch.randn(d.mean.shape, generator=gen)
+                parts.append(a.numpy())
+        a = np.concatenate(parts)
         next_obs, r, term, trunc, info = envs.step(np.clip(a, low, high))
         total += r * active
         if record:
             # The vector env resets a finished env at once: the true s' of its last step is in info.
             final = info.get("final_obs", info.get("final_observation"))
-            for i in np.flatnonzero(active):
+            for i in np.flatnonzero(active[:E]):
                 s2 = final[i] if (term[i] or trunc[i]) and final is not None else next_obs[i]
                 steps[i].append((obs[i], s2, a[i], r[i], term[i]))
         active &= ~(term | trunc)
@@ -137,4 +158,4 @@ def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes
         out.append({"observations": o.astype(np.float32), "next_observations": o2.astype(np.float32),
                     "actions": act.astype(np.float32), "rewards": rew.astype(np.float64),
                     "terminated": bool(te[-1])})  # fmt: skip
-    return total, out
+    return [total[m * E : (m + 1) * E] for m in range(len(modes))], out

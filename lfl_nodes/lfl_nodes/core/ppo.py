@@ -20,6 +20,7 @@ from __future__ import annotations
 import copy
 import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -155,14 +156,20 @@ def train(
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     envs = make_envs(cfg.env_id, cfg.num_envs, cfg.env_workers or auto_workers(cfg.num_envs))
+    # One-thread updates (the env workers' runs) do the critic's half on a second thread.
+    one_thread = isinstance(envs, ParallelVectorEnv) and (cfg.torch_threads or 1) == 1
+    pool = ThreadPoolExecutor(1, initializer=torch.set_num_threads, initargs=(1,)) if one_thread and \
+        device.type == "cpu" else None  # fmt: skip
     try:
-        yield from _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm)
+        yield from _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool)
     finally:
         envs.close()
+        if pool is not None:
+            pool.shutdown()
         torch.set_num_threads(threads)
 
 
-def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm) -> Iterator[UpdateResult]:
+def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool) -> Iterator[UpdateResult]:
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
@@ -277,23 +284,33 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm) -> 
         stats = {}
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         params = list(agent.parameters())
+
+        def value_step(obs_mb: torch.Tensor, ret_mb: torch.Tensor) -> torch.Tensor:
+            v_loss = 0.5 * ((agent.value(obs_mb) - ret_mb) ** 2).mean()
+            (cfg.vf_coef * v_loss).backward()  # the critic's gradient of the summed loss, bit for bit
+            return v_loss.detach()
+
         for _ in range(cfg.update_epochs):
             perm = torch.randperm(batch, generator=gen).to(device)
             for start in range(0, batch, mb):
                 idx = perm[start : start + mb]
-                mu = agent.actor.mean(b_obs[idx])
+                obs_mb = b_obs[idx]
+                opt.zero_grad(set_to_none=True)
+                # The actor and the critic share no parameter: on the CPU the critic's forward and
+                # backward run on the second core while this thread does the actor's.
+                critic = pool.submit(value_step, obs_mb, b_ret[idx]) if pool is not None else None
+                mu = agent.actor.mean(obs_mb)
                 logp = gaussian_log_prob(b_act[idx], mu, agent.actor.log_std)
                 log_ratio = logp - b_logp[idx]
                 ratio = log_ratio.exp()
                 a_mb = b_adv[idx]
                 a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
                 pg = torch.max(-a_mb * ratio, -a_mb * ratio.clamp(1 - clip, 1 + clip)).mean()
-                v_loss = 0.5 * ((agent.value(b_obs[idx]) - b_ret[idx]) ** 2).mean()
-                loss = pg + cfg.vf_coef * v_loss
+                loss = pg
                 if cfg.ent_coef:  # state-independent std: the entropy does not depend on the batch
                     loss = loss - cfg.ent_coef * gaussian_entropy(agent.actor.log_std)
-                opt.zero_grad(set_to_none=True)
                 loss.backward()
+                v_loss = critic.result() if critic is not None else value_step(obs_mb, b_ret[idx])
                 nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
                 opt.step()
             with torch.no_grad():

@@ -29,7 +29,8 @@ from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
 from lfl_nodes.core.metrics import MetricsLog
-from lfl_nodes.core.ppo import PPOConfig, evaluate, train
+from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
@@ -288,8 +289,8 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
                 continue
             p, step.evaluation = step.policy, None
             if eval_episodes > 0:  # both modes: a narrower std alone wins sampled returns
-                args = (p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed, cfg.hidden, cfg.clip_obs)
-                step.evaluation = (*evaluate(*args), evaluate(*args, deterministic=True)[0])
+                ev = evaluate_both(p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed, cfg.hidden, cfg.clip_obs)
+                step.evaluation = (*ev["sampled"], ev["mean_action"][0])
             # Torch tensors would travel as shared-memory handles that die with this process
             # (FileNotFoundError in the parent): send numpy and plain values only.
             step.policy = step.after = None

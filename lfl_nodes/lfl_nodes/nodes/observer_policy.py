@@ -34,7 +34,8 @@ from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
-from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate
+from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.ppo import GaussianActor, PPOConfig
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
@@ -327,10 +328,11 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
         every, episodes, seed = evaluation
         actor = {k: torch.as_tensor(v) for k, v in actor.items()}
 
-        def score(a, deterministic=False):
-            return evaluate(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs, deterministic)
+        def score(a) -> tuple[float, float, float]:  # sampled mean and std, mean-action mean
+            ev = evaluate_both(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs)
+            return (*ev["sampled"], ev["mean_action"][0])
 
-        bc = score(actor)[0], score(actor, deterministic=True)[0]
+        bc = score(actor)[::2]
         for u in observer_ppo(cfg, actor, stats, reward_fn):
             if stop.is_set():
                 break
@@ -338,7 +340,7 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
             ev = None
             if k == cfg.num_updates or (every > 0 and k % every == 0):
                 # Both scores: a narrower std alone wins on sampled returns (docs/results/analysis_HalfCheetah-v5.md).
-                ev = (*score(u.after.actor), score(u.after.actor, deterministic=True)[0])
+                ev = score(u.after.actor)
             out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
     except Exception as e:
         out.put(RuntimeError(f"{type(e).__name__}: {e}"))

@@ -31,7 +31,7 @@ from lfl_nodes.core.checkpoint import (
 )
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
-from lfl_nodes.core.policy import evaluate
+from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
@@ -66,20 +66,20 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     stats = header.norm
     cfg = replace(ppo, env_id=env_id, record_env=-1, publish_envs="")
 
-    def score(a, deterministic=False):
-        return evaluate(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs,
-                        deterministic)[0]  # fmt: skip
+    def score(a) -> dict[str, float]:
+        ev = evaluate_both(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs)
+        return {"return": ev["sampled"][0], "mean_action_return": ev["mean_action"][0]}
 
     out.mkdir(parents=True)
     metrics = MetricsLog(out / "curve.csv")
-    curve = [{"update": 0, "return": score(actor), "mean_action_return": score(actor, True)}]  # the clone
+    curve = [{"update": 0, **score(actor)}]  # the clone
     metrics.write(**curve[0])
     progress(f"clone: true return {curve[0]['return']:.1f}, on the mean action {curve[0]['mean_action_return']:.1f}")
     last = actor
     for u in observer_ppo(cfg, actor, stats, SwappableReward(reward, header.version)):
         k, last = u.policy_index + 1, u.after.actor
         if k == cfg.num_updates or (node_cfg.eval_every > 0 and k % node_cfg.eval_every == 0):
-            curve.append({"update": k, "return": score(last), "mean_action_return": score(last, True)})
+            curve.append({"update": k, **score(last)})
             metrics.write(**curve[-1])
             progress(f"update {k}/{cfg.num_updates}: true return {curve[-1]['return']:.1f}, on the mean action "
                      f"{curve[-1]['mean_action_return']:.1f} ({u.steps_per_second:.0f} steps/s)")  # fmt: skip
