@@ -121,7 +121,13 @@ def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
 def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
     params = tmp_path / "sb3_tiny.yaml"
     params.write_text(
-        (CONFIG / "demo_tiny.yaml").read_text().replace("    seed: 0\n", "    backend: sb3\n    seed: 0\n", 1)
+        (CONFIG / "demo_tiny.yaml")
+        .read_text()
+        .replace("    seed: 0\n", "    backend: sb3\n    seed: 0\n", 1)
+        # an absorbing state: the clone_reward control reads the observer's stored trajectories for it
+        .replace(
+            "    neural_policy_model: drift\n", "    neural_policy_model: drift\n    neural_absorbing_quantile: 0.0\n"
+        )
     )
     argv = [sys.executable, "-m", "lfl_nodes.bench.sb3_learner", "--params-file", str(params), "--seeds", "1",
             "--results-dir", str(tmp_path / "results"), "--work-dir", str(tmp_path / "work")]  # fmt: skip
@@ -134,8 +140,13 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
         assert run[k] > 0 and run[f"{k}_mean_action"] > 0, k
     lo, hi = run["learner_first_mean_action"], run["learner_last_mean_action"]
     assert run["normalized_mean_action"] == pytest.approx((run["observer_mean_action"] - lo) / (hi - lo))
+    for arm in ("clone_reward", "zero_reward"):  # the controls, trained from the run's checkpoint
+        c = run["arms"][arm]
+        assert c["sampled"] > 0 and c["normalized_mean_action"] == pytest.approx((c["mean_action"] - lo) / (hi - lo))
+        assert (tmp_path / "work" / "InvertedPendulum-v5" / "seed_0" / arm / "policy.safetensors").is_file()
     assert (tmp_path / "results" / "sb3_learner.png").stat().st_size > 10_000
     # The same experiment again: loaded, not rerun.
     p = processes.start(argv, "bench_again")
     assert processes.wait(p, timeout=120) == 0, processes.log(p)
     assert "loaded from" in processes.log(p) and "running the three nodes" not in processes.log(p)
+    assert "the controls" not in processes.log(p)

@@ -50,8 +50,10 @@ def configs(params_file: str, sets: dict) -> tuple[ObserverPolicyConfig, PPOConf
 
 
 def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPolicyConfig, ppo: PPOConfig,
-                 progress=print) -> list[dict]:  # fmt: skip
-    """Train, score and save; returns the curve (one dict per evaluation)."""
+                 progress=print, reward_fn=None) -> list[dict]:  # fmt: skip
+    """Train, score and save; returns the curve (one dict per evaluation). ``reward_fn(obs, act,
+    next_obs)``: trains on it instead of the checkpoint's reward, from the same clone with the same
+    PPO and evaluation (a control, e.g. core.controls)."""
     out = Path(out)
     if out.exists():
         raise CheckpointError(f"{out}: output directory exists")
@@ -76,7 +78,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     metrics.write(**curve[0])
     progress(f"clone: true return {curve[0]['return']:.1f}, on the mean action {curve[0]['mean_action_return']:.1f}")
     last = actor
-    for u in observer_ppo(cfg, actor, stats, SwappableReward(reward, header.version)):
+    for u in observer_ppo(cfg, actor, stats, SwappableReward(reward_fn or reward, header.version)):
         k, last = u.policy_index + 1, u.after.actor
         if k == cfg.num_updates or (node_cfg.eval_every > 0 and k % node_cfg.eval_every == 0):
             curve.append({"update": k, **score(last)})
@@ -89,6 +91,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     data = encode_tensors({k: v.detach().cpu().numpy() for k, v in last.items()})
     atomic_write(out / "policy.safetensors", data)
     meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
+            "trained_on": "checkpoint" if reward_fn is None else "reward_fn",
             "obs_mean": stats.mean.tolist(), "obs_var": stats.var.tolist(), "obs_count": stats.count,
             "ppo": asdict(cfg), "curve": curve}  # fmt: skip
     atomic_write(out / "policy.json", json.dumps(meta, indent=1).encode())
