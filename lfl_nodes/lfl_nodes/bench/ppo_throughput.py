@@ -176,8 +176,9 @@ env: the vector env's step; policy: the rollout's forward and sampling; reward: 
     }
 
 Two-core bound for our PPO (env stepping at the two-core limit, every other phase at its measured
-cost): {bound:.0f} env steps/s; ours reaches {100 * a / bound:.0f} % of it. The update phase runs on one
-core (one torch thread was faster than two for 2048-row minibatches here).
+cost): {bound:.0f} env steps/s; ours reaches {100 * a / bound:.0f} % of it. The update phase runs the
+actor's forward and backward on one core and the critic's on the other (one torch thread each:
+two intra-op threads were slower on 2048-row minibatches here).
 """
     md = write_results("ppo_throughput", data, body, Path(args.results_dir) if args.results_dir else None)
     print(md.read_text())
