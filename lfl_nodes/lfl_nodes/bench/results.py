@@ -20,8 +20,10 @@ def repo_root() -> Path:
 
 def git_commit() -> str:
     out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo_root())
+    # Committed results (docs/results) do not change the code that writes them: a bench that
+    # resumes rewrites its own per-seed files and must not call its next seed -dirty.
     dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"],
+        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs/results"],
         capture_output=True,
         text=True,
         cwd=repo_root(),
