@@ -51,12 +51,16 @@ class InProcessGraph:
         self.closed = False
 
     def _spin(self):
+        from rclpy._rclpy_pybind11 import InvalidHandle
         from rclpy.executors import ExternalShutdownException
 
         try:
             self.executor.spin()
         except ExternalShutdownException:
             pass
+        except InvalidHandle:  # a node destroyed while close() stops the executor: only then
+            if not self.closed:
+                raise
 
     def add(self, node):
         self.nodes.append(node)

@@ -76,9 +76,9 @@ def test_evaluating_both_modes_at_once_gives_the_numbers_of_two_evaluations():
     actor = GaussianActor(11, 3, 64).state_dict()
     norm = RunningMeanStd.of(np.zeros(11), np.ones(11), 1.0)
     both = evaluate_both(actor, norm, "Hopper-v5", 3, 7)
-    assert both == {"sampled": evaluate(actor, norm, "Hopper-v5", 3, 7),
-                    "mean_action": evaluate(actor, norm, "Hopper-v5", 3, 7, deterministic=True)}  # fmt: skip
-    assert both["sampled"] != both["mean_action"]
+    assert (both.sampled, both.sampled_std) == evaluate(actor, norm, "Hopper-v5", 3, 7)
+    assert both.mean_action == evaluate(actor, norm, "Hopper-v5", 3, 7, deterministic=True)[0]
+    assert both.sampled != both.mean_action
 
 
 def test_soft_objective_pays_entropy_and_a_frozen_std_stays_put():

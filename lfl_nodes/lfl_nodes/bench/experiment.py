@@ -159,8 +159,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
         whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
         sampled score alone cannot tell a better mean action from a narrower std."""
-        ev = evaluate_both(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)
-        return {m: ev[m][0] for m in MODES}
+        s = evaluate_both(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)
+        return {"sampled": s.sampled, "mean_action": s.mean_action}
 
     t0 = time.perf_counter()
     first, last = snaps[min(cfg.observed)], snaps[max(cfg.observed)]

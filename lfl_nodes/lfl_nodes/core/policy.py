@@ -93,12 +93,23 @@ def evaluate(
     return float(total.mean()), float(total.std())
 
 
+@dataclass(frozen=True)
+class Scores:
+    """A policy's true return on the fixed evaluation episodes, in both modes (plain floats: it
+    crosses processes)."""
+
+    sampled: float  # mean over the episodes, on sampled actions
+    sampled_std: float
+    mean_action: float  # mean over the same episodes, acting on the mean action
+
+
 def evaluate_both(actor_state, norm: RunningMeanStd | None, env_id: str, episodes: int = 10, seed: int = 10_000,
-                  hidden: int = 64, clip_obs: float = 10.0) -> dict[str, tuple[float, float]]:  # fmt: skip
-    """evaluate() on sampled actions and on the mean action, {"sampled": (mean, std), "mean_action":
-    (mean, std)}: the numbers of two evaluate() calls, from one vector env of 2 x episodes."""
-    totals = _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, (False, True), False)[0]
-    return {m: (float(t.mean()), float(t.std())) for m, t in zip(("sampled", "mean_action"), totals, strict=True)}
+                  hidden: int = 64, clip_obs: float = 10.0) -> Scores:  # fmt: skip
+    """evaluate() on sampled actions and on the mean action: the numbers of two evaluate() calls,
+    from one vector env of 2 x episodes."""
+    totals, _ = _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, (False, True), False)
+    sampled, mean_action = totals
+    return Scores(float(sampled.mean()), float(sampled.std()), float(mean_action.mean()))
 
 
 def run_episodes(actor_state, norm: RunningMeanStd | None, env_id: str, episodes: int = 10, seed: int = 10_000,

@@ -145,8 +145,8 @@ class PPOBackend:
         """Fixed-seed evaluation episodes (sampled and mean action), or without them the true returns
         of the training episodes this policy finished (evaluation only; no mean-action score)."""
         if step.evaluation is not None:
-            mean, std, mean_action = step.evaluation
-            return step.trajectories, (mean, std, self.eval_episodes, mean_action), step.env_steps
+            s = step.evaluation
+            return step.trajectories, (s.sampled, s.sampled_std, self.eval_episodes, s.mean_action), step.env_steps
         r = np.asarray(step.episode_returns)
         score = (float(r.mean()), float(r.std()), len(r), math.nan) if len(r) else (math.nan, 0.0, 0, math.nan)
         return step.trajectories, score, step.env_steps
@@ -289,8 +289,8 @@ def ppo_worker(cfg: PPOConfig, publish_from: int, eval_episodes: int, eval_seed:
                 continue
             p, step.evaluation = step.policy, None
             if eval_episodes > 0:  # both modes: a narrower std alone wins sampled returns
-                ev = evaluate_both(p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed, cfg.hidden, cfg.clip_obs)
-                step.evaluation = (*ev["sampled"], ev["mean_action"][0])
+                step.evaluation = evaluate_both(p.actor, p.norm, cfg.env_id, eval_episodes, eval_seed, cfg.hidden,
+                                                cfg.clip_obs)  # fmt: skip
             # Torch tensors would travel as shared-memory handles that die with this process
             # (FileNotFoundError in the parent): send numpy and plain values only.
             step.policy = step.after = None

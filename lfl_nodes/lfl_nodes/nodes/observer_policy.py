@@ -34,7 +34,7 @@ from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
-from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.policy import Scores, evaluate_both
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import (
@@ -57,12 +57,11 @@ class ObserverPolicyConfig:
     eval_episodes: int = 10  # MuJoCo: episodes per evaluation (seeds eval_seed, eval_seed + 1, ...)
     eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
     metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and scores to DIR/observer_policy.csv ("" = off)
+    exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
     def __post_init__(self):
         if self.eval_every < 0 or self.eval_episodes < 1 or self.wait_for_progress_subscribers < 0:
             raise ValueError("eval_every and wait_for_progress_subscribers must be >= 0, eval_episodes >= 1")
-
-    exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
 
 class GridPolicy:
@@ -164,11 +163,10 @@ class PPOPolicy:
             return "no cloned policy to start from"
         node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
         stats = header.norm
-        evaluation = (node.cfg.eval_every, node.cfg.eval_episodes, node.cfg.eval_seed)
         cfg = replace(self.ppo_cfg, env_id=node.cfg.env_id)
         ctx = multiprocessing.get_context("spawn")
         self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
-        args = (cfg, policy, stats, model, evaluation, self.updates, self.models, self.stop)
+        args = (cfg, policy, stats, model, node.cfg, self.updates, self.models, self.stop)
         self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
         self.proc.start()
         node.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
@@ -196,17 +194,18 @@ class PPOPolicy:
     def _on_update(self, u: ObserverUpdate) -> None:
         n, node, ev = self.ppo_cfg.num_updates, self.node, u.evaluation
         node.metrics.write(update=u.index, env_steps=u.env_steps, reward_model=u.version,
-                           steps_per_second=u.steps_per_second, return_mean=ev[0] if ev else math.nan,
-                           mean_action_return=ev[2] if ev else math.nan, loss=u.losses, seconds=u.timings)  # fmt: skip
+                           steps_per_second=u.steps_per_second, return_mean=ev.sampled if ev else math.nan,
+                           mean_action_return=ev.mean_action if ev else math.nan, loss=u.losses,
+                           seconds=u.timings)  # fmt: skip
         if ev is None:
             node.get_logger().info(f"observer update {u.index}/{n}: {u.steps_per_second:.0f} steps/s")
             return
-        mean, std, mean_action = ev
-        node.publish_progress(self.run_id, u.version, self.num_policies, u.index, u.env_steps, (mean, std),
-                              node.cfg.eval_episodes, u.bc[0], mean_action, u.bc[1])  # fmt: skip
-        node.get_logger().info(f"observer update {u.index}/{n}: true return {mean:.1f} +- {std:.1f}, on the mean "
-                               f"action {mean_action:.1f} (BC {u.bc[0]:.1f}, mean action {u.bc[1]:.1f}); "
-                               f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
+        node.publish_progress(self.run_id, u.version, self.num_policies, u.index, u.env_steps,
+                              (ev.sampled, ev.sampled_std), node.cfg.eval_episodes, u.bc.sampled, ev.mean_action,
+                              u.bc.mean_action)  # fmt: skip
+        node.get_logger().info(f"observer update {u.index}/{n}: true return {ev.sampled:.1f} +- {ev.sampled_std:.1f}, "
+                               f"on the mean action {ev.mean_action:.1f} (BC {u.bc.sampled:.1f}, mean action "
+                               f"{u.bc.mean_action:.1f}); {u.steps_per_second:.0f} steps/s")  # fmt: skip
 
     def close(self) -> None:
         if self.proc is not None:
@@ -294,10 +293,10 @@ class ObserverUpdate:
     env_steps: int
     steps_per_second: float
     version: int  # the reward model it trained on
-    bc: tuple[float, float]  # the cloned policy's true return: sampled, mean action
+    bc: Scores  # the cloned policy's
     losses: dict[str, float]
     timings: dict[str, float]
-    evaluation: tuple[float, float, float] | None = None  # true return mean, std; mean-action return
+    evaluation: Scores | None = None  # this update's policy, when evaluated
 
 
 @dataclass
@@ -305,10 +304,11 @@ class Switched:
     version: int  # the child now trains on this reward model
 
 
-def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, models, stop) -> None:
+def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg: ObserverPolicyConfig, out, models, stop
+                        ) -> None:  # fmt: skip
     """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
     WorkerModel. Sends an ObserverUpdate per
-    update (evaluated every ``evaluation[0]`` and after the last), Switched; None at the end."""
+    update (scored every ``node_cfg.eval_every`` and after the last), Switched; None at the end."""
 
     def load(m: WorkerModel):
         return m.reward(), m.version
@@ -325,14 +325,13 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, evaluation, out, mo
                 pass
             return reward(obs, act, next_obs)
 
-        every, episodes, seed = evaluation
-        actor = {k: torch.as_tensor(v) for k, v in actor.items()}
+        every, actor = node_cfg.eval_every, {k: torch.as_tensor(v) for k, v in actor.items()}
 
-        def score(a) -> tuple[float, float, float]:  # sampled mean and std, mean-action mean
-            ev = evaluate_both(a, stats, cfg.env_id, episodes, seed, cfg.hidden, cfg.clip_obs)
-            return (*ev["sampled"], ev["mean_action"][0])
+        def score(a) -> Scores:
+            return evaluate_both(a, stats, cfg.env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden,
+                                 cfg.clip_obs)  # fmt: skip
 
-        bc = score(actor)[::2]
+        bc = score(actor)
         for u in observer_ppo(cfg, actor, stats, reward_fn):
             if stop.is_set():
                 break

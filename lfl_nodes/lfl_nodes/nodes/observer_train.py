@@ -69,8 +69,8 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     cfg = replace(ppo, env_id=env_id, record_env=-1, publish_envs="")
 
     def score(a) -> dict[str, float]:
-        ev = evaluate_both(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs)
-        return {"return": ev["sampled"][0], "mean_action_return": ev["mean_action"][0]}
+        s = evaluate_both(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs)
+        return {"return": s.sampled, "mean_action_return": s.mean_action}
 
     out.mkdir(parents=True)
     metrics = MetricsLog(out / "curve.csv")

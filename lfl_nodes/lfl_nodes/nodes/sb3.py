@@ -31,6 +31,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.on_policy_algorithm import OnPolicyAlgorithm
 
+from lfl_nodes.core.policy import Scores
 from lfl_nodes.core.ppo import UpdateResult
 from lfl_nodes.nodes.learner import UpdateProgress
 from lfl_nodes.nodes.publish import TrajectoryPublisher, steps_to_trajectory
@@ -136,7 +137,7 @@ class _WorkerCallback(LfLCallback):
         step.evaluation = None
         if self.eval_episodes > 0:  # both modes, as the project's learner
             args = (self.model, self.env_id, self.eval_episodes, self.eval_seed)
-            step.evaluation = (*sb3_score(*args), sb3_score(*args, deterministic=True)[0])
+            step.evaluation = Scores(*sb3_score(*args), sb3_score(*args, deterministic=True)[0])
         self.out.put(step)
 
 
