@@ -147,6 +147,42 @@ def test_observer_policy_swaps_in_a_newer_model_while_training(graph, capfd):
     assert "switched to reward model v2" in err and "observer update 1/4" in err
 
 
+def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_checkpoint(graph, tmp_path):
+    """The offline path (observer_train on a checkpoint file, no DDS) and the node path (the
+    RewardModel over DDS, PPO in the node's child) train the same policy: same clone scores, same
+    scores at every evaluation, both modes, for the same settings and seed."""
+    from lfl_msgs.msg import RewardModel
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.checkpoint import save_checkpoint
+    from lfl_nodes.core.ppo import PPOConfig, train
+    from lfl_nodes.core.reward_fitting import fit_reward_model
+    from lfl_nodes.nodes.common import LATCHED_QOS, REWARD_MODEL_TOPIC, overrides
+    from lfl_nodes.nodes.conversions import reward_model_to_msg
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+    from lfl_nodes.nodes.observer_train import configs, train_policy
+
+    small = {"num_envs": 2, "num_steps": 64, "num_minibatches": 2}
+    trajs = [u.trajectory for u in train(PPOConfig(env_id=ENV, num_updates=2, seed=0, **small))]
+    tiny = Algorithm1Config(policy_steps=10, reward_init_steps=10, consistency_steps=10)
+    header, weights, policy_bytes = fit_reward_model(trajs, "run", ENV, neural=tiny)
+    header.version = 1
+    ckpt = save_checkpoint(tmp_path / "ckpt", header, weights, policy_bytes)
+    settings = {"env_id": ENV, **small, "num_updates": 4, "eval_every": 2, "eval_episodes": 2, "seed": 5}
+
+    offline = train_policy(ckpt, tmp_path / "offline", *configs("", settings), progress=lambda m: None)
+    node = graph.add(ObserverPolicyNode(context=graph.context,
+                                        parameter_overrides=overrides(**settings, exit_when_done=True)))  # fmt: skip
+    pub_node = graph.add(__import__("rclpy").create_node("model_pub3", context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    pub.publish(reward_model_to_msg(header, weights, policy_bytes))
+    graph.wait_for(lambda: node.done, 120, "training done")
+    live = [(p.update_index, p.return_mean, p.mean_action_return_mean) for p in node.history]
+    assert live == [(c["update"], c["return"], c["mean_action_return"]) for c in offline[1:]]
+    bc = {(p.bc_return_mean, p.bc_mean_action_return_mean) for p in node.history}
+    assert bc == {(offline[0]["return"], offline[0]["mean_action_return"])}  # the clone, scored once
+
+
 def test_learner_refuses_a_schedule_shorter_than_its_run(graph):
     import pytest
 

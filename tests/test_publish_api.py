@@ -44,6 +44,7 @@ def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
     import rclpy
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
     from stable_baselines3.common.vec_env import VecNormalize
 
     from lfl_nodes.nodes.sb3 import LfLCallback
@@ -63,5 +64,22 @@ def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
     # Raw observations, and s' is the next row's s except where an episode ended (the terminal s').
     assert np.allclose(t.next_observations[:-1][~ends[:-1]], t.observations[1:][~ends[:-1]], atol=1e-5)
     assert ends.any() and np.abs(t.observations).max() < 10 and t.terminated.any()
+    # SB3's own record of its last rollout (policy 2); its training pass flattened these env-major
+    buf = {k: getattr(model.rollout_buffer, k).reshape(2, 200, -1) for k in ("actions", "observations")}
+    starts = model.rollout_buffer.episode_starts  # (steps, envs): step t starts an episode if t - 1 ended one
+    last = [obs.buffer.complete[(2, e)] for e in (0, 1)]
+    for e in (0, 1):
+        assert np.array_equal(last[e].actions, buf["actions"][e])  # the sampled actions, before the env's clip
+        assert np.array_equal(starts[1:, e].astype(bool), (last[e].terminated | last[e].truncated)[:-1])
+    # SB3 keeps each observation normalised with the statistics of its step (VecNormalize adds every
+    # new observation first); ours are raw, with the statistics the rollout started from.
+    rms = RunningMeanStd(shape=(4,))
+    rms.mean, rms.var, rms.count = last[0].obs_mean.copy(), last[0].obs_var.copy(), last[0].obs_count
+    for t in range(200):
+        raw = np.stack([last[0].observations[t], last[1].observations[t]])
+        if t:
+            rms.update(raw)
+        want = np.clip((raw - rms.mean) / np.sqrt(rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
+        assert np.allclose(want, buf["observations"][:, t], atol=1e-5), t
     with pytest.raises(TypeError, match="on-policy"):
         SAC("MlpPolicy", gym.make(ENV), seed=0, device="cpu").learn(10, callback=LfLCallback(pub))
