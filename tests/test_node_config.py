@@ -27,6 +27,16 @@ def test_help_lists_every_parameter_with_its_fields_comment():
     assert r.returncode == 0 and "publish_envs (string, '')" in r.stdout and "num_envs (integer, 32)" in r.stdout
 
 
+@pytest.mark.parametrize("main, param", [("replay_main", "bag (string, '')"), ("record_main", "flush_period")])
+def test_the_bag_nodes_help_lists_their_parameters_even_when_one_is_required(main, param):
+    """bag_replay's ``bag`` is required; --help still lists every parameter instead of the refusal."""
+    code = f"from lfl_nodes.nodes.bag_tools import {main}; {main}()"
+    r = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "LFL_SHUTDOWN_GRACE_S": "5"})  # fmt: skip
+    assert r.returncode == 0 and "error" not in r.stderr, r.stderr
+    assert "parameters (--ros-args" in r.stdout and param in r.stdout, r.stdout
+
+
 @pytest.mark.parametrize(
     "node, params, problem",
     [

@@ -30,6 +30,7 @@ from lfl_nodes.nodes.common import (
     TRAJECTORY_QOS,
     TRAJECTORY_TOPIC,
     declare_config,
+    help_requested,
     spin_node,
 )
 
@@ -167,6 +168,9 @@ class BagReplay(Node):
     def __init__(self, **node_kwargs):
         super().__init__("bag_replay", **node_kwargs)
         self.cfg = declare_config(self, ReplayConfig)
+        self.done = help_requested()  # --help: the parameters are declared, nothing to open
+        if self.done:
+            return
         if not self.cfg.bag:
             raise ValueError("parameter 'bag' is required")
         topics = [t.strip() for t in self.cfg.topics.split(",") if t.strip()] or list(LFL_TOPICS)

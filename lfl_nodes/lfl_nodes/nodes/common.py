@@ -129,6 +129,14 @@ def apply_network_rule() -> None:
         os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(FASTDDS_PROFILE)
 
 
+def help_requested(argv: list[str] | None = None) -> bool:
+    """Whether the command line asks for --help (before any --ros-args): a node then only declares
+    its parameters, so that a missing required one does not hide the help."""
+    argv = list(argv if argv is not None else sys.argv)
+    user_args = argv[1 : argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
+    return "--help" in user_args or "-h" in user_args
+
+
 def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
     For a node's own process (its main): it arms an exit watchdog for the rest of the process.
@@ -137,8 +145,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     # A node that does not stop can be asked where it is: SIGUSR1 dumps every thread's stack to stderr.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(args if args is not None else sys.argv)
-    user_args = argv[1 : argv.index("--ros-args")] if "--ros-args" in argv else argv[1:]
-    want_help = "--help" in user_args or "-h" in user_args
+    want_help = help_requested(argv)
     rclpy.init(args=argv)
     node = None
     code = 0
