@@ -28,13 +28,15 @@ def test_help_lists_every_parameter_with_its_fields_comment():
 
 
 @pytest.mark.parametrize("main, param", [("replay_main", "bag (string, '')"), ("record_main", "flush_period")])
-def test_the_bag_nodes_help_lists_their_parameters_even_when_one_is_required(main, param):
-    """bag_replay's ``bag`` is required; --help still lists every parameter instead of the refusal."""
+def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, param, tmp_path):
+    """bag_replay's ``bag`` is required; --help still lists every parameter instead of the refusal,
+    and bag_record's --help creates no bag (its default output, out/bag, is left alone)."""
     code = f"from lfl_nodes.nodes.bag_tools import {main}; {main}()"
     r = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True, timeout=60,
-                       env={**os.environ, "LFL_SHUTDOWN_GRACE_S": "5"})  # fmt: skip
+                       cwd=tmp_path, env={**os.environ, "LFL_SHUTDOWN_GRACE_S": "5"})  # fmt: skip
     assert r.returncode == 0 and "error" not in r.stderr, r.stderr
     assert "parameters (--ros-args" in r.stdout and param in r.stdout, r.stdout
+    assert not list(tmp_path.iterdir())
 
 
 @pytest.mark.parametrize(

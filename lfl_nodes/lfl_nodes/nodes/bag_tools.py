@@ -72,7 +72,9 @@ class BagRecorder(Node):
         self.failed = ""  # the writer's error, once it failed
         self.done, self.exit_code = False, 0  # read by spin_node
         self._lock = threading.Lock()
-        self._closed = False
+        self._closed = self.done = help_requested()  # --help: the parameters only, no bag created
+        if self.done:
+            return
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         opened: queue.SimpleQueue = queue.SimpleQueue()
         # A daemon: a process that never calls close() exits instead of waiting on the queue.
