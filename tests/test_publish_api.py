@@ -39,6 +39,43 @@ def test_any_python_learner_publishes_its_policies_with_the_api(graph, tmp_path)
     assert pub.published_chunks == sent
 
 
+def test_the_api_sends_the_learner_nodes_chunks_for_the_same_steps(graph):
+    """The project's learner node publishes through TrajectoryPublisher: the same steps given to
+    the API by hand (the same run id and chunk size) give the same messages, field for field (the
+    API once sent the normalisation statistics rounded to float32)."""
+    import rclpy
+
+    from lfl_msgs.msg import TrajectoryChunk
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.common import TRAJECTORY_QOS, TRAJECTORY_TOPIC
+    from lfl_nodes.nodes.conversions import chunk_to_trajectory
+    from lfl_nodes.nodes.learner import LearnerNode
+
+    got = []
+    sub_node = graph.add(rclpy.create_node("chunk_sink", context=graph.context))
+    sub_node.create_subscription(TrajectoryChunk, TRAJECTORY_TOPIC, got.append, TRAJECTORY_QOS)
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        env_id=ENV, num_envs=2, num_steps=150, num_minibatches=2, num_updates=2, chunk_steps=64)))  # fmt: skip
+    graph.wait_for(lambda: learner.done, 240, "learner")
+    graph.wait_for(lambda: len(got) == 6, 30, "2 policies x 3 chunks")
+    by_policy, stats = {}, {}
+    for m in got:
+        by_policy.setdefault(m.policy_index, []).append(chunk_to_trajectory(m))
+        stats[m.policy_index] = (np.asarray(m.obs_mean), np.asarray(m.obs_var), m.obs_count)  # as sent (float64)
+    again = []
+    pub = TrajectoryPublisher(learner, got[0].run_id, chunk_steps=64)
+    pub.pub.publish = again.append  # what the API would send, kept instead
+    for k, pieces in sorted(by_policy.items()):
+        t = Trajectory.concatenate(pieces)
+        pub.publish(k, t.observations, t.next_observations, t.actions, t.terminated, t.truncated, t.env_index,
+                    *stats[k], block=False)  # fmt: skip
+    fields = [f for f in TrajectoryChunk.get_fields_and_field_types() if f != "header"]
+    assert len(again) == len(got)
+    for a, b in zip(again, got, strict=True):
+        for f in fields:
+            assert np.array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f))), f
+
+
 def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
     import gymnasium as gym
     import rclpy

@@ -39,10 +39,12 @@ def steps_to_trajectory(policy_index: int, observations, next_observations, acti
                         ) -> Trajectory:  # fmt: skip
     """A learner's arrays (T rows each; actions may be flat for one dimension) as a Trajectory."""
     f32 = lambda x: np.asarray(x if x is not None else [], np.float32)  # noqa: E731
+    f64 = lambda x: np.asarray(x if x is not None else [], np.float64)  # noqa: E731
     acts = f32(actions)
+    # The statistics stay float64, as the chunk carries them and as the learner node sends its own.
     return Trajectory(f32(observations), f32(next_observations), acts[:, None] if acts.ndim == 1 else acts,
                       np.asarray(terminated, bool), np.asarray(truncated, bool), int(policy_index), int(env_index),
-                      obs_mean=f32(obs_mean), obs_var=f32(obs_var), obs_count=float(obs_count))  # fmt: skip
+                      obs_mean=f64(obs_mean), obs_var=f64(obs_var), obs_count=float(obs_count))  # fmt: skip
 
 
 class TrajectoryPublisher:
