@@ -30,7 +30,7 @@ import torch
 from lfl_nodes.bench.results import markdown_table, repo_root, stamp, write_results
 from lfl_nodes.bench.table3 import iqm
 from lfl_nodes.core.buffer import TrajectoryBuffer
-from lfl_nodes.core.checkpoint import decode_tensors, load_checkpoint
+from lfl_nodes.core.checkpoint import atomic_write, decode_tensors, load_checkpoint
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.observer import reward_function
@@ -113,10 +113,7 @@ def control_arms(run_dir: Path, params_file: str, seed: int, result: dict) -> di
 
 
 def _save(path: Path, record: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(path)
+    atomic_write(path, json.dumps(record, indent=2).encode())
 
 
 def run_all(params_files: list[str], seeds: int, seed_dir: Path, work: Path, timeout_s: float) -> list[dict]:
