@@ -1,9 +1,6 @@
 """A Stable-Baselines3 callback that lets an lfl observer watch an SB3 learner:
 
-    from lfl_nodes.core.ppo import UpdateResult
-from lfl_nodes.core.trajectory import Trajectory
-from lfl_nodes.nodes.learner import UpdateProgress
-from lfl_nodes.nodes.publish import TrajectoryPublisher
+    from lfl_nodes.nodes.publish import TrajectoryPublisher
     from lfl_nodes.nodes.sb3 import LfLCallback
 
     model = PPO("MlpPolicy", env)
