@@ -15,6 +15,8 @@ setup(
         ("share/" + package_name + "/config", glob("config/*.yaml")),
     ],
     install_requires=["setuptools"],
+    # SB3 only for nodes/sb3.py (LfLCallback, the learner's backend: sb3); scripts/setup installs it.
+    extras_require={"sb3": ["stable-baselines3>=2.3"]},
     zip_safe=True,
     maintainer="lfl",
     maintainer_email="lfl@example.com",

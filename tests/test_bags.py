@@ -622,3 +622,29 @@ def test_a_learner_killed_mid_publish_loses_only_what_was_never_acknowledged(gra
     assert processes.wait(again, 60) == 0, processes.log(again)
     graph.wait_for(lambda: obs.buffer.rejected["foreign_run"] == 16, 10, "the new run's 16 chunks refused")
     assert obs.buffer.run_id == run and obs.buffer.complete_policies() == [0] and obs.fitted_on == ()
+
+
+def test_a_continuous_learners_arrays_and_float64_statistics_round_trip_bit_identical(tmp_path):
+    """The chunks carry a learner's normalisation statistics as float64: an import must not round
+    them (it once read them as float32)."""
+    from lfl_nodes.nodes.bag_convert import export_bag, import_arrays
+
+    rng = np.random.default_rng(0)
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(2):
+        s = rng.standard_normal((70, 3)).astype(np.float32)
+        ends = np.zeros(70, bool)
+        ends[-1] = True
+        np.savez(src / f"p{k:06d}_e002.npz", observations=s, next_observations=np.roll(s, -1, 0),
+                 actions=rng.standard_normal((70, 2)).astype(np.float32), terminated=ends, truncated=np.zeros(70, bool),
+                 policy_index=np.int64(k), env_index=np.int64(2), obs_mean=rng.standard_normal(3) / 3,
+                 obs_var=rng.random(3) + 1 / 3, obs_count=np.float64(1234.5), num_states=np.int64(0),
+                 num_actions=np.int64(0))  # fmt: skip
+    import_arrays(src, tmp_path / "bag", "mine", chunk_steps=32)
+    out = export_bag(tmp_path / "bag", tmp_path / "back")
+    assert [f.name for f in out] == sorted(f.name for f in src.glob("*.npz"))
+    for f in out:
+        with np.load(src / f.name) as x, np.load(f) as y:
+            assert sorted(x.files) == sorted(y.files)
+            assert all(x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes() for k in x.files), f.name

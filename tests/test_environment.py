@@ -3,6 +3,7 @@
 import os
 import re
 import subprocess
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -67,6 +68,16 @@ def test_core_never_imports_rclpy():
     assert files
     for f in files:
         assert not imports.search(f.read_text()), f
+
+
+def test_stable_baselines3_is_needed_only_to_observe_an_sb3_learner():
+    """SB3 is the optional extra lfl_nodes[sb3]: the nodes, the core and the publishing API run
+    without importing it (nodes/sb3.py alone does)."""
+    mods = ["learner", "observer", "observer_policy", "observer_status", "publish", "bag_tools", "observer_train"]
+    code = "; ".join(f"import lfl_nodes.nodes.{m}" for m in mods)
+    code += "; import lfl_nodes.core.recovered_reward, sys; print('stable_baselines3' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stdout + out.stderr
 
 
 def test_ruff_clean():

@@ -120,3 +120,51 @@ def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
         assert np.allclose(want, buf["observations"][:, t], atol=1e-5), t
     with pytest.raises(TypeError, match="on-policy"):
         SAC("MlpPolicy", gym.make(ENV), seed=0, device="cpu").learn(10, callback=LfLCallback(pub))
+
+
+def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph, tmp_path):
+    """A2C, no VecNormalize: every published row is what SB3 handed its callbacks at that step,
+    exactly, and s' at an episode end is SB3's ``terminal_observation`` (not the reset one)."""
+    import rclpy
+    from stable_baselines3 import A2C
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from lfl_nodes.nodes.sb3 import LfLCallback
+
+    class Record(BaseCallback):
+        def _init_callback(self) -> None:
+            self.rows = []
+
+        def _on_step(self) -> bool:
+            loc = self.locals
+            ends = [
+                info.get("terminal_observation") if d else None
+                for d, info in zip(loc["dones"], loc["infos"], strict=True)
+            ]
+            truncated = [bool(info.get("TimeLimit.truncated", False)) for info in loc["infos"]]
+            self.rows.append((loc["obs_tensor"].cpu().numpy().copy(), loc["new_obs"].copy(), loc["actions"].copy(),
+                              loc["dones"].copy(), ends, truncated))  # fmt: skip
+            return True
+
+    obs = observer(graph, tmp_path)
+    pub = TrajectoryPublisher(graph.add(rclpy.create_node("a2c_learner", context=graph.context)))
+    assert pub.wait_for_subscribers(1, timeout_s=20)
+    record = Record()
+    model = A2C("MlpPolicy", make_vec_env(ENV, n_envs=2, seed=1), n_steps=100, seed=1, device="cpu")
+    model.learn(total_timesteps=3 * 2 * 100, callback=CallbackList([LfLCallback(pub), record]))
+    graph.wait_for(lambda: len(obs.buffer.complete) == 6, 30, "3 policies x 2 envs")
+    n_ends = 0
+    for k in range(3):
+        rows = record.rows[100 * k : 100 * (k + 1)]
+        for e in (0, 1):
+            t = obs.buffer.complete[(k, e)]
+            assert t.policy_index == k and t.env_index == e and t.num_steps == 100
+            for i, (o, new, a, done, ends, trunc) in enumerate(rows):
+                assert np.array_equal(t.observations[i], o[e].astype(np.float32))
+                assert np.array_equal(t.actions[i], a[e].astype(np.float32))
+                want_next = ends[e] if done[e] else new[e]
+                assert np.array_equal(t.next_observations[i], np.asarray(want_next, np.float32)), (k, e, i)
+                assert (t.terminated[i], t.truncated[i]) == (bool(done[e]) and not trunc[e], bool(done[e]) and trunc[e])
+                n_ends += bool(done[e])
+    assert n_ends >= 6  # InvertedPendulum falls often under an untrained policy: the ends were exercised

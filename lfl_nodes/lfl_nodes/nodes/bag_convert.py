@@ -6,7 +6,7 @@ Schema of ``p<policy>_e<env>.npz`` (what bag_export writes and bag_import reads)
   actions                          float32 (T, act_dim)  as sampled by the policy (before clipping)
   terminated, truncated            bool (T,)             episode ends (terminal vs time limit)
   policy_index, env_index          int64 ()              the update that produced the steps; its env
-  obs_mean, obs_var                float32 (obs_dim,) or (0,)  the learner's normalisation, if any
+  obs_mean, obs_var                float64 (obs_dim,) or (0,)  the learner's normalisation, if any
   obs_count                        float64 ()
   num_states, num_actions          int64 ()              0 for continuous spaces
 The round trip (export, import, export) is bit-identical.
@@ -66,8 +66,8 @@ def load_npz(path: Path) -> Trajectory:
             t = Trajectory(z["observations"].astype(np.float32), z["next_observations"].astype(np.float32),
                            z["actions"].astype(np.float32), z["terminated"].astype(bool), z["truncated"].astype(bool),
                            int(z["policy_index"]), int(get("env_index", 0)), int(get("num_states", 0)),
-                           int(get("num_actions", 0)), get("obs_mean", np.zeros(0, np.float32)).astype(np.float32),
-                           get("obs_var", np.zeros(0, np.float32)).astype(np.float32),
+                           int(get("num_actions", 0)), get("obs_mean", np.zeros(0)).astype(np.float64),
+                           get("obs_var", np.zeros(0)).astype(np.float64),
                            float(get("obs_count", 0.0)))  # fmt: skip
         return t.validate()
     except (OSError, ValueError, TrajectoryError) as e:
