@@ -5,10 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
+from lfl_nodes.bench.gridworld_experiments import table2_run
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, counts, estimate_dynamics, fit_reward
 from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
-from lfl_nodes.core.gridworld_experiments import table2_run
 from lfl_nodes.core.gridworld_learners import DEFAULT_K, LEARNERS, GridLearnerConfig, run_learner
 from lfl_nodes.core.trajectory import Trajectory
 

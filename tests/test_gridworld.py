@@ -5,8 +5,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from lfl_nodes.bench.gridworld_experiments import table1
 from lfl_nodes.core.gridworld import cell, make_gridworld, sample_trajectory
-from lfl_nodes.core.gridworld_experiments import table1
 from lfl_nodes.core.inversion import r_bar, shaping_design, state_only_reward
 from lfl_nodes.core.soft_mdp import (
     soft_policy_evaluation,

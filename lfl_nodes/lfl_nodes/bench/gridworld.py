@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from lfl_nodes.bench.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
-from lfl_nodes.core.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
 from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig, run_learner
 from lfl_nodes.core.soft_mdp import log_policy
 

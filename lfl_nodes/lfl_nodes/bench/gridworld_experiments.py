@@ -1,5 +1,5 @@
 """The paper's grid-world experiments as functions: Table 1 (exact inversion) and one run of
-Table 2 (Algorithm 1 from trajectories). Used by scripts/bench_gridworld, the tests and the nodes."""
+Table 2 (Algorithm 1 from trajectories). Used by scripts/bench_gridworld and the tests."""
 
 from __future__ import annotations
 
