@@ -115,7 +115,7 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None, ppo_cpu: int | 
         publish(step)
         stamps.append(time.perf_counter())
         if ppo_cpu is not None:
-            pin(node.proc.pid, ppo_cpu)  # again: catches threads the child started since
+            pin(node.backend.proc.pid, ppo_cpu)  # again: catches threads the child started since
         if on_publish is not None:
             on_publish()
 
@@ -127,8 +127,8 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None, ppo_cpu: int | 
         pinned = ppo_cpu is None
         while not node.done:
             ex.spin_once(timeout_sec=0.05)
-            if not pinned and node.proc.pid is not None:
-                pin(node.proc.pid, ppo_cpu)
+            if not pinned and node.backend.proc.pid is not None:
+                pin(node.backend.proc.pid, ppo_cpu)
                 pinned = True
 
     th = threading.Thread(target=spin, daemon=True)
