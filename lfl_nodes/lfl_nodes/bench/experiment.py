@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -310,24 +310,11 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
     Algorithm 1 (neural_*) and T-REX (trex_*), the observer_policy section's PPO. ``seed`` shifts the learner's, the
     observer's and Algorithm 1's seeds by the same amount from the file's. ``overrides``:
     {"section.key": value}, applied as if written in the file."""
-    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.bench.params import read_sections
     from lfl_nodes.nodes.learner import LearnerNodeConfig  # nodes import rclpy: only when asked
-    from lfl_nodes.nodes.observer import ObserverNodeConfig
-    from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
-    from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
+    from lfl_nodes.nodes.params import ParamsFileError, build_config
 
-    names = lambda *classes, prefix="": {prefix + f.name for c in classes for f in fields(c)}  # noqa: E731
-    known = {"learner": names(PPOConfig, LearnerNodeConfig),
-             "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_")
-                          | names(TrexConfig, prefix="trex_"),
-             "observer_policy": names(PPOConfig, ObserverPolicyConfig)}  # fmt: skip
-    sections = {node: params_section(path, node, keys) for node, keys in known.items()}
-    for key, value in (overrides or {}).items():
-        node, _, name = key.partition(".")
-        if node not in known or name not in known[node]:
-            raise ParamsFileError(path, f"override {key!r}: no such parameter")
-        sections[node][name] = value
-
+    sections = read_sections(path, overrides)
     build = build_config
     learner, node = build(PPOConfig, sections["learner"]), build(LearnerNodeConfig, sections["learner"])
     observer = build(PPOConfig, sections["observer_policy"])

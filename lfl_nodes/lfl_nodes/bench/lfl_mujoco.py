@@ -25,18 +25,9 @@ from lfl_nodes.bench.experiment import (
     experiment_from_params,
     run_experiment,
 )
+from lfl_nodes.bench.params import parse_sets
 from lfl_nodes.bench.results import repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
-from lfl_nodes.nodes import params
-
-
-def parse_sets(items: list[str]) -> dict:
-    """["observer.neural_state_head=128", ...] -> {"observer.neural_state_head": 128}."""
-    try:
-        nested = params.parse_sets(items, ("learner", "observer", "observer_policy"))
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from None
-    return {f"{node}.{k}": v for node, kv in nested.items() for k, v in kv.items()}
 
 
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
@@ -86,12 +77,14 @@ def main(argv=None) -> int:
                          "are always scored)")  # fmt: skip
     ap.add_argument("--oracle", action="store_true",
                     help="also Algorithm 1 + an observer on the learner's real policies (a reference)")  # fmt: skip
-    ap.add_argument("--results-dir", default="")
+    ap.add_argument(
+        "--results-dir", default="", help="where table3.{md,json,png} and the seeds go (default docs/results)"
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    overrides = parse_sets(args.set)
     arms = tuple(a.strip() for a in args.arms.split(",") if a.strip())
     try:
+        overrides = parse_sets(args.set)
         cfgs = [experiment_from_params(args.params_file, s, overrides, args.oracle, arms) for s in range(args.seeds)]
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
