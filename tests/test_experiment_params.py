@@ -1,6 +1,7 @@
 """One experiment definition: the benches and the demo read the params files the nodes run with."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -78,3 +79,76 @@ def test_demo_refuses_a_bad_set_or_params_file_before_starting_anything(tmp_path
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
     run = demo.experiment(CONFIG / "demo_halfcheetah.yaml", demo.parse_sets(["observer_policy.num_updates=4"]))
     assert run["observed"] == list(range(30, 41)) and run["observer_updates"] == 4
+
+
+def _args(bench, *argv):
+    return bench.parser().parse_args(list(argv))
+
+
+def test_each_bench_runs_the_experiment_of_its_default_params_file_and_flags_override():
+    """The defaults give the numbers the committed results were measured with; a flag or --set changes
+    only what it names."""
+    from lfl_nodes.bench import bags, observer_memory, ppo_throughput, ros_overhead, transport
+    from lfl_nodes.core.ppo import PPOConfig
+
+    side_by_side = PPOConfig(env_id="HalfCheetah-v5", num_envs=8, num_minibatches=8, num_updates=8, torch_threads=1)
+    assert ros_overhead.learner_config(_args(ros_overhead)) == side_by_side
+    assert ros_overhead.learner_config(_args(ros_overhead, "--updates", "3", "--env", "Hopper-v5")) == replace(
+        side_by_side, num_updates=3, env_id="Hopper-v5"
+    )
+    cfg, node = bags.settings(_args(bags, "--set", "learner.chunk_steps=512"))
+    assert cfg == side_by_side and node.chunk_steps == 512
+    assert bags.settings(_args(bags, "--learner-updates", "2"))[0].num_updates == 2
+    paper = PPOConfig(env_id="HalfCheetah-v5", num_envs=32, num_updates=3, record_env=-1)
+    assert ppo_throughput.ppo_config(_args(ppo_throughput)) == paper  # decay over its 3 updates, as SB3's
+    assert ppo_throughput.ppo_config(_args(ppo_throughput, "--num-envs", "4", "--set", "learner.num_steps=64")) == (
+        replace(paper, num_envs=4, num_steps=64)
+    )
+    size, window = observer_memory.settings(_args(observer_memory))
+    assert (size.env_id, size.steps, size.obs, size.act, window) == ("HalfCheetah-v5", 2048, 17, 6, 11)
+    assert observer_memory.settings(_args(observer_memory, "--window", "3"))[1] == 3
+    reacher = str(CONFIG / "mujoco_reacher.yaml")
+    assert transport.settings(_args(transport)) == ("HalfCheetah-v5", 2048, 17, 6)
+    reacher_chunks = transport.settings(_args(transport, "--params-file", reacher, "--set", "learner.chunk_steps=100"))
+    assert reacher_chunks == ("Reacher-v5", 100, 10, 2)
+    with pytest.raises(SystemExit, match="num_envz"):
+        ros_overhead.learner_config(_args(ros_overhead, "--set", "learner.num_envz=2"))
+
+
+def test_the_gridworld_bench_reads_each_learners_params_file(tmp_path):
+    from lfl_nodes.bench import gridworld
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig
+
+    learners, observer, files = gridworld.settings(_args(gridworld))
+    assert learners == {n: GridLearnerConfig(learner=n) for n in LEARNERS} and observer == TabularAlgorithm1Config()
+    assert files["svi"] == "lfl_nodes/config/gridworld_svi.yaml"
+    one = _args(gridworld, "--params-file", str(CONFIG / "gridworld_svi.yaml"), "--trajectory-length", "300",
+                "--set", "learner.seed=4")  # fmt: skip
+    learners, _, _ = gridworld.settings(one)  # one file for every learner, each keeps its own name
+    assert [c.learner for c in learners.values()] == list(LEARNERS)
+    assert {(c.trajectory_length, c.seed) for c in learners.values()} == {(300, 4)}
+    for name in LEARNERS:  # Table 2 has one observer: files that disagree are refused
+        text = (CONFIG / f"gridworld_{name}.yaml").read_text()
+        (tmp_path / f"gridworld_{name}.yaml").write_text(text.replace("alpha_m: 0.7", "alpha_m: 0.5")
+                                                         if name == "random" else text)  # fmt: skip
+    with pytest.raises(SystemExit, match="observer"):
+        gridworld.settings(_args(gridworld, "--params-file", str(tmp_path / "gridworld_{learner}.yaml")))
+    with pytest.raises(SystemExit, match="not a grid-world file"):
+        gridworld.settings(_args(gridworld, "--params-file", str(CONFIG / "mujoco_hopper.yaml")))
+
+
+def test_every_bench_flag_has_help_and_a_field_flag_the_fields():
+    import ast
+
+    from lfl_nodes.bench import observer_memory
+    from lfl_nodes.core.config_help import field_help
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+
+    bench = Path(__file__).resolve().parents[1] / "lfl_nodes" / "lfl_nodes" / "bench"
+    calls = [(f.name, c.lineno, any(k.arg == "help" for k in c.keywords)) for f in sorted(bench.glob("*.py"))
+             for c in ast.walk(ast.parse(f.read_text()))
+             if isinstance(c, ast.Call) and getattr(c.func, "attr", "") == "add_argument"]  # fmt: skip
+    assert len(calls) > 40
+    assert all(has_help for *_, has_help in calls), [c for c in calls if not c[2]]
+    assert field_help(ObserverNodeConfig)["window"] in " ".join(observer_memory.parser().format_help().split())

@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", type=int, default=0, help="seeds 0..N-1 (default: the file's)")
     ap.add_argument("--only", default="", help="comma-separated variants to run (default all)")
     ap.add_argument("--table-only", action="store_true", help="rebuild the table from what is saved")
-    ap.add_argument("--results-dir", default="")
+    ap.add_argument("--results-dir", default="", help="where the table and the saved seeds go (default docs/results)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     spec = load_ablations(args.ablations)

@@ -78,8 +78,8 @@ def main(argv=None) -> int:
                     help="the learner and Algorithm 1 settings (the nodes' params file)")  # fmt: skip
     ap.add_argument("--policies", default="6,11,21", help="observed policies per fit (K + 1)")
     ap.add_argument("--envs", default="1,4,16,32", help="learner envs per policy (x 2,048 pairs each)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--results-dir", default="")
+    ap.add_argument("--seed", type=int, default=0, help="the learner's seed; every seed of the file shifts with it")
+    ap.add_argument("--results-dir", default="", help="where alg1_scaling.{md,json} go (default docs/results)")
     args = ap.parse_args(argv)
     policies = [int(x) for x in args.policies.split(",")]
     envs = [int(x) for x in args.envs.split(",")]

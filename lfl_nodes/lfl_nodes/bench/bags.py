@@ -1,13 +1,14 @@
-"""Bag throughput: TrajectoryChunk (2048 HalfCheetah steps) written to and read from MCAP with
+"""Bag throughput: TrajectoryChunks (by default of 2048 HalfCheetah steps) written to and read from MCAP with
 rosbags, and what recording costs a learner -> docs/results/bags.{md,json}.
 
-What recording costs: two learner nodes (HalfCheetah-v5, 8 envs, one torch thread each, own ROS
+What recording costs: two learner nodes (the params file's learner; by default
+lfl_nodes/config/bench_halfcheetah_8envs.yaml: HalfCheetah-v5, 8 envs, one torch thread; own ROS
 domains) run at the same time; one publishes to a plain subscriber process, the other to a
 ``bag_record`` process writing every lfl topic to an MCAP bag (read back afterwards: nothing may
 be missing). Run one after the other, the arms of earlier versions of this bench differed by
 +-20 % from minute to minute on this VM whatever they did, far more than the 3 % in question;
 run side by side, both see the same machine, and the ratio of their rates cancels the drift.
-Which learner starts first alternates between rounds. Each rate is 16,384 env steps over the
+Which learner starts first alternates between rounds. Each rate is an update's env steps over the
 median update time inside the window where both ran. Each learner's PPO process is pinned to its
 own core and the cores swap every round, as in bench_ros_overhead (``--no-pin`` turns it off).
 """
@@ -21,11 +22,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from rclpy.serialization import serialize_message
 
+from lfl_nodes.bench.params import add_params_args, env_dims, read_args, section_config, shown
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.bench.ros_overhead import (
     SUBSCRIBER,
@@ -41,14 +44,16 @@ from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
 from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
+from lfl_nodes.nodes.learner import LearnerNodeConfig
 
 
-def _chunk_bytes(seed: int) -> bytes:
+def _chunk_bytes(seed: int, steps: int, obs: int, act: int) -> bytes:
+    """One serialised TrajectoryChunk of ``steps`` random steps."""
     rng = np.random.default_rng(seed)
     f32 = lambda *shape: rng.standard_normal(shape).astype(np.float32)  # noqa: E731
-    t = Trajectory(f32(2048, 17), f32(2048, 17), f32(2048, 6), np.zeros(2048, bool), np.zeros(2048, bool),
-                   obs_mean=np.zeros(17), obs_var=np.ones(17), obs_count=1.0)  # fmt: skip
-    return serialize_message(trajectory_to_chunks(t, "bench")[0])
+    t = Trajectory(f32(steps, obs), f32(steps, obs), f32(steps, act), np.zeros(steps, bool), np.zeros(steps, bool),
+                   obs_mean=np.zeros(obs), obs_var=np.ones(obs), obs_count=1.0)  # fmt: skip
+    return serialize_message(trajectory_to_chunks(t, "bench", steps)[0])
 
 
 def _machine_idle_seconds() -> float:
@@ -101,22 +106,36 @@ def _paired_round(cfg: PPOConfig, domains: tuple[int, int], bag: Path, recorded_
     return out
 
 
-def main(argv=None) -> int:
+def settings(args: argparse.Namespace) -> tuple[PPOConfig, LearnerNodeConfig]:
+    """The learners' PPO (the params file's learner section, then --learner-updates) and the learner
+    node's settings (chunk_steps: the size of the chunks written)."""
+    sections = read_args(args, ("learner",))
+    flags = {"num_updates": args.learner_updates} if args.learner_updates is not None else {}
+    return section_config(sections, "learner", PPOConfig, **flags), section_config(sections, "learner",
+                                                                                   LearnerNodeConfig)  # fmt: skip
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--chunks", type=int, default=2000)
-    ap.add_argument("--learner-updates", type=int, default=8, help="PPO updates per learner and round")
-    ap.add_argument("--rounds", type=int, default=6)
+    add_params_args(ap, "bench_halfcheetah_8envs.yaml")
+    ap.add_argument("--chunks", type=int, default=2000, help="chunks written to and read from the bag")
+    ap.add_argument("--learner-updates", type=int, default=None,
+                    help="PPO updates per learner and round (default: the params file's num_updates)")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=6, help="side-by-side rounds; the median ratio is kept")
     ap.add_argument("--no-pin", action="store_true", help="do not pin each learner's PPO to its own core")
-    ap.add_argument("--results-dir", default="")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    cfg, node = settings(args)
+    obs_dim, act_dim = env_dims(cfg.env_id)
     placements = [dict(zip(("plain", "recorded"), c, strict=True)) if c else None
                   for c in core_pairs(args.rounds, not args.no_pin)]  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="lfl_bench_bags_"))
     try:
         # The learner first: the 660 MB of the throughput test would still be written back to
         # disk while it ran.
-        cfg = PPOConfig(env_id="HalfCheetah-v5", num_envs=8, num_minibatches=8, num_updates=args.learner_updates,
-                        torch_threads=1)  # fmt: skip
         domain = int(os.environ.get("ROS_DOMAIN_ID", "213"))
         rounds = []
         for r in range(args.rounds):
@@ -130,7 +149,7 @@ def main(argv=None) -> int:
         recorded = np.array([x["recorded"]["rate"] for x in rounds])
         ratio = float(np.median(recorded / plain))
 
-        raw = _chunk_bytes(0)
+        raw = _chunk_bytes(0, node.chunk_steps, obs_dim, act_dim)
         mb = len(raw) / 1e6
         t0 = time.perf_counter()
         with BagWriter(tmp / "bag") as w:
@@ -150,8 +169,8 @@ def main(argv=None) -> int:
         "pinned_cores": placements,
         "write_mb_per_s": args.chunks * mb / write_s,
         "read_mb_per_s": args.chunks * mb / read_s,
-        "steps_per_s_write": args.chunks * 2048 / write_s,
-        "steps_per_s_read": args.chunks * 2048 / read_s,
+        "steps_per_s_write": args.chunks * node.chunk_steps / write_s,
+        "steps_per_s_read": args.chunks * node.chunk_steps / read_s,
         "learner_ratio_with_recording": ratio,
         "learner_ratio_rounds": (recorded / plain).tolist(),
         "learner_ratio_of_means": float(recorded.mean() / plain.mean()),
@@ -161,9 +180,12 @@ def main(argv=None) -> int:
         "subscriber_cpu_share": float(np.median([x["plain"]["cpu_share"] for x in rounds])),
         "machine_idle_share": float(np.median([x["recorded"]["machine_idle"] for x in rounds])),
         "learner_update_seconds": [{n: x[n]["update_seconds"] for n in x} for x in rounds],
-        "learner_updates": args.learner_updates,
+        "learner_updates": cfg.num_updates,
         "chunk_mb": mb,
         "chunks": args.chunks,
+        "chunk_steps": node.chunk_steps,
+        "params_file": shown(args.params_file),
+        "learner_ppo": asdict(cfg),
     }
     table = markdown_table(["what", "MB/s", "env steps/s"], [
         ["write (MCAP, rosbags)", data["write_mb_per_s"], data["steps_per_s_write"]],
@@ -177,20 +199,22 @@ def main(argv=None) -> int:
           100 * x["recorded"]["cpu_share"]] for r, x in enumerate(rounds)],
     )  # fmt: skip
     placement = placement_text(placements)
-    body = f"""# Bags: TrajectoryChunk throughput ({args.chunks} chunks of 2048 HalfCheetah steps, {mb:.3f} MB each)
+    head = f"{args.chunks} chunks of {node.chunk_steps} {cfg.env_id} steps, {mb:.3f} MB each"
+    body = f"""# Bags: TrajectoryChunk throughput ({head})
 
 {table}
 
 ## What recording costs the learner
 
-Two learner nodes side by side (HalfCheetah-v5, 8 envs x 2048 steps, one torch thread each,
-{args.learner_updates} updates, the first one warm-up), one publishing to a plain subscriber process, the other to a
-`bag_record` process; {placement}; env steps/s = 16,384 / the median update time while both ran:
+Two learner nodes side by side ({cfg.env_id}, {cfg.num_envs} envs x {cfg.num_steps} steps, torch threads
+{cfg.torch_threads or "default"} each: the learner of `{Path(args.params_file).name}`; {cfg.num_updates} updates, the
+first one warm-up), one publishing to a plain subscriber process, the other to a `bag_record` process; {placement};
+env steps/s = {cfg.num_envs * cfg.num_steps:,} / the median update time while both ran:
 
 {table_rounds}
 
 Ratio recorded / plain, median over {args.rounds} rounds: **{ratio:.3f}** (target >= 0.97); ratio of the means
-{data["learner_ratio_of_means"]:.3f}. Every recorded bag was read back: all {args.learner_updates} trajectories present.
+{data["learner_ratio_of_means"]:.3f}. Every recorded bag was read back: all {cfg.num_updates} trajectories present.
 CPU between the first and the last update (median over rounds): `bag_record`
 {100 * data["recorder_cpu_share"]:.2f} % of one core, the plain subscriber
 {100 * data["subscriber_cpu_share"]:.2f} %; the machine ({os.cpu_count()} cores) was

@@ -1,4 +1,9 @@
-"""Grid-world Tables 1 and 2 (paper sec. 6.1) -> docs/results/gridworld.{md,json,png}."""
+"""Grid-world Tables 1 and 2 (paper sec. 6.1) -> docs/results/gridworld.{md,json,png}.
+
+Each learner's settings and the observer's are those of its params file, the one the nodes run with
+(lfl_nodes/config/gridworld_<learner>.yaml); Table 2 compares the four at one trajectory length and
+under one observer, so their files must agree on both. ``--seeds`` N runs seeds s..s+N-1 from the
+file's seed s."""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ import numpy as np
 from tqdm import tqdm
 
 from lfl_nodes.bench.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
+from lfl_nodes.bench.params import add_params_args, flag_help, parse_sets, read_sections, section_config, shown
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
@@ -65,37 +71,70 @@ def _plot(table2: dict, ceiling: float, optimal: float, path: Path) -> None:
     plt.close(fig)
 
 
+def settings(args: argparse.Namespace) -> tuple[dict[str, GridLearnerConfig], TabularAlgorithm1Config, dict]:
+    """({learner: its settings}, the observer's, {learner: its params file}) from the files
+    ``args.params_file`` names ({learner} replaced), with --set and --trajectory-length applied."""
+    learners, observers, files = {}, {}, {}
+    flags = {} if args.trajectory_length is None else {"trajectory_length": args.trajectory_length}
+    try:
+        sets = parse_sets(args.set)
+        for name in LEARNERS:
+            path = args.params_file.replace("{learner}", name)
+            sections = read_sections(path, sets, ("learner", "observer"))
+            if sections["learner"].get("env_id") != "gridworld":
+                raise ValueError(f"{path}: not a grid-world file (learner env_id {sections['learner'].get('env_id')})")
+            cfg = section_config(sections, "learner", GridLearnerConfig, **flags)
+            if "{learner}" in args.params_file and cfg.learner != name:
+                raise ValueError(f"{path}: its learner is {cfg.learner}, not {name}")
+            learners[name] = dataclasses.replace(cfg, learner=name)  # one file for all: each its own learner
+            observers[name] = section_config(sections, "observer", TabularAlgorithm1Config)
+            files[name] = shown(path)
+    except ValueError as e:  # ParamsFileError is one
+        raise SystemExit(f"error: {e}") from None
+    for what, values in (("observer", observers), ("trajectory_length", {n: c.trajectory_length
+                                                                          for n, c in learners.items()})):  # fmt: skip
+        if len({repr(v) for v in values.values()}) > 1:
+            raise SystemExit(f"error: the learners' files differ in their {what} settings: {values}")
+    return learners, observers[LEARNERS[0]], files
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_params_args(ap, "gridworld_{learner}.yaml", "; {learner} stands for each of " + ", ".join(LEARNERS))
+    ap.add_argument("--seeds", type=int, default=20, help="seeds per learner, from the file's seed on")
+    ap.add_argument("--trajectory-length", type=int, default=None,
+                    help=flag_help(GridLearnerConfig, "trajectory_length", "the params files'"))  # fmt: skip
+    return ap
+
+
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--trajectory-length", type=int, default=1000)
-    ap.add_argument("--results-dir", default="")
-    args = ap.parse_args(argv)
+    args = parser().parse_args(argv)
+    learners, obs_cfg, files = settings(args)
+    args.trajectory_length = learners["spi"].trajectory_length  # one for all (settings checks)
+    at = lambda name, seed, **kw: dataclasses.replace(learners[name], seed=learners[name].seed + seed, **kw)  # noqa: E731
     t0 = time.perf_counter()
     world = make_gridworld()
     t1 = table1(world)
-    obs_cfg = TabularAlgorithm1Config()
     ceiling = grid_ceiling(world, obs_cfg.alpha_m)
 
     table2, runs = {}, []
     for name in LEARNERS:
         rows = []
         for seed in tqdm(range(args.seeds), desc=f"table 2: {name}", leave=False):
-            lcfg = GridLearnerConfig(learner=name, seed=seed, trajectory_length=args.trajectory_length)
-            rows.append(table2_run(lcfg, obs_cfg, world))
+            rows.append(table2_run(at(name, seed), obs_cfg, world))
         runs += [dataclasses.asdict(r) for r in rows]
         L = np.array([r.learner_last for r in rows])
         table2[name] = {"k": rows[0].k, **_summary(rows), "learner_above_ceiling_in": int((L > ceiling).sum())}
     svi = {}
     for label, kw in tqdm(SVI_VARIANTS, desc="svi settings", leave=False):
-        cfgs = [GridLearnerConfig(learner="svi", seed=seed, **kw) for seed in range(args.seeds)]
+        cfgs = [at("svi", seed, **kw) for seed in range(args.seeds)]
         rows = [table2_run(c, obs_cfg, world) for c in cfgs]
         svi[label] = {"settings": kw, **_summary(rows)}
     # Q-learning's policies stand still after a few updates; pi_{k+1} = pi_k means (Theorem 2, KL = 0)
     # r = alpha_m ln pi_last up to shaping. Score that exact inversion (true policy, no sampling).
     exact, settled = [], []
     for seed in tqdm(range(args.seeds), desc="qlearning, exact stationary inversion", leave=False):
-        pols = [s.policy for s in run_learner(world, GridLearnerConfig(learner="qlearning", seed=seed))]
+        pols = [s.policy for s in run_learner(world, at("qlearning", seed))]
         scores = np.array([grid_score(world, p) for p in pols])
         # the first policy from which every later one scores within 0.05 of the last
         settled.append(int(np.flatnonzero(np.abs(scores - scores[-1]) >= 0.05).max(initial=-1) + 1))
@@ -109,15 +148,15 @@ def main(argv=None) -> int:
     for am in (world.alpha, obs_cfg.alpha_m):
         ref = grid_ceiling(world, am)  # what a perfect inversion reaches at this alpha_m
         for length in tqdm(TRAJECTORY_LENGTHS, desc=f"spi, trajectory length, alpha_m {am}", leave=False):
-            o = np.array([table2_run(GridLearnerConfig(learner="spi", seed=seed, trajectory_length=length),
-                                     dataclasses.replace(obs_cfg, alpha_m=am), world).observer
+            cold = dataclasses.replace(obs_cfg, alpha_m=am)
+            o = np.array([table2_run(at("spi", seed, trajectory_length=length), cold, world).observer
                           for seed in range(min(10, args.seeds))])  # fmt: skip
             lengths[f"{am}/{length}"] = {"alpha_m": am, "trajectory_length": length, "perfect_inversion": ref,
                                          "observer_mean": float(o.mean()), "observer_min": float(o.min()),
                                          "mean_abs_gap": float(np.abs(o - ref).mean()), "runs": len(o)}  # fmt: skip
     # Q-learning: does more data per policy help the observer? (10x, first 5 seeds)
-    more = [(table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world),
-             table2_run(GridLearnerConfig(learner="qlearning", seed=seed), obs_cfg, world, 10 * args.trajectory_length))
+    more = [(table2_run(at("qlearning", seed), obs_cfg, world),
+             table2_run(at("qlearning", seed), obs_cfg, world, 10 * args.trajectory_length))
             for seed in tqdm(range(min(5, args.seeds)), desc="qlearning, 10x data", leave=False)]  # fmt: skip
     q_more = {"seeds": len(more), "trajectory_length": 10 * args.trajectory_length,
               "learner_mean": float(np.mean([a.learner_last for a, _ in more])),
@@ -275,7 +314,9 @@ learners end where this observer no longer beats them.
             "qlearning_more_data": q_more, "qlearning_exact_stationary_inversion": q_exact, "svi_settings": svi,
             "trajectory_length": lengths,
             "settings": {"seeds": args.seeds, "trajectory_length": args.trajectory_length,
-                         "observer": dataclasses.asdict(obs_cfg)}, "runs": runs}  # fmt: skip
+                         "observer": dataclasses.asdict(obs_cfg), "params_files": files,
+                         "learners": {n: dataclasses.asdict(c) for n, c in learners.items()}},
+            "runs": runs}  # fmt: skip
     md = write_results("gridworld", data, body, out_dir)
     print(md.read_text())
     return 0

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config, shown
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.core.vector_env import auto_workers, available_cores, make_sync_envs
@@ -88,18 +89,32 @@ def env_limit(env_id: str, num_envs: int, cores: int, steps: int) -> float:
     return num_envs * steps / max(seconds)
 
 
-def main(argv=None) -> int:
+def ppo_config(args: argparse.Namespace) -> PPOConfig:
+    """The PPO both implementations run: the params file's learner section, --env and --num-envs, for
+    --updates updates with the learning rate decaying over them (as SB3's does over its learn())."""
+    flags = {k: v for k, v in (("env_id", args.env), ("num_envs", args.num_envs)) if v is not None}
+    return section_config(read_args(args, ("learner",)), "learner", PPOConfig, num_updates=args.updates,
+                          anneal_updates=0, record_env=-1, **flags)  # fmt: skip
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--env", default="HalfCheetah-v5")
-    ap.add_argument("--updates", type=int, default=3, help="PPO updates per implementation per round")
+    add_params_args(ap, "mujoco_halfcheetah.yaml")
+    ap.add_argument("--env", default=None, help=flag_help(PPOConfig, "env_id"))
+    ap.add_argument("--updates", type=int, default=3,
+                    help="PPO updates per implementation per round (the file's num_updates is a run's)")  # fmt: skip
     ap.add_argument(
         "--rounds", type=int, default=3, help="alternating rounds (ours, sync ours, SB3); the median is kept"
     )
-    ap.add_argument("--num-envs", type=int, default=32)
+    ap.add_argument("--num-envs", type=int, default=None, help=flag_help(PPOConfig, "num_envs"))
     ap.add_argument("--limit-steps", type=int, default=2048, help="steps per env for the bare env-stepping limits")
-    ap.add_argument("--results-dir", default="")
-    args = ap.parse_args(argv)
-    cfg = PPOConfig(env_id=args.env, num_envs=args.num_envs, num_updates=args.updates, record_env=-1)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    cfg = ppo_config(args)
+    args.env = cfg.env_id
     threads = torch.get_num_threads()
     steps_per_update = cfg.num_envs * cfg.num_steps
     print(f"{args.rounds} rounds of {args.updates} updates of {cfg.num_envs} x {cfg.num_steps} steps on {args.env}",
@@ -134,7 +149,7 @@ def main(argv=None) -> int:
     data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": b, "ratio": ratio, "rounds": rounds,
             "breakdown": breakdown, "env_limit_1core": lim1, "env_limit_2core": lim2, "two_core_bound": bound,
             "ours_vs_bound": a / bound, "hyperparameters": hp, "torch_threads_default": threads,
-            "updates_per_round": args.updates}  # fmt: skip
+            "updates_per_round": args.updates, "params_file": shown(args.params_file)}  # fmt: skip
     import stable_baselines3
 
     total = sum(breakdown.values())
@@ -144,9 +159,10 @@ def main(argv=None) -> int:
     workers = cfg.env_workers or auto_workers(cfg.num_envs)
     body = f"""# PPO throughput: ours vs Stable-Baselines3 {stable_baselines3.__version__}
 
-Same env ({args.env}), same hyperparameters (the paper's: {cfg.num_envs} envs x {cfg.num_steps} steps,
-{cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches, 64-64 tanh, observation normalisation), same
-machine, same run, {args.updates} updates each per round, rounds alternating. Env steps per second of the
+Same env ({args.env}), same hyperparameters (`{Path(args.params_file).name}`'s learner: {cfg.num_envs} envs
+x {cfg.num_steps} steps, {cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches,
+{cfg.hidden}-{cfg.hidden} tanh, observation normalisation), same machine, same run, {args.updates} updates
+each per round, rounds alternating. Env steps per second of the
 training loop, rollouts and updates included (SB3: `learn()`; ours: the updates' rollout and update seconds),
 construction of envs and worker processes excluded in both. Ours steps the envs in {workers} worker processes
 (`PPOConfig.env_workers`); "one core's envs" is ours with one in-process SyncVectorEnv (`env_workers=1`).

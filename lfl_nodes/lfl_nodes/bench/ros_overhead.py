@@ -1,11 +1,12 @@
 """What publishing costs the learner: core PPO alone vs the learner node publishing every policy's
 trajectory (TrajectoryChunk) and LearnerProgress to a subscriber in another process
--> docs/results/ros_overhead.{md,json}.
+-> docs/results/ros_overhead.{md,json}. Both run the params file's learner (by default
+lfl_nodes/config/bench_halfcheetah_8envs.yaml: HalfCheetah-v5, 8 envs, one torch thread).
 
 The two arms run side by side (one torch thread each, each PPO in its own process), so both see the
 same machine: run one after the other, arms drifted by +-20 % from minute to minute on this VM,
 far more than the 3 % in question (bench_bags measured that). Which arm starts first alternates.
-Each rate is 16,384 env steps over the median update time inside the window where both ran.
+Each rate is an update's env steps over the median update time inside the window where both ran.
 Unpinned, two side-by-side runs disagreed by 20 % (0.935 and 1.129): something lasting a whole run
 favoured one arm. So each arm's PPO process is pinned to its own core, and the cores swap every
 round (``--no-pin`` turns this off).
@@ -21,6 +22,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,7 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
+from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config, shown
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.nodes.common import apply_network_rule, overrides
@@ -105,9 +108,8 @@ def node_stamps(cfg: PPOConfig, domain_id: int, on_publish=None, ppo_cpu: int | 
 
     ctx = Context()
     rclpy.init(context=ctx, domain_id=domain_id)
-    params = {f: getattr(cfg, f) for f in ("num_envs", "num_steps", "num_updates", "num_minibatches", "seed",
-                                           "torch_threads")}  # fmt: skip
-    node = LearnerNode(context=ctx, parameter_overrides=overrides(env_id=cfg.env_id, exit_when_done=True, **params))
+    # every PPO field: the node arm runs exactly the core arm's PPO
+    node = LearnerNode(context=ctx, parameter_overrides=overrides(exit_when_done=True, **asdict(cfg)))
     stamps = []
     publish = node._publish
 
@@ -193,18 +195,29 @@ def paired_round(cfg: PPOConfig, domain: int, core_first: bool, subscriber_pid: 
     return out
 
 
-def main(argv=None) -> int:
+def learner_config(args: argparse.Namespace) -> PPOConfig:
+    """Both arms' PPO: the params file's learner section, then --env and --updates."""
+    flags = {k: v for k, v in (("env_id", args.env), ("num_updates", args.updates)) if v is not None}
+    return section_config(read_args(args, ("learner",)), "learner", PPOConfig, **flags)
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--env", default="HalfCheetah-v5")
-    ap.add_argument("--updates", type=int, default=8, help="PPO updates per arm and round")
-    ap.add_argument("--rounds", type=int, default=6)
+    add_params_args(ap, "bench_halfcheetah_8envs.yaml")
+    ap.add_argument("--env", default=None, help=flag_help(PPOConfig, "env_id"))
+    ap.add_argument("--updates", type=int, default=None, help="PPO updates per arm and round (default: the params "
+                                                              "file's num_updates)")  # fmt: skip
+    ap.add_argument("--rounds", type=int, default=6, help="side-by-side rounds; the median ratio is kept")
     ap.add_argument("--no-pin", action="store_true", help="do not pin each arm's PPO to its own core")
-    ap.add_argument("--results-dir", default="")
-    args = ap.parse_args(argv)
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     apply_network_rule()  # localhost discovery, the project's DDS profile
     placements = core_pairs(args.rounds, not args.no_pin)
     domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
-    cfg = PPOConfig(env_id=args.env, num_envs=8, num_minibatches=8, num_updates=args.updates, torch_threads=1)
+    cfg = learner_config(args)
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE, text=True,
                            env={**os.environ, "ROS_DOMAIN_ID": str(domain)})  # fmt: skip
     assert sub.stdout.readline().strip() == "READY"
@@ -230,9 +243,10 @@ def main(argv=None) -> int:
     sub_cpu = float(np.median([x["ros"]["subscriber_cpu_share"] for x in rounds]))
     data = {"core_steps_per_s": float(core.mean()), "with_ros_steps_per_s": float(ros.mean()), "ratio": ratio,
             "ratio_rounds": (ros / core).tolist(), "ratio_of_means": float(ros.mean() / core.mean()),
-            "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": args.env,
-            "updates_per_arm": args.updates, "rounds": args.rounds, "node_process_cpu_share": node_cpu,
-            "subscriber_cpu_share": sub_cpu, "pinned_cores": placements}  # fmt: skip
+            "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": cfg.env_id,
+            "updates_per_arm": cfg.num_updates, "rounds": args.rounds, "node_process_cpu_share": node_cpu,
+            "subscriber_cpu_share": sub_cpu, "pinned_cores": placements,
+            "params_file": shown(args.params_file), "learner_ppo": asdict(cfg)}  # fmt: skip
     where = lambda c: f"{c[0]} / {c[1]}" if c else "-"  # noqa: E731
     table = markdown_table(["round", "cores (core / node PPO)", "core PPO alone", "learner node, publishing",
                             "node / core"],
@@ -241,10 +255,11 @@ def main(argv=None) -> int:
     placement = placement_text(placements)
     body = f"""# ROS overhead: the learner with and without publishing
 
-Core PPO ({args.env}, 8 envs x 2048 steps, paper hyperparameters otherwise, one torch thread) in its own
-process, and side by side with it the same PPO in the learner node publishing each policy's 2048-step
-trajectory and LearnerProgress to a subscriber in another process; {args.rounds} rounds of {args.updates}
-updates, the arm that starts first alternating, {placement}; env steps/s = 16,384 / the median update
+Core PPO ({cfg.env_id}, {cfg.num_envs} envs x {cfg.num_steps} steps, torch threads {cfg.torch_threads or "default"}:
+the learner of `{Path(args.params_file).name}`) in its own process, and side by side with it the same
+PPO in the learner node publishing each policy's {cfg.num_steps}-step trajectory and LearnerProgress to a
+subscriber in another process; {args.rounds} rounds of {cfg.num_updates} updates, the arm that starts
+first alternating, {placement}; env steps/s = {cfg.num_envs * cfg.num_steps:,} / the median update
 time while both ran:
 
 {table}

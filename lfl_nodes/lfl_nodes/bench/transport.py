@@ -2,7 +2,8 @@
 
 The publisher runs here; the subscriber is a second OS process (``--role sub``). Latency uses the
 header stamp (both processes read the same system clock). Phases:
-  burst   N chunks of 2048 HalfCheetah steps (obs 17, act 6) as fast as reliable QoS allows;
+  burst   N chunks of the learner's chunk_steps steps of its env (by default lfl_nodes/config/
+          mujoco_halfcheetah.yaml: 2048 HalfCheetah steps, obs 17, act 6) as fast as reliable QoS allows;
   paced   chunks at a fixed rate well below capacity, for unloaded latency;
   step    one step per message, the design alternative.
 """
@@ -22,10 +23,12 @@ import rclpy
 from rclpy.duration import Duration
 
 from lfl_msgs.msg import TrajectoryChunk
+from lfl_nodes.bench.params import add_params_args, env_dims, read_args, section_config, shown
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.nodes.common import TRAJECTORY_QOS, apply_network_rule
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
+from lfl_nodes.nodes.learner import LearnerNodeConfig
 
 TOPIC = "lfl/bench/transport"
 
@@ -80,22 +83,37 @@ def _publish(node, pub, msg: TrajectoryChunk, n: int, phase: str, rate_hz: float
         raise RuntimeError(f"phase {phase}: not all messages acknowledged")
 
 
-def main(argv=None) -> int:
+def settings(args: argparse.Namespace) -> tuple[str, int, int, int]:
+    """(env_id, chunk steps, obs size, action size): the chunks the params file's learner sends."""
+    sections = read_args(args, ("learner",))
+    node = section_config(sections, "learner", LearnerNodeConfig)
+    if node.env_id == "gridworld":
+        raise SystemExit("error: the transport bench sends a MuJoCo learner's chunks; the file's env is the grid world")
+    return (node.env_id, node.chunk_steps, *env_dims(node.env_id))
+
+
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--role", choices=["pub", "sub"], default="pub")
+    add_params_args(ap, "mujoco_halfcheetah.yaml")
+    ap.add_argument("--role", choices=["pub", "sub"], default="pub",
+                    help="pub: the bench (it starts its sub itself); sub: the subscriber process")  # fmt: skip
     ap.add_argument("--chunks", type=int, default=2000, help="burst phase size")
     ap.add_argument("--paced", type=int, default=300, help="paced phase size")
-    ap.add_argument("--paced-hz", type=float, default=100.0)
+    ap.add_argument("--paced-hz", type=float, default=100.0, help="paced phase: chunks per second")
     ap.add_argument("--steps", type=int, default=20000, help="one-step-per-message phase size")
-    ap.add_argument("--expect", default="{}")
-    ap.add_argument("--out", default="")
-    ap.add_argument("--results-dir", default="")
-    args = ap.parse_args(argv)
+    ap.add_argument("--expect", default="{}", help="sub: messages to wait for per phase, as JSON (set by pub)")
+    ap.add_argument("--out", default="", help="sub: where its receive times go (set by pub)")
+    return ap
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     if args.role == "sub":
         subscriber(args)
         return 0
 
     apply_network_rule()  # localhost discovery, the project's DDS profile
+    env_id, chunk_steps, obs_dim, act_dim = settings(args)
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"lfl_bench_transport_{os.getpid()}.json"
     expect = json.dumps({"burst": args.chunks, "paced": args.paced, "step": args.steps})
     sub = subprocess.Popen(
@@ -108,13 +126,13 @@ def main(argv=None) -> int:
     pub = node.create_publisher(TrajectoryChunk, TOPIC, TRAJECTORY_QOS)
     while pub.get_subscription_count() == 0:
         rclpy.spin_once(node, timeout_sec=0.01)
-    chunk = _msg(2048, 17, 6, 0)
-    print(f"burst: {args.chunks} chunks of 2048 steps ...", flush=True)
+    chunk = _msg(chunk_steps, obs_dim, act_dim, 0)
+    print(f"burst: {args.chunks} chunks of {chunk_steps} steps ...", flush=True)
     _publish(node, pub, chunk, args.chunks, "burst")
     print(f"paced: {args.paced} chunks at {args.paced_hz} Hz ...", flush=True)
     _publish(node, pub, chunk, args.paced, "paced", args.paced_hz)
     print(f"step: {args.steps} one-step messages ...", flush=True)
-    _publish(node, pub, _msg(1, 17, 6, 1), args.steps, "step")
+    _publish(node, pub, _msg(1, obs_dim, act_dim, 1), args.steps, "step")
     sub.wait(timeout=300)
     node.destroy_node()
     rclpy.shutdown()
@@ -125,35 +143,44 @@ def main(argv=None) -> int:
         t = np.array(r[phase]["recv_ns"]) / 1e9
         return (len(t) - 1) / (t[-1] - t[0])
 
-    size_mb = len(bytes(chunk.observations)) * 2 / 1e6 + len(bytes(chunk.actions)) / 1e6 + 2 * 2048 / 1e6
+    size_mb = len(bytes(chunk.observations)) * 2 / 1e6 + len(bytes(chunk.actions)) / 1e6 + 2 * chunk_steps / 1e6
     burst_lat = np.array(r["burst"]["lat_ns"]) / 1e6
     paced_lat = np.array(r["paced"]["lat_ns"]) / 1e6
     data = {
         "chunks_per_s": rate("burst"),
         "mb_per_s": rate("burst") * size_mb,
-        "steps_per_s": rate("burst") * 2048,
+        "steps_per_s": rate("burst") * chunk_steps,
         "p50_ms": float(np.percentile(paced_lat, 50)),
         "p99_ms": float(np.percentile(paced_lat, 99)),
         "burst_p50_ms": float(np.percentile(burst_lat, 50)),
         "burst_p99_ms": float(np.percentile(burst_lat, 99)),
         "per_step_msgs_per_s": rate("step"),
         "chunk_mb": size_mb,
-        "settings": vars(args) | {"obs_dim": 17, "act_dim": 6, "chunk_steps": 2048, "qos": "RELIABLE+KEEP_ALL"},
+        "settings": vars(args)
+        | {
+            "env": env_id,
+            "obs_dim": obs_dim,
+            "act_dim": act_dim,
+            "chunk_steps": chunk_steps,
+            "qos": "RELIABLE+KEEP_ALL",
+            "params_file": shown(args.params_file),
+        },
     }
     for k in ("role", "expect", "out", "results_dir"):
         data["settings"].pop(k)
     table = markdown_table(
         ["design", "messages/s", "env steps/s", "MB/s", "latency p50 ms", "latency p99 ms"],
         [
-            ["2048-step chunk, burst", data["chunks_per_s"], data["steps_per_s"], data["mb_per_s"],
+            [f"{chunk_steps}-step chunk, burst", data["chunks_per_s"], data["steps_per_s"], data["mb_per_s"],
              data["burst_p50_ms"], data["burst_p99_ms"]],
-            [f"2048-step chunk, paced {args.paced_hz:g} Hz", "-", "-", "-", data["p50_ms"], data["p99_ms"]],
+            [f"{chunk_steps}-step chunk, paced {args.paced_hz:g} Hz", "-", "-", "-", data["p50_ms"], data["p99_ms"]],
             ["1 step per message, burst", data["per_step_msgs_per_s"], data["per_step_msgs_per_s"], "-", "-", "-"],
         ],
     )  # fmt: skip
     body = (
         "# Transport: TrajectoryChunk across two processes (Fast DDS, RELIABLE + KEEP_ALL)\n\n"
-        f"HalfCheetah sizes (obs 17, act 6), {size_mb:.3f} MB per 2048-step chunk. Target: >= 100 chunks/s.\n"
+        f"{env_id} sizes (obs {obs_dim}, act {act_dim}), {size_mb:.3f} MB per {chunk_steps}-step chunk. "
+        "Target: >= 100 chunks/s.\n"
         "Burst latency includes queueing behind the burst; the paced row is the unloaded latency.\n\n"
         f"{table}\n\n"
         f"Chunking carries {data['steps_per_s'] / data['per_step_msgs_per_s']:.0f}x more env steps per second "
