@@ -1,5 +1,6 @@
 """scripts/demo's pipeline as separate OS processes (grid world): the output contract holds."""
 
+import csv
 import json
 import os
 import subprocess
@@ -30,6 +31,17 @@ def test_demo_gridworld_processes(processes, tmp_path, learner):
     for name in ("learner", "observer", "observer_policy"):
         assert (out / f"{name}.log").exists()
     assert list((out / "observer" / "checkpoints").glob("reward_v*.safetensors"))
+    # The run says what it was (config, seed, commit) and leaves its metrics, as the MuJoCo demo does.
+    assert results["config"]["learner"]["learner"] == learner and results["seed"] == 0 and results["commit"]
+    assert results["params_file"] == f"lfl_nodes/config/gridworld_{learner}.yaml"
+    metrics = {f.name: list(csv.DictReader(f.open())) for f in (out / "metrics").glob("*.csv")}
+    (learner_rows,) = [rows for name, rows in metrics.items() if name.startswith("learner_gridworld-")]
+    assert len(learner_rows) == results["observed_policies"]
+    assert float(learner_rows[-1]["score"]) == pytest.approx(results["learner_last"], rel=1e-5)
+    acted = metrics["observer_policy.csv"]  # a row per reward model acted on, the last one the result's
+    assert int(acted[-1]["reward_model"]) == results["reward_model_version"]
+    assert float(acted[-1]["score"]) == pytest.approx(results["observer"], rel=1e-5)
+    assert len(metrics["algorithm1.csv"]) == results["reward_model_version"]  # a row per fit
 
 
 def test_demo_refuses_to_resume_an_existing_output(tmp_path):

@@ -52,7 +52,7 @@ class LearnerNodeConfig:
     publish_every: int = 1  # MuJoCo: ... and every N-th after it (Hopper, Ant: 10..30 every 5)
     eval_episodes: int = 0  # MuJoCo: score each published policy on this many fixed-seed episodes
     eval_seed: int = 10_000  # (0 episodes: LearnerProgress carries the training episodes' returns)
-    metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and timings to DIR/learner_<run id>.csv ("" = off)
+    metrics_dir: str = ""  # DIR/learner_<run id>.csv: a row per PPO update (losses, timings) or grid policy ("" = off)
     # MuJoCo: lfl (this project's PPO, the PPOConfig parameters) or sb3 (Stable-Baselines3's PPO with
     # SB3's own defaults on one env; of PPOConfig only env_id, num_updates and seed apply)
     backend: str = "lfl"
@@ -240,6 +240,9 @@ class LearnerNode(Node):
                                train_return=float(np.mean(r)) if r else math.nan, steps_per_second=rate,
                                score=score, mean_action_score=mean_action, loss=step.losses,
                                seconds=step.timings)  # fmt: skip
+        else:  # the grid world: a policy's soft score is all it has
+            self.metrics.write(policy=step.policy_index, env_steps=env_steps, published=1, steps_per_second=rate,
+                               score=score)  # fmt: skip
         ma = "" if math.isnan(mean_action) else f" (mean action {mean_action:.3f})"
         self.get_logger().info(
             f"policy {step.policy_index} ({self.published}/{self.total}): score {score:.3f}{ma}, "

@@ -56,7 +56,7 @@ class ObserverPolicyConfig:
     eval_every: int = 5  # MuJoCo: evaluate the true return every N updates (and after the last)
     eval_episodes: int = 10  # MuJoCo: episodes per evaluation (seeds eval_seed, eval_seed + 1, ...)
     eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
-    metrics_dir: str = ""  # MuJoCo: write each update's PPO losses and scores to DIR/observer_policy.csv ("" = off)
+    metrics_dir: str = ""  # write DIR/observer_policy.csv: a row per PPO update, per model in the grid world ("" = off)
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
 
     def __post_init__(self):
@@ -88,6 +88,7 @@ class GridPolicy:
         bc_score = grid_score(self.world, bc) if bc_ok else math.nan
         n = self.node
         n.version = header.version
+        n.metrics.write(reward_model=n.version, policies=len(header.policy_indices), score=score, bc_score=bc_score)
         n.publish_progress(header.run_id, header.version, len(header.policy_indices), len(n.history) + 1, 0,
                            (score, 0.0), 0, bc_score, math.nan)  # fmt: skip
         n.get_logger().info(
@@ -306,9 +307,8 @@ class Switched:
 
 def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg: ObserverPolicyConfig, out, models, stop
                         ) -> None:  # fmt: skip
-    """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
-    WorkerModel. Sends an ObserverUpdate per
-    update (scored every ``node_cfg.eval_every`` and after the last), Switched; None at the end."""
+    """PPO on the recovered reward in the child process (``model`` and each on ``models``: a WorkerModel).
+    Sends an ObserverUpdate per update (scored every eval_every updates and after the last), Switched; None last."""
 
     def load(m: WorkerModel):
         return m.reward(), m.version
