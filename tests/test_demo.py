@@ -34,6 +34,7 @@ def test_demo_gridworld_processes(processes, tmp_path, learner):
     # The run says what it was (config, seed, commit) and leaves its metrics, as the MuJoCo demo does.
     assert results["config"]["learner"]["learner"] == learner and results["seed"] == 0 and results["commit"]
     assert results["params_file"] == f"lfl_nodes/config/gridworld_{learner}.yaml"
+    assert results["config"]["observer"]["output_dir"] == str(out / "observer")  # as run, not as in the file
     metrics = {f.name: list(csv.DictReader(f.open())) for f in (out / "metrics").glob("*.csv")}
     (learner_rows,) = [rows for name, rows in metrics.items() if name.startswith("learner_gridworld-")]
     assert len(learner_rows) == results["observed_policies"]

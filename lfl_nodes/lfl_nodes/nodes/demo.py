@@ -321,7 +321,7 @@ def main(argv=None) -> int:
         "wall_seconds": wall,
         "seed": run["sections"]["learner"].get("seed", 0),
         "params_file": _shown(Path(args.params_file)),
-        "config": run["sections"],  # every node's parameters as run (file + --set)
+        "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
         "commit": _commit(),
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
