@@ -138,17 +138,17 @@ def test_the_gridworld_bench_reads_each_learners_params_file(tmp_path):
         gridworld.settings(_args(gridworld, "--params-file", str(CONFIG / "mujoco_hopper.yaml")))
 
 
-def test_every_bench_flag_has_help_and_a_field_flag_the_fields():
+def test_every_bench_and_tool_flag_has_help_and_a_field_flag_the_fields():
     import ast
 
     from lfl_nodes.bench import observer_memory
     from lfl_nodes.core.config_help import field_help
     from lfl_nodes.nodes.observer import ObserverNodeConfig
 
-    bench = Path(__file__).resolve().parents[1] / "lfl_nodes" / "lfl_nodes" / "bench"
-    calls = [(f.name, c.lineno, any(k.arg == "help" for k in c.keywords)) for f in sorted(bench.glob("*.py"))
+    package = Path(__file__).resolve().parents[1] / "lfl_nodes" / "lfl_nodes"
+    calls = [(f.name, c.lineno, any(k.arg == "help" for k in c.keywords)) for f in sorted(package.rglob("*.py"))
              for c in ast.walk(ast.parse(f.read_text()))
              if isinstance(c, ast.Call) and getattr(c.func, "attr", "") == "add_argument"]  # fmt: skip
-    assert len(calls) > 40
+    assert len(calls) > 60
     assert all(has_help for *_, has_help in calls), [c for c in calls if not c[2]]
     assert field_help(ObserverNodeConfig)["window"] in " ".join(observer_memory.parser().format_help().split())

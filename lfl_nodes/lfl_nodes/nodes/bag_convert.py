@@ -95,7 +95,7 @@ def export_main(args=None):
     ap = argparse.ArgumentParser(
         prog="bag_export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("bag")
+    ap.add_argument("bag", help="the lfl bag to export")
     ap.add_argument("--out", required=True, help="output directory (must not exist)")
     ap.add_argument("--run-id", default="", help="the run to export (default: the bag's first)")
     ns = ap.parse_args(args)
@@ -114,8 +114,10 @@ def import_main(args=None):
     ap.add_argument("arrays", help="directory of p<policy>_e<env>.npz files")
     ap.add_argument("--out", required=True, help="the bag directory to write (must not exist)")
     ap.add_argument("--run-id", required=True, help="the run id the chunks carry")
-    ap.add_argument("--chunk-steps", type=int, default=2048)
-    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"])
+    ap.add_argument(
+        "--chunk-steps", type=int, default=2048, help="steps per TrajectoryChunk message (as the learner's chunk_steps)"
+    )
+    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="the bag's storage format")
     ns = ap.parse_args(args)
     try:
         if ns.chunk_steps < 1:

@@ -112,13 +112,14 @@ _LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE
 
 def main(args=None):
     ap = argparse.ArgumentParser(prog="bag_observer", description="Run the observer's Algorithm 1 on a bag.")
-    ap.add_argument("bag")
+    ap.add_argument("bag", help="the recorded lfl bag (its directory or storage file)")
     ap.add_argument("--params-file", default="",
                     help="ROS 2 params file: its observer section sets the defaults (the live observer's file works); "
                          "flags override it")  # fmt: skip
     ap.add_argument("--out", required=True, help="output directory (must not exist)")
-    ap.add_argument("--run-id", default="")
-    ap.add_argument("--env-index", type=int, default=-1)
+    node_help = field_help(ObserverNodeConfig)
+    ap.add_argument("--run-id", default="", help=node_help["run_id"])
+    ap.add_argument("--env-index", type=int, default=-1, help=node_help["env_index"])
     ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
     ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
     ap.add_argument("--env-id", default="",

@@ -252,7 +252,7 @@ def bag_summary(path: str) -> dict:
 
 def info_main(args=None):
     ap = argparse.ArgumentParser(prog="bag_info", description="Summarise an lfl bag.")
-    ap.add_argument("bag")
+    ap.add_argument("bag", help="the lfl bag to summarise")
     ns = ap.parse_args(args if args is not None else sys.argv[1:])
     try:
         s = bag_summary(ns.bag)
@@ -278,7 +278,7 @@ def recover_main(args=None):
     ap = argparse.ArgumentParser(prog="bag_recover", description=recover_bag.__doc__)
     ap.add_argument("bag", help="the killed recording's directory (left untouched)")
     ap.add_argument("--out", default="", help="the recovered bag (default: <bag>_recovered; must not exist)")
-    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"])
+    ap.add_argument("--storage", default="mcap", choices=["mcap", "sqlite3"], help="the recovered bag's format")
     ns = ap.parse_args(args if args is not None else sys.argv[1:])
     out = ns.out or ns.bag.rstrip("/") + "_recovered"
     try:

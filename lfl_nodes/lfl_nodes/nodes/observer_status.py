@@ -38,7 +38,7 @@ def format_status(r: ObserverStatus.Response) -> str:
 
 def main(args=None):
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--timeout", type=float, default=10.0)
+    ap.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the observer's service")
     ns, ros_args = ap.parse_known_args(args if args is not None else sys.argv[1:])
     apply_network_rule()
     rclpy.init(args=["observer_status", *ros_args])
