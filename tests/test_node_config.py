@@ -101,6 +101,36 @@ def test_an_inherited_subnet_discovery_range_is_overridden(tmp_path):
     assert "range LOCALHOST 10.0.0.2;10.0.0.3" in r.stdout, r.stdout + r.stderr
 
 
+def _console_scripts() -> list[tuple[str, str, str]]:
+    """(name, module, function) of every console_scripts entry point of lfl_nodes' setup.py."""
+    import ast
+    import re
+
+    from conftest import ROOT
+
+    tree = ast.parse((ROOT / "lfl_nodes" / "setup.py").read_text())
+    setup = next(n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
+    entry_points = ast.literal_eval(next(k.value for k in setup.keywords if k.arg == "entry_points"))
+    return [re.fullmatch(r"(\w+) = ([\w.]+):(\w+)", e).groups() for e in entry_points["console_scripts"]]
+
+
+@pytest.mark.parametrize("name, module, function", _console_scripts(), ids=[e[0] for e in _console_scripts()])
+def test_every_entry_point_overrides_an_inherited_subnet_discovery_range(name, module, function):
+    """Each console script (observer_status and the offline tools included) runs with LOCALHOST
+    discovery whatever it inherits: the range is read where the script would start DDS (rclpy.init,
+    replaced here so that no participant is made) or, for a tool that never does, as it exits."""
+    code = ("import atexit, os, rclpy\n"
+            "def report(*args, **kwargs):\n"
+            "    print('range', os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'], flush=True)\n"
+            "    os._exit(0)\n"
+            "rclpy.init = report\n"
+            "atexit.register(report)\n"
+            f"from {module} import {function}\n{function}()\n")  # fmt: skip
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "LFL_SHUTDOWN_GRACE_S": "5"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert r.stdout.splitlines()[-1:] == ["range LOCALHOST"], (name, r.stdout, r.stderr)
+
+
 def test_a_killed_observer_stops_counting_as_a_subscriber_within_the_projects_lease(graph, processes, tmp_path):
     """A node process loads the project's Fast DDS profile (5 s participant lease) even when it
     inherits none, so a publisher stops counting a killed reader within seconds (Fast DDS's default

@@ -24,7 +24,7 @@ from rclpy.serialization import serialize_message
 from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
 from lfl_nodes.nodes.bag_io import BagError, BagWriter, built_atomically, read_bag
-from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
+from lfl_nodes.nodes.common import TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory, trajectory_to_chunks
 
 ARRAYS = ("observations", "next_observations", "actions", "terminated", "truncated", "obs_mean", "obs_var")
@@ -92,6 +92,7 @@ def import_arrays(src: str | Path, bag: str | Path, run_id: str, chunk_steps: in
 
 
 def export_main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     ap = argparse.ArgumentParser(
         prog="bag_export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -108,6 +109,7 @@ def export_main(args=None):
 
 
 def import_main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     ap = argparse.ArgumentParser(
         prog="bag_import", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )

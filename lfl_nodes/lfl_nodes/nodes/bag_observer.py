@@ -17,7 +17,7 @@ from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, read_bag
-from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC
+from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
 from lfl_nodes.nodes.observer import ObserverNodeConfig
 from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
@@ -111,6 +111,7 @@ _LIVE_ONLY = {f.name for f in dataclasses.fields(ObserverNodeConfig)} - _OFFLINE
 
 
 def main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     ap = argparse.ArgumentParser(prog="bag_observer", description="Run the observer's Algorithm 1 on a bag.")
     ap.add_argument("bag")
     ap.add_argument("--params-file", default="",

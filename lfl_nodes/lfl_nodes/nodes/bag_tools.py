@@ -29,6 +29,7 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
     TRAJECTORY_QOS,
     TRAJECTORY_TOPIC,
+    apply_network_rule,
     declare_config,
     help_requested,
     spin_node,
@@ -251,6 +252,7 @@ def bag_summary(path: str) -> dict:
 
 
 def info_main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     ap = argparse.ArgumentParser(prog="bag_info", description="Summarise an lfl bag.")
     ap.add_argument("bag")
     ns = ap.parse_args(args if args is not None else sys.argv[1:])
@@ -275,6 +277,7 @@ def info_main(args=None):
 
 
 def recover_main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     ap = argparse.ArgumentParser(prog="bag_recover", description=recover_bag.__doc__)
     ap.add_argument("bag", help="the killed recording's directory (left untouched)")
     ap.add_argument("--out", default="", help="the recovered bag (default: <bag>_recovered; must not exist)")

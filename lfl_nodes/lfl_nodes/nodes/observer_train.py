@@ -34,6 +34,7 @@ from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
+from lfl_nodes.nodes.common import apply_network_rule
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
 from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
 
@@ -119,6 +120,7 @@ def _plot(curve: list[dict], path: Path, env_id: str) -> None:
 
 
 def main(args=None):
+    apply_network_rule()  # no DDS here, but every process keeps discovery local
     import yaml
 
     ap = argparse.ArgumentParser(prog="observer_train", description=__doc__,
