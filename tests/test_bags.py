@@ -262,7 +262,6 @@ def test_message_that_does_not_decode_is_refused(tmp_path):
 def test_a_message_recorded_with_an_older_definition_is_named_as_such(tmp_path):
     # LearnerProgress before it carried the mean-action score: its bytes are 8 shorter.
     from lfl_nodes.nodes.bag_io import installed_msgdef
-    from lfl_nodes.nodes.bag_observer import bag_env_id
 
     msgtype = "lfl_msgs/msg/LearnerProgress"
     current = installed_msgdef(msgtype).split("=" * 80)[0]
@@ -280,7 +279,8 @@ def test_a_message_recorded_with_an_older_definition_is_named_as_such(tmp_path):
     (m,) = read_bag(bag)
     with pytest.raises(BagError, match="recorded with another definition of lfl_msgs/msg/LearnerProgress"):
         m.decode(bag)
-    assert bag_env_id(str(bag), "r") == ""  # skipped with that line, not a crash: --env-id then names the env
+    with pytest.raises(BagError, match="message 0 .*recorded with another definition"):  # refused, not a crash
+        offline_observer(str(bag), str(tmp_path / "out"), env_id="Hopper-v5")
     # A bag this installation writes carries the definition it decodes with.
     from lfl_nodes.nodes.bag_io import BagWriter
 
@@ -525,26 +525,57 @@ def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_p
         list(read_bag(bag))
 
 
-def test_bag_replay_skips_a_message_whose_cdr_does_not_decode(recorded, graph, tmp_path):
+def test_every_bag_reader_refuses_a_bag_with_a_message_whose_cdr_does_not_decode(recorded, graph, processes,
+                                                                                 tmp_path):  # fmt: skip
+    """A corrupted CDR sequence length in the 6th message: bag_info, bag_replay, bag_observer and
+    bag_export refuse the bag whole, exit 1 with one line naming the storage file and the message's
+    offset, before anything is printed, published or written."""
     import struct
 
+    from lfl_msgs.msg import TrajectoryChunk
+    from lfl_nodes.nodes.bag_convert import export_bag
     from lfl_nodes.nodes.bag_io import BagWriter
+    from lfl_nodes.nodes.common import TRAJECTORY_QOS
 
     messages = list(read_bag(recorded / "bag", [TRAJECTORY_TOPIC]))
-    first = messages[0].decode(recorded / "bag")
+    first = messages[5].decode(recorded / "bag")
     n = struct.pack("<I", int(first.num_steps) * int(first.obs_dim))
-    bad = bytearray(messages[0].raw)
+    bad = bytearray(messages[5].raw)
     at = bad.rfind(n)  # the length of one of its sequences
     bad[at : at + 4] = struct.pack("<I", 2**31)
     with BagWriter(tmp_path / "bad") as w:
         for i, m in enumerate(messages):
-            w.write(m.topic, m.timestamp, bytes(bad) if i == 0 else m.raw)
-    with pytest.raises(BagError, match="does not decode"):
-        list(read_bag(tmp_path / "bad"))[0].decode(tmp_path / "bad")
-    replay = graph.add(BagReplay(context=graph.context, parameter_overrides=overrides(
-        bag=str(tmp_path / "bad"), wait_for_subscribers=0)))  # fmt: skip
-    graph.wait_for(lambda: replay.done, 30, "replay")
-    assert replay.skipped == 1 and replay.sent == len(messages) - 1
+            w.write(m.topic, m.timestamp, bytes(bad) if i == 5 else m.raw)
+    (mcap,) = (tmp_path / "bad").glob("*.mcap")
+    problem = f"{mcap}: message 5 (a lfl_msgs/msg/TrajectoryChunk on {TRAJECTORY_TOPIC} at t="
+    with pytest.raises(BagError, match="does not decode") as e:
+        list(read_bag(tmp_path / "bad"))[5].decode(tmp_path / "bad")
+    assert str(e.value).startswith(problem)
+    with pytest.raises(BagError) as e:
+        BagReplay(context=graph.context, parameter_overrides=overrides(bag=str(tmp_path / "bad")))
+    assert str(e.value).startswith(problem)
+    with pytest.raises(BagError, match="message 5 "):
+        export_bag(tmp_path / "bad", tmp_path / "npz")
+    assert not (tmp_path / "npz").exists()
+    # The command lines: one line, exit 1; nothing reaches a subscriber of the live topic.
+    received = []
+    sub = graph.add(rclpy.create_node("bag_sub", context=graph.context))
+    sub.create_subscription(TrajectoryChunk, TRAJECTORY_TOPIC, received.append, TRAJECTORY_QOS)
+    out = tmp_path / "offline"
+    for name, code in (("bag_replay", "from lfl_nodes.nodes.bag_tools import replay_main; replay_main()"),
+                       ("bag_info", "from lfl_nodes.nodes.bag_tools import info_main; info_main()"),
+                       ("bag_observer", "from lfl_nodes.nodes.bag_observer import main; main()")):  # fmt: skip
+        args = {
+            "bag_replay": ["--ros-args", "-p", f"bag:={tmp_path / 'bad'}", "-p", "wait_for_subscribers:=0"],
+            "bag_info": [str(tmp_path / "bad")],
+            "bag_observer": [str(tmp_path / "bad"), "--out", str(out)],
+        }[name]
+        p = processes.start([sys.executable, "-c", code, *args], name)
+        assert processes.wait(p, timeout=60) == 1, processes.log(p)
+        lines = [ln for ln in processes.log(p).splitlines() if not ln.startswith("[lfl]")]
+        assert lines == [lines[0]] and lines[0].startswith(f"error: {problem}"), (name, lines)
+        assert "does not decode" in lines[0]
+    assert not out.exists() and received == []
 
 
 @pytest.mark.parametrize("point", ["receive:7", "store_chunk:7", "checkpoint:1"])

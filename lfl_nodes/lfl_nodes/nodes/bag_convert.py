@@ -23,7 +23,7 @@ from rclpy.serialization import serialize_message
 
 from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
-from lfl_nodes.nodes.bag_io import BagError, BagWriter, built_atomically, read_bag
+from lfl_nodes.nodes.bag_io import BagError, BagWriter, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory, trajectory_to_chunks
 
@@ -34,8 +34,7 @@ SCALARS = ("policy_index", "env_index", "obs_count", "num_states", "num_actions"
 def export_bag(bag: str | Path, out: str | Path, run_id: str = "") -> list[Path]:
     """Every complete (policy, env) trajectory of one run in ``bag`` -> out/p<policy>_e<env>.npz."""
     buffer = TrajectoryBuffer(run_id)
-    for m in read_bag(bag, [TRAJECTORY_TOPIC]):
-        msg = m.decode(bag)
+    for _, msg in decoded_messages(bag, [TRAJECTORY_TOPIC]):  # a message that does not decode refuses the bag
         try:
             buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
         except (TrajectoryError, ChunkRejected) as e:

@@ -150,9 +150,11 @@ class BagMessage:
     raw: bytes
     source: Path | None = None  # the storage file it came from
     msgdef: str = ""  # the definition of msgtype the bag was recorded with ("": not known)
+    index: int = -1  # its offset in the bag: the message's position among all of the bag's, in time order, from 0
 
     def decode(self, path):
-        """Deserialise with the lfl typestore; BagError (naming the storage file) on bytes that do not decode."""
+        """Deserialise with the lfl typestore; BagError (naming the storage file and the message's
+        offset) on bytes that do not decode."""
         try:
             return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
         except Exception as e:  # rosbags raises assorted errors on bad CDR
@@ -160,8 +162,9 @@ class BagMessage:
             # layout no current subscriber reads.
             older = self.msgdef and self.msgdef != installed_msgdef(self.msgtype)
             why = f" (recorded with another definition of {self.msgtype}, e.g. an older lfl_msgs)" if older else ""
-            raise BagError(self.source or path, f"a {self.msgtype} message on {self.topic} at t={self.timestamp} "
-                                 f"does not decode{why} ({type(e).__name__}: {e})") from e  # fmt: skip
+            problem = " ".join(str(e).split())  # one line, whatever the decoder said
+            what = f"message {self.index} (a {self.msgtype} on {self.topic} at t={self.timestamp})"
+            raise BagError(self.source or path, f"{what} does not decode{why} ({type(e).__name__}: {problem})") from e
 
 
 @functools.cache
@@ -171,8 +174,9 @@ def installed_msgdef(msgtype: str) -> str:
 
 
 def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagMessage]:
-    """Messages in time order. Refuses a bag without metadata.yaml, an unreadable or truncated
-    storage file, and message types that are not lfl's or Jazzy's."""
+    """Messages in time order, undecoded. Refuses a bag without metadata.yaml, an unreadable or
+    truncated storage file (a chunk whose CRC does not check), and message types that are not lfl's
+    or Jazzy's. Every reader of a bag's contents goes through ``decoded_messages``."""
     path = Path(path)
     if not path.exists():
         raise BagError(path, "no such bag")
@@ -187,15 +191,27 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
             unknown = sorted({c.msgtype for c in reader.connections if c.msgtype not in store.fielddefs})
             if unknown:
                 raise BagError(source, f"unknown message type(s) {unknown}")
-            conns = [c for c in reader.connections if topics is None or c.topic in topics]
-            for conn, timestamp, raw in reader.messages(connections=conns):
-                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data)
+            for index, (conn, timestamp, raw) in enumerate(reader.messages()):  # indexed over every topic
+                if topics is None or conn.topic in topics:
+                    yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data, index)
     except ReaderError as e:
         raise BagError(source, f"unreadable ({e})") from e
     except BagError:
         raise
     except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
         raise BagError(source, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
+
+
+def decoded_messages(path: Path | str, topics: list[str] | None = None) -> Iterator[tuple[BagMessage, object]]:
+    """(message, decoded) of ``topics`` (None: all), in time order. Every message of the bag is
+    decoded, on every topic, whichever are asked for: the first that does not raises BagError
+    naming the storage file and the message's offset, so a reader that acts only after the last
+    one (bag_info, bag_replay, bag_observer, bag_export do) refuses a bad bag whole, having done
+    nothing with it."""
+    for m in read_bag(path):
+        msg = m.decode(path)
+        if topics is None or m.topic in topics:
+            yield m, msg
 
 
 def _storage_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:

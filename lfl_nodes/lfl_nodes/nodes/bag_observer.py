@@ -16,27 +16,11 @@ from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trex import TrexConfig
-from lfl_nodes.nodes.bag_io import BagError, built_atomically, read_bag
+from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
 from lfl_nodes.nodes.observer import ObserverNodeConfig
 from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
-
-
-def bag_env_id(bag: str, run_id: str) -> str:
-    """The env the bag's learner said it ran (its lfl/learner_progress messages of ``run_id``); "" if none."""
-    ids = set()
-    for m in read_bag(bag, [LEARNER_PROGRESS_TOPIC]):
-        try:
-            msg = m.decode(bag)
-        except BagError as e:
-            print(f"skipped: {e}", file=sys.stderr)
-            continue
-        if msg.run_id == run_id and msg.env_id:
-            ids.add(str(msg.env_id))
-    if len(ids) > 1:
-        raise BagError(bag, f"run {run_id!r}: learner_progress names several envs {sorted(ids)}")
-    return ids.pop() if ids else ""
 
 
 def offline_observer(
@@ -61,13 +45,15 @@ def offline_observer(
     if out_dir.exists():
         raise BagError(out, "output directory exists")
     buffer = TrajectoryBuffer(run_id, env_index)
-    rejected = 0
-    for m in read_bag(bag, [TRAJECTORY_TOPIC]):
-        msg = m.decode(bag)
+    envs: dict[str, set[str]] = {}  # the envs each run's learner said it ran (its lfl/learner_progress)
+    # Every message of the bag is decoded, a bad one refuses the bag, before anything is written.
+    for m, msg in decoded_messages(bag, [TRAJECTORY_TOPIC, LEARNER_PROGRESS_TOPIC]):
+        if m.topic == LEARNER_PROGRESS_TOPIC:
+            envs.setdefault(str(msg.run_id), set()).update([str(msg.env_id)] if msg.env_id else [])
+            continue
         try:
             buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
         except (TrajectoryError, ChunkRejected) as e:
-            rejected += 1
             print(f"dropped chunk: {e}", file=sys.stderr)
     trajectories = buffer.trajectories(window)
     complete = buffer.complete_policies()
@@ -78,7 +64,10 @@ def offline_observer(
     need = max(2, min_policies)
     if len(trajectories) < need:
         raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
-    found = bag_env_id(bag, buffer.run_id)
+    ids = envs.get(buffer.run_id, set())
+    if len(ids) > 1:
+        raise BagError(bag, f"run {buffer.run_id!r}: learner_progress names several envs {sorted(ids)}")
+    found = ids.pop() if ids else ""
     if env_id and found and env_id != found:
         raise BagError(bag, f"env_id {env_id!r} given, but the bag's learner ran {found!r}")
     env_id = env_id or found or ("gridworld" if trajectories[0].num_states else "")

@@ -22,7 +22,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 
 import lfl_msgs.msg
-from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, read_bag, recover_bag
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, decoded_messages, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     PROGRESS_QOS,
@@ -179,26 +179,19 @@ class BagReplay(Node):
         topics = [t.strip() for t in self.cfg.topics.split(",") if t.strip()] or list(LFL_TOPICS)
         if unknown := sorted(set(topics) - set(LFL_TOPICS)):
             raise ValueError(f"parameter 'topics': {unknown} are not lfl topics {sorted(LFL_TOPICS)}")
-        # Filtered up front, so that the recorded rate counts from the first message replayed.
-        # read_bag raises BagError with the file and the problem.
-        self.skipped = 0  # messages whose bytes do not decode: logged and left out, never published
-        self.messages = [m for m in read_bag(self.cfg.bag, topics) if self._keep(m)]
+        # Filtered up front, so that the recorded rate counts from the first message replayed. Every
+        # message is decoded before anything is published: a bag with one that does not decode (a
+        # bad CDR length, ...) is refused whole (BagError naming the file and the message's offset).
+        self.messages = [m for m, msg in decoded_messages(self.cfg.bag, topics) if self._keep(m, msg)]
         self.pubs = {t: self.create_publisher(_msg_class(LFL_TOPICS[t]), t, _qos(t)) for t in topics}
         self.i = 0
         self.sent = 0
         self.t0 = None
         self.done = False
         self.timer = self.create_timer(0.001, self._tick)
-        skipped = f" ({self.skipped} that do not decode skipped)" if self.skipped else ""
-        self.get_logger().info(f"replaying {len(self.messages)} messages from {self.cfg.bag}{skipped}")
+        self.get_logger().info(f"replaying {len(self.messages)} messages from {self.cfg.bag}")
 
-    def _keep(self, m) -> bool:
-        try:  # every message is decoded before anything is published (a bad CDR length included)
-            msg = m.decode(self.cfg.bag)
-        except BagError as e:
-            self.skipped += 1
-            self.get_logger().warning(f"skipped: {e}")
-            return False
+    def _keep(self, m, msg) -> bool:
         if m.topic != TRAJECTORY_TOPIC:
             return True
         k = msg.policy_index
@@ -242,10 +235,9 @@ def bag_summary(path: str) -> dict:
     counts: Counter[str] = Counter()
     runs: Counter[str] = Counter()
     steps: dict[tuple[str, int], int] = defaultdict(int)
-    for m in read_bag(path):
+    for m, c in decoded_messages(path):  # every message decoded: a bad one refuses the bag
         counts[m.topic] += 1
         if m.topic == TRAJECTORY_TOPIC:
-            c = m.decode(path)
             runs[c.run_id] += 1
             steps[(c.run_id, int(c.policy_index))] += int(c.num_steps)
     return {"topics": dict(counts), "runs": dict(runs), "steps_per_policy": dict(steps)}
