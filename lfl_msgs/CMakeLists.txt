@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/ObserverProgress.msg"
   "srv/TriggerInference.srv"
   "srv/ObserverStatus.srv"
+  "srv/ObserverPolicyStatus.srv"
   DEPENDENCIES std_msgs
 )
 

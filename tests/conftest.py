@@ -178,3 +178,23 @@ def processes(domain_id, tmp_path):
     g = ProcessGraph(domain_id, tmp_path)
     yield g
     g.close()
+
+
+def grid_reward_model(version: int = 1, run_id: str = "run", seed: int = 0):
+    """A valid tabular RewardModel for the grid world, as the observer publishes one (a random
+    reward and a uniform cloned policy: what observer_policy checks, not what a fit would give)."""
+    import numpy as np
+
+    from lfl_nodes.core.checkpoint import RewardHeader, encode_tensors
+    from lfl_nodes.core.gridworld import make_gridworld
+    from lfl_nodes.nodes.conversions import reward_model_to_msg
+
+    w = make_gridworld()
+    S, A = w.num_states, w.num_actions
+    reward = np.random.default_rng(seed).standard_normal((S, A))
+    header = RewardHeader(run_id=run_id, env_id="gridworld", version=version, policy_indices=[0, 1],
+                          architecture={"kind": "tabular", "num_states": S, "num_actions": A},
+                          losses={"nll": 1.0})  # fmt: skip
+    return reward_model_to_msg(
+        header, encode_tensors({"reward": reward}), encode_tensors({"policy": np.full((S, A), 1 / A)})
+    )

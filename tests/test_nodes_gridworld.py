@@ -219,6 +219,74 @@ def test_observer_policy_refuses_bad_checksum(graph, tmp_path):
     assert policy.version == good.version
 
 
+def _mutated(msg: RewardModel, **fields) -> RewardModel:
+    out = RewardModel()
+    for f in msg.get_fields_and_field_types():
+        setattr(out, f, getattr(msg, f))
+    for f, v in fields.items():
+        setattr(out, f, v)
+    return out
+
+
+def test_observer_policy_counts_its_refusals_by_reason_on_its_status_service(graph, domain_id):
+    """Bad RewardModels over DDS to a live observer_policy: each refused and counted by reason, the
+    counts readable on its status service (lfl/observer_policy/status) and with observer_status --policy."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import rclpy
+    from conftest import grid_reward_model
+
+    from lfl_msgs.srv import ObserverPolicyStatus
+    from lfl_nodes.core.checkpoint import encode_tensors, sha256
+    from lfl_nodes.nodes.common import POLICY_STATUS_SERVICE
+
+    policy = graph.add(ObserverPolicyNode(context=graph.context, parameter_overrides=overrides(run_id="run")))
+    pub_node = graph.add(rclpy.create_node("model_pub", context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    good = grid_reward_model(version=1)
+    arch = json.loads(good.architecture_json)
+    nan = np.full((arch["num_states"], arch["num_actions"]), np.nan)
+    sent = [
+        ("foreign_run", _mutated(good, run_id="other", version=5)),
+        ("not_newer", _mutated(good, version=0)),
+        ("checksum", _mutated(good, version=2, weights_sha256="0" * 64)),
+        ("malformed", _mutated(good, version=2, architecture_json="[1]")),
+        ("wrong_env", _mutated(good, version=2, architecture_json=json.dumps({**arch, "num_states": 3}))),
+        (
+            "not_finite",
+            _mutated(
+                good,
+                version=2,
+                weights=encode_tensors({"reward": nan}),
+                weights_sha256=sha256(encode_tensors({"reward": nan})),
+            ),
+        ),  # fmt: skip
+        (None, good),  # taken
+        ("not_newer", good),  # the same model again: taken once
+    ]
+    for i, (_, m) in enumerate(sent):
+        pub.publish(m)
+        graph.wait_for(lambda n=i: policy.refused + policy.accepted_models == n + 1, 10, f"model {i} handled")
+    status = call(graph, pub_node, ObserverPolicyStatus, POLICY_STATUS_SERVICE, ObserverPolicyStatus.Request())
+    expected = Counter(reason for reason, _ in sent if reason)
+    assert dict(zip(status.refused_reasons, status.refused_counts, strict=True)) == {
+        r: expected[r] for r in status.refused_reasons
+    }
+    assert set(expected) <= set(status.refused_reasons)
+    assert status.accepted_models == 1 and status.version == 1 and status.progress_messages == 1
+    # The command line reads the same counts.
+    code = "from lfl_nodes.nodes.observer_status import main; main()"
+    r = subprocess.run([sys.executable, "-c", code, "--policy"], capture_output=True, text=True, timeout=60,
+                       env={**os.environ, "ROS_DOMAIN_ID": str(domain_id)})  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "refused: foreign_run=1, not_newer=2, checksum=1, malformed=1, wrong_env=1, not_finite=1" in r.stdout
+    assert "reward model version: 1" in r.stdout and "accepted reward models: 1" in r.stdout
+
+
 def test_wrong_parameters_are_refused_with_a_clear_error(graph):
     with pytest.raises(ValueError, match="learner must be one of"):
         LearnerNode(context=graph.context, parameter_overrides=overrides(learner="bogus"))

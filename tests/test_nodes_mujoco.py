@@ -104,9 +104,9 @@ def test_observer_policy_refuses_models_that_do_not_fit_its_env(graph, capfd):
         graph.wait_for(lambda v=version: policy.refused == v, 10, f"refusal of v{version}")
     assert policy.version == 0 and policy.proc is None
     err = capfd.readouterr().err
-    assert "refused reward model v1 of run 'run': architecture {'kind': 'gaussian_log_density', 'obs_dim': 17" in err
+    assert "v1 of run 'run' (wrong_env): architecture {'kind': 'gaussian_log_density', 'obs_dim': 17" in err
     assert f"does not fit {ENV} (obs, act) = (4, 1)" in err
-    assert "refused reward model v2 of run 'run': reward tensors do not load" in err
+    assert "refused reward model v2 of run 'run' (wrong_env): reward tensors do not load" in err
 
 
 def test_observer_policy_swaps_in_a_newer_model_while_training(graph, capfd):

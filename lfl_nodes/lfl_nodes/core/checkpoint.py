@@ -28,6 +28,10 @@ class CheckpointError(ValueError):
     """A checkpoint (file or message) is corrupt or inconsistent; the message names it."""
 
 
+class ChecksumMismatch(CheckpointError):
+    """Bytes whose sha256 is not the one their header gives (changed, truncated, or another payload's)."""
+
+
 @dataclass
 class RewardHeader:
     """Everything about a reward model except its tensors (= RewardModel minus the bytes)."""
@@ -65,7 +69,7 @@ def decode_tensors(data: bytes, expected_sha256: str, what: str) -> dict[str, np
         raise CheckpointError(f"{what}: no weights")
     digest = sha256(data)
     if digest != expected_sha256:
-        raise CheckpointError(f"{what}: sha256 mismatch (got {digest[:12]}..., header says {expected_sha256[:12]}...)")
+        raise ChecksumMismatch(f"{what}: sha256 mismatch (got {digest[:12]}..., header says {expected_sha256[:12]}...)")
     try:
         return st_load(bytes(data))
     except (SafetensorError, ValueError) as e:

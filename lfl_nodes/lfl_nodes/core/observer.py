@@ -2,20 +2,31 @@
 initialised from the cloned last observed policy, with the learner's normalisation statistics.
 
 ``SwappableReward`` lets a newer reward model replace the current one between steps (the
-observer_policy node receives versions online).
+observer_policy node receives versions online); ``observer_ppo_worker`` is that node's PPO child
+process, ``REFUSE_REASONS`` what the node counts the reward models it refuses by.
 """
 
 from __future__ import annotations
 
+import queue
 import threading
 from collections.abc import Callable, Iterator
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
+import torch
 
 from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.policy import Scores, evaluate_both
 from lfl_nodes.core.ppo import PPOConfig, UpdateResult, train
 from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult
+
+# Why the observer policy refuses a RewardModel (counted per reason, readable on its status service):
+# another run than the one it follows; a version not newer than its model's; bytes whose sha256 is not
+# the header's; a header or payload that cannot be read; one that does not fit the env (kind, dims,
+# shapes, normalisation, the cloned policy's net); weights that are NaN or Inf; a first MuJoCo model
+# without the cloned policy PPO starts from.
+REFUSE_REASONS = ("foreign_run", "not_newer", "checksum", "malformed", "wrong_env", "not_finite", "no_policy")
 
 
 class SwappableReward:
@@ -59,3 +70,80 @@ def observer_ppo(cfg: PPOConfig, init_actor: dict, norm: RunningMeanStd, reward_
     ``reward_fn``, recording nothing."""
     cfg = replace(cfg, record_env=-1, publish_envs="")
     yield from train(cfg, reward_fn=reward_fn, init_actor=init_actor, obs_norm=norm)
+
+
+@dataclass
+class WorkerModel:
+    """A verified reward model as the PPO child gets it (numpy only: torch tensors would travel
+    as shared-memory handles that die with their process)."""
+
+    version: int
+    tensors: dict[str, np.ndarray]
+    architecture: dict
+    obs_mean: np.ndarray
+    obs_var: np.ndarray
+    obs_count: float
+
+    def reward(self) -> RewardFunction:
+        norm = RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
+        return RewardFunction({k: torch.as_tensor(v) for k, v in self.tensors.items()}, self.architecture, norm)
+
+
+@dataclass
+class ObserverUpdate:
+    """One PPO update of the observer's child, for the node (plain values: it crosses processes)."""
+
+    index: int  # 1-based
+    env_steps: int
+    steps_per_second: float
+    version: int  # the reward model it trained on
+    bc: Scores  # the cloned policy's
+    losses: dict[str, float]
+    timings: dict[str, float]
+    evaluation: Scores | None = None  # this update's policy, when evaluated
+
+
+@dataclass
+class Switched:
+    version: int  # the child now trains on this reward model
+
+
+def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, models, stop) -> None:
+    """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
+    WorkerModel; ``node_cfg``: the node's ObserverPolicyConfig. Sends an ObserverUpdate per update
+    (scored every ``node_cfg.eval_every`` and after the last), Switched; None at the end."""
+
+    def load(m: WorkerModel):
+        return m.reward(), m.version
+
+    try:
+        reward = SwappableReward(*load(model))
+
+        def reward_fn(obs, act, next_obs):
+            try:  # a newer model, between two environment steps
+                while True:
+                    reward.swap(*load(models.get_nowait()))
+                    out.put(Switched(reward.version))
+            except queue.Empty:
+                pass
+            return reward(obs, act, next_obs)
+
+        every, actor = node_cfg.eval_every, {k: torch.as_tensor(v) for k, v in actor.items()}
+
+        def score(a) -> Scores:
+            return evaluate_both(a, stats, cfg.env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden,
+                                 cfg.clip_obs)  # fmt: skip
+
+        bc = score(actor)
+        for u in observer_ppo(cfg, actor, stats, reward_fn):
+            if stop.is_set():
+                break
+            k = u.policy_index + 1
+            ev = None
+            if k == cfg.num_updates or (every > 0 and k % every == 0):
+                # Both scores: a narrower std alone wins on sampled returns (docs/results/analysis_HalfCheetah-v5.md).
+                ev = score(u.after.actor)
+            out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
+    except Exception as e:
+        out.put(RuntimeError(f"{type(e).__name__}: {e}"))
+    out.put(None)

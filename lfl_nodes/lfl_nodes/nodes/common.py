@@ -28,6 +28,7 @@ REWARD_MODEL_TOPIC = "lfl/reward_model"
 OBSERVER_PROGRESS_TOPIC = "lfl/observer_progress"
 TRIGGER_SERVICE = "lfl/observer/trigger_inference"
 STATUS_SERVICE = "lfl/observer/status"
+POLICY_STATUS_SERVICE = "lfl/observer_policy/status"
 
 # KEEP_LAST drops chunks on bursts even when RELIABLE (measured: 918 of 2000 at depth 100).
 TRAJECTORY_QOS = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE, depth=1)

@@ -1,8 +1,9 @@
 """observer_policy node: acts on the recovered reward, switching to each newer RewardModel.
 
 It verifies every model's sha256 and dims before use (a bad one is refused with a log line and
-counted), and publishes ObserverProgress scored on the TRUE reward, with the behaviour-cloning
-baseline (the cloned last observed policy) beside it.
+counted by reason, core/observer.py's REFUSE_REASONS, which its status service reports), and
+publishes ObserverProgress scored on the TRUE reward, with the behaviour-cloning baseline (the
+cloned last observed policy) beside it.
 
 Grid world: the observer's policy is the soft-optimal policy of the recovered reward under the
 true dynamics (alpha = 0.3), as in the paper; it takes milliseconds, so it runs in the callback.
@@ -18,6 +19,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import queue
+from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -28,18 +30,18 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 
 from lfl_msgs.msg import ObserverProgress, RewardModel
-from lfl_nodes.core.checkpoint import CheckpointError
+from lfl_msgs.srv import ObserverPolicyStatus
+from lfl_nodes.core.checkpoint import CheckpointError, ChecksumMismatch
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
-from lfl_nodes.core.normalization import RunningMeanStd
-from lfl_nodes.core.observer import SwappableReward, observer_ppo
-from lfl_nodes.core.policy import Scores, evaluate_both
+from lfl_nodes.core.observer import REFUSE_REASONS, ObserverUpdate, Switched, WorkerModel, observer_ppo_worker
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig
-from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS, RewardFunction
+from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,
+    POLICY_STATUS_SERVICE,
     PROGRESS_QOS,
     REWARD_MODEL_TOPIC,
     declare_config,
@@ -72,15 +74,17 @@ class GridPolicy:
         self.node, self.world = node, make_gridworld()
         self.policy: np.ndarray | None = None
 
-    def take(self, msg, header, tensors, policy) -> str | None:
-        """Act on a verified model; the reason when it does not fit."""
+    def take(self, msg, header, tensors, policy) -> tuple[str, str] | None:
+        """Act on a verified model; (reason, why) when it does not fit."""
         S, A = self.world.num_states, self.world.num_actions
         arch = header.architecture
         if arch.get("kind") != "tabular" or (arch.get("num_states"), arch.get("num_actions")) != (S, A):
-            return f"architecture {arch} does not fit the {S}x{A} grid world"
+            return "wrong_env", f"architecture {arch} does not fit the {S}x{A} grid world"
         reward = tensors.get("reward")
-        if reward is None or reward.shape != (S, A) or not np.all(np.isfinite(reward)):
-            return f"reward tensor must be finite with shape {(S, A)}"
+        if reward is None or reward.shape != (S, A):
+            return "wrong_env", f"reward tensor must have shape {(S, A)}"
+        if not np.all(np.isfinite(reward)):
+            return "not_finite", "reward tensor that is not finite (NaN or Inf)"
         self.policy = grid_observer_policy(self.world, reward)
         score = grid_score(self.world, self.policy)
         bc = policy.get("policy")
@@ -103,23 +107,6 @@ class GridPolicy:
         pass
 
 
-@dataclass
-class WorkerModel:
-    """A verified reward model as the PPO child gets it (numpy only: torch tensors would travel
-    as shared-memory handles that die with their process)."""
-
-    version: int
-    tensors: dict[str, np.ndarray]
-    architecture: dict
-    obs_mean: np.ndarray
-    obs_var: np.ndarray
-    obs_count: float
-
-    def reward(self) -> RewardFunction:
-        norm = RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
-        return RewardFunction({k: torch.as_tensor(v) for k, v in self.tensors.items()}, self.architecture, norm)
-
-
 class PPOPolicy:
     """MuJoCo: PPO on the recovered reward from the cloned policy in a spawned child process; a
     newer model goes to the child, which swaps it in between two environment steps."""
@@ -132,20 +119,20 @@ class PPOPolicy:
         probe.close()
         self.proc = None  # the PPO child, started by the first usable model
 
-    def take(self, msg, header, tensors, policy) -> str | None:
+    def take(self, msg, header, tensors, policy) -> tuple[str, str] | None:
         arch, dims, node = header.architecture, self.dims, self.node
         if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != dims:
-            return f"architecture {arch} does not fit {node.cfg.env_id} (obs, act) = {dims}"
+            return "wrong_env", f"architecture {arch} does not fit {node.cfg.env_id} (obs, act) = {dims}"
         model = WorkerModel(header.version, {k: np.asarray(v) for k, v in tensors.items()}, arch,
                             np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)  # fmt: skip
         try:  # built here only to refuse a bad model; the child builds its own
             model.reward()
         except (RuntimeError, KeyError, ValueError, TypeError) as e:
-            return f"reward tensors do not load ({type(e).__name__}: {e})"
+            return "wrong_env", f"reward tensors do not load ({type(e).__name__}: {e})"
         if len(header.obs_mean) not in (0, dims[0]):
-            return f"normalisation for {len(header.obs_mean)} dims, the env has {dims[0]}"
+            return "wrong_env", f"normalisation for {len(header.obs_mean)} dims, the env has {dims[0]}"
         if not all(np.isfinite(v).all() for v in (*tensors.values(), *policy.values())):
-            return "weights that are not finite (NaN or Inf)"
+            return "not_finite", "weights that are not finite (NaN or Inf)"
         if policy:  # checked here, not by a crash of the child that would train from it
             try:
                 hidden = header.policy_architecture.get("hidden", 64)
@@ -154,13 +141,13 @@ class PPOPolicy:
                 with torch.random.fork_rng(devices=[]):
                     GaussianActor(*dims, hidden).load_state_dict({k: torch.as_tensor(v) for k, v in policy.items()})
             except (RuntimeError, KeyError, ValueError, TypeError) as e:
-                return f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})"
+                return "wrong_env", f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})"
         if self.proc is not None:
             node.version, self.num_policies = header.version, len(header.policy_indices)
             self.models.put(model)  # the child swaps it in and says so
             return None
         if not policy:
-            return "no cloned policy to start from"
+            return "no_policy", "no cloned policy to start from"
         node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
         stats = header.norm
         cfg = replace(self.ppo_cfg, env_id=node.cfg.env_id)
@@ -228,10 +215,12 @@ class ObserverPolicyNode(Node):
         self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / "observer_policy.csv" if self.cfg.metrics_dir else None)
         self.version = 0
         self.history: list[ObserverProgress] = []
-        self.refused = 0
+        self.refusals: Counter[str] = Counter()  # by reason (REFUSE_REASONS)
+        self.accepted_models = 0
         self.progress = self.create_publisher(ObserverProgress, OBSERVER_PROGRESS_TOPIC, PROGRESS_QOS)
         self.pending: list[RewardModel] = []
         self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.pending.append, LATCHED_QOS)
+        self.create_service(ObserverPolicyStatus, POLICY_STATUS_SERVICE, self.on_status)
         self.create_timer(0.02, self._drain)
         self.get_logger().info(f"waiting for reward models on {REWARD_MODEL_TOPIC}")
 
@@ -243,9 +232,21 @@ class ObserverPolicyNode(Node):
     def policy(self) -> np.ndarray | None:  # the grid world's current policy
         return getattr(self.backend, "policy", None)
 
-    def _refuse(self, msg: RewardModel, why: str) -> None:
-        self.get_logger().error(f"refused reward model v{msg.version} of run {msg.run_id!r}: {why}")
-        self.refused += 1  # after the log line: a watcher of the count finds the line written
+    @property
+    def refused(self) -> int:  # every reward model refused so far
+        return sum(self.refusals.values())
+
+    def _refuse(self, msg: RewardModel, reason: str, why: str) -> None:
+        assert reason in REFUSE_REASONS, reason
+        self.get_logger().error(f"refused reward model v{msg.version} of run {msg.run_id!r} ({reason}): {why}")
+        self.refusals[reason] += 1  # after the log line: a watcher of the count finds the line written
+
+    def on_status(self, request, response):
+        response.version, response.accepted_models = self.version, self.accepted_models
+        response.refused_reasons = list(REFUSE_REASONS)
+        response.refused_counts = [self.refusals[r] for r in REFUSE_REASONS]
+        response.progress_messages = len(self.history)
+        return response
 
     def _drain(self) -> None:
         # Transient-local progress did not always reach a subscriber that matched after it was
@@ -258,16 +259,17 @@ class ObserverPolicyNode(Node):
 
     def on_model(self, msg: RewardModel) -> None:
         if self.cfg.run_id and msg.run_id != self.cfg.run_id:
-            return self._refuse(msg, f"foreign run (following {self.cfg.run_id!r})")
+            return self._refuse(msg, "foreign_run", f"following {self.cfg.run_id!r}")
         if msg.version <= self.version:
-            return self._refuse(msg, f"not newer than v{self.version}")
+            return self._refuse(msg, "not_newer", f"not newer than v{self.version}")
         try:
             header, tensors, policy = msg_to_reward_model(msg)
         except CheckpointError as e:
-            return self._refuse(msg, str(e))
-        why = self.backend.take(msg, header, tensors, policy)
-        if why is not None:
-            self._refuse(msg, why)
+            return self._refuse(msg, "checksum" if isinstance(e, ChecksumMismatch) else "malformed", str(e))
+        refusal = self.backend.take(msg, header, tensors, policy)
+        if refusal is not None:
+            return self._refuse(msg, *refusal)
+        self.accepted_models += 1
 
     def publish_progress(self, run_id, version, num_policies, update, env_steps, ret, episodes, bc, mean_action,
                          bc_mean_action=math.nan):  # fmt: skip
@@ -283,67 +285,6 @@ class ObserverPolicyNode(Node):
     def close(self) -> None:
         self.metrics.close()
         self.backend.close()
-
-
-@dataclass
-class ObserverUpdate:
-    """One PPO update of the observer's child, for the node (plain values: it crosses processes)."""
-
-    index: int  # 1-based
-    env_steps: int
-    steps_per_second: float
-    version: int  # the reward model it trained on
-    bc: Scores  # the cloned policy's
-    losses: dict[str, float]
-    timings: dict[str, float]
-    evaluation: Scores | None = None  # this update's policy, when evaluated
-
-
-@dataclass
-class Switched:
-    version: int  # the child now trains on this reward model
-
-
-def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg: ObserverPolicyConfig, out, models, stop
-                        ) -> None:  # fmt: skip
-    """PPO on the recovered reward in the child process. ``model`` and what arrives on ``models``:
-    WorkerModel. Sends an ObserverUpdate per
-    update (scored every ``node_cfg.eval_every`` and after the last), Switched; None at the end."""
-
-    def load(m: WorkerModel):
-        return m.reward(), m.version
-
-    try:
-        reward = SwappableReward(*load(model))
-
-        def reward_fn(obs, act, next_obs):
-            try:  # a newer model, between two environment steps
-                while True:
-                    reward.swap(*load(models.get_nowait()))
-                    out.put(Switched(reward.version))
-            except queue.Empty:
-                pass
-            return reward(obs, act, next_obs)
-
-        every, actor = node_cfg.eval_every, {k: torch.as_tensor(v) for k, v in actor.items()}
-
-        def score(a) -> Scores:
-            return evaluate_both(a, stats, cfg.env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden,
-                                 cfg.clip_obs)  # fmt: skip
-
-        bc = score(actor)
-        for u in observer_ppo(cfg, actor, stats, reward_fn):
-            if stop.is_set():
-                break
-            k = u.policy_index + 1
-            ev = None
-            if k == cfg.num_updates or (every > 0 and k % every == 0):
-                # Both scores: a narrower std alone wins on sampled returns (docs/results/analysis_HalfCheetah-v5.md).
-                ev = score(u.after.actor)
-            out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
-    except Exception as e:
-        out.put(RuntimeError(f"{type(e).__name__}: {e}"))
-    out.put(None)
 
 
 def main(args=None):
