@@ -139,6 +139,10 @@ class ProcessGraph:
     def python(self, script: str, *args: str, name: str | None = None) -> subprocess.Popen:
         return self.start([sys.executable, str(PROCS / script), *args], name or Path(script).stem)
 
+    def python_module(self, module: str, *args: str, name: str | None = None) -> subprocess.Popen:
+        """A node's own process, as its console script runs it: ``module``'s main()."""
+        return self.start([sys.executable, "-c", f"from {module} import main; main()", *args], name or module)
+
     def wait_for_line(self, proc: subprocess.Popen, text: str, timeout: float = 60.0) -> None:
         log = next(lg for p, lg in self.procs if p is proc)
         deadline = time.monotonic() + timeout

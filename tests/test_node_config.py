@@ -51,6 +51,10 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("observer_policy", ["env_id:=HalfCheetah-v5", "device:=tpu"], "device must be auto, cpu or cuda"),
         ("observer_policy", ["eval_every:=-1"], "eval_every and wait_for_progress_subscribers must be >= 0"),
         ("learner", ["q_lr:=2.0"], "q_lr and svi_step must be in (0, 1]"),
+        ("learner", ["learner:=bogus"], "learner must be one of ('spi', 'svi', 'qlearning', 'random'), got 'bogus'"),
+        ("learner", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered Gymnasium env"),
+        ("observer", ["env_id:=HalfCheeta-v5"], "env_id 'HalfCheeta-v5' is neither gridworld nor a registered"),
+        ("observer_policy", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):
@@ -61,6 +65,31 @@ def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params,
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
     assert r.returncode == 2 and len(errors) == 1 and problem in errors[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("node", ["learner", "observer", "observer_policy"])
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        (None, "params file not found"),
+        ("observer: [\n", "cannot read params file"),
+        ("just some text\n", "not a params file"),
+        ("someone_else:\n  ros__parameters:\n    seed: 1\n", "no '{node}' (or '/**') section"),
+    ],
+    ids=["missing", "not_yaml", "not_params", "other_node"],
+)
+def test_a_bad_params_file_is_refused_naming_it(node, content, problem, tmp_path):
+    """A params file that is missing, not YAML, no params file or without the node's section: one
+    error line naming the file, exit 2, before the node does anything (rcl printed a traceback for
+    the first two and silently applied nothing for the last two)."""
+    f = tmp_path / "params.yaml"
+    if content is not None:
+        f.write_text(content)
+    r = run_node(node, "--ros-args", "--params-file", str(f), "-p", f"output_dir:={tmp_path / 'o'}")
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and len(errors) == 1, r.stderr
+    assert errors[0].startswith(f"error: {f}: ") and problem.format(node=node) in errors[0], errors
+    assert "Traceback" not in r.stderr and "[ERROR]" not in r.stderr and not (tmp_path / "o").exists()
 
 
 def test_an_output_dir_that_is_a_file_is_refused_at_start(tmp_path):

@@ -287,6 +287,38 @@ def test_observer_policy_counts_its_refusals_by_reason_on_its_status_service(gra
     assert "reward model version: 1" in r.stdout and "accepted reward models: 1" in r.stdout
 
 
+def test_a_latched_bad_model_is_refused_again_after_a_restart(graph, processes):
+    """A bad RewardModel stays latched (transient local) on the topic: an observer_policy process
+    refuses it, counts it and keeps running; restarted, it gets the same model again and again
+    refuses and counts it, without a crash (finding 5: a latched bad model crashed it on every restart)."""
+    import signal
+
+    import rclpy
+    from conftest import grid_reward_model
+
+    from lfl_msgs.srv import ObserverPolicyStatus
+    from lfl_nodes.nodes.common import POLICY_STATUS_SERVICE
+
+    pub_node = graph.add(rclpy.create_node("latching_pub", context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    pub.publish(_mutated(grid_reward_model(version=7), architecture_json="null"))  # latched before any reader
+    for start in range(2):
+        p = processes.python_module("lfl_nodes.nodes.observer_policy", name=f"observer_policy{start}")
+        counts: dict = {}
+        while counts.get("malformed", 0) == 0:
+            assert p.poll() is None, processes.log(p)
+            status = call(graph, pub_node, ObserverPolicyStatus, POLICY_STATUS_SERVICE, ObserverPolicyStatus.Request(),
+                          timeout=60)  # fmt: skip
+            counts = dict(zip(status.refused_reasons, status.refused_counts, strict=True))
+        assert sum(counts.values()) == 1 and status.version == 0 and status.accepted_models == 0
+        assert p.poll() is None
+        p.send_signal(signal.SIGINT)
+        assert processes.wait(p, timeout=60) == 0, processes.log(p)
+        assert "refused reward model v7 of run 'run' (malformed)" in processes.log(p)
+        assert "Traceback" not in processes.log(p)
+        graph.wait_for(lambda: pub.get_subscription_count() == 0, 30, "the stopped reader to leave")
+
+
 def test_wrong_parameters_are_refused_with_a_clear_error(graph):
     with pytest.raises(ValueError, match="learner must be one of"):
         LearnerNode(context=graph.context, parameter_overrides=overrides(learner="bogus"))

@@ -10,6 +10,7 @@ episode ends are identical to it (tests/test_vector_env.py).
 
 from __future__ import annotations
 
+import importlib
 import json
 import mmap
 import os
@@ -28,6 +29,21 @@ def make_sync_envs(env_id: str, n: int) -> gym.vector.VectorEnv:
     # Same-step autoreset: the step that ends an episode returns the true s' in info["final_obs"].
     return gym.make_vec(env_id, num_envs=n, vectorization_mode="sync",
                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})  # fmt: skip
+
+
+def check_env_id(env_id: str) -> None:
+    """ValueError unless ``env_id`` is ``gridworld`` or a Gymnasium id registered here (a
+    ``module:Env-v0`` id imports its module first, as gym.make does), found at a node's start
+    instead of by a crash or a silent wait later. Nothing is built: MuJoCo is not loaded."""
+    if env_id == "gridworld":
+        return
+    module, _, name = env_id.rpartition(":")
+    try:
+        if module:
+            importlib.import_module(module)
+        gym.spec(name)
+    except (ImportError, gym.error.Error) as e:
+        raise ValueError(f"env_id {env_id!r} is neither gridworld nor a registered Gymnasium env ({e})") from None
 
 
 def available_cores() -> int:

@@ -17,7 +17,7 @@ from rclpy._rclpy_pybind11 import RCLError
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.parameter import Parameter
+from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from lfl_nodes.core.config_help import field_help
@@ -54,7 +54,11 @@ def declare_config(node: Node, config_cls, overrides: dict | None = None, prefix
     ``prefix`` keeps two configs with clashing meanings apart (neural_gamma vs gamma).
     The field's comment is the parameter's description (``--help``); every parameter is read-only,
     as the nodes read them once at start (a later ``set`` would be silently ignored otherwise).
-    A value of the wrong type or one the config refuses raises ConfigError naming the parameter."""
+    A value of the wrong type or one the config refuses raises ConfigError naming the parameter,
+    as does a params file of spin_node's command line without this node's section (checked here, at
+    the node's first config: before the node has done anything)."""
+    if _SPIN_ARGV is not None:
+        check_params_files(node, _SPIN_ARGV)
     values = {}
     helps = field_help(config_cls)
     for f in dataclasses.fields(config_cls):
@@ -89,6 +93,35 @@ def check_unknown_parameters(node: Node) -> None:
     unknown = sorted(set(node._parameter_overrides) - set(node._parameters) - {"use_sim_time"})
     if unknown:
         raise ConfigError(f"{node.get_name()} has no parameter(s) {', '.join(unknown)} (--help lists them)")
+
+
+def params_files(argv: list[str]) -> list[str]:
+    """The ``--params-file`` arguments of a command line's ROS arguments."""
+    ros = argv[argv.index("--ros-args") + 1 :] if "--ros-args" in argv else []
+    return [b for a, b in zip(ros, ros[1:], strict=False) if a == "--params-file"]
+
+
+_SPIN_ARGV: list[str] | None = None  # the command line of the node spin_node runs in this process
+
+
+def check_params_files(node: Node, argv: list[str]) -> None:
+    """Refuse a params file without a section for this node (nor ``/**``): rcl would apply none of
+    it, silently (another node's file, a typo in the node's name, a file that is no params file)."""
+    from lfl_nodes.nodes.params import ParamsFileError, params_section
+
+    if getattr(node, "_lfl_params_checked", False):
+        return
+    node._lfl_params_checked = True
+    for path in params_files(argv):
+        errors = []
+        for name in (node.get_name(), node.get_fully_qualified_name()):
+            try:
+                params_section(path, name)
+                break
+            except ParamsFileError as e:
+                errors.append(e)
+        else:
+            raise ConfigError(str(errors[0]))
 
 
 def describe_parameters(node: Node) -> str:
@@ -147,13 +180,29 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(args if args is not None else sys.argv)
     want_help = help_requested(argv)
-    rclpy.init(args=argv)
+    global _SPIN_ARGV
+    _SPIN_ARGV = argv
+    try:
+        for path in params_files(argv):  # refused here, not by rcl's traceback (or its silence)
+            if not Path(path).is_file():
+                raise ConfigError(f"{path}: params file not found")
+            try:
+                parameter_dict_from_yaml_file(path)
+            except (AttributeError, TypeError):  # rclpy's parser on a top level that is no mapping
+                raise ConfigError(f"{path}: not a params file (no node sections with ros__parameters)") from None
+            except Exception as e:  # yaml's errors for bad syntax, rclpy's for a malformed layout
+                raise ConfigError(f"{path}: cannot read params file: {e}") from None
+        rclpy.init(args=argv)  # RCLError on what rcl's parser alone refuses
+    except (ConfigError, RCLError) as e:
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
+        return 2
     node = None
     code = 0
     try:
         try:
             node = node_factory()
             check_unknown_parameters(node)
+            check_params_files(node, argv)
         except (ValueError, *expected) as e:  # ConfigError, the configs' own checks (__post_init__), ...
             print(f"error: {e}", file=sys.stderr, flush=True)
             code = 2

@@ -31,6 +31,7 @@ from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
@@ -66,6 +67,7 @@ class LearnerNodeConfig:
             raise ValueError(f"backend must be lfl or sb3, got {self.backend!r}")
         if self.publish_from < 0 or self.eval_episodes < 0 or self.period_s < 0:
             raise ValueError("publish_from, eval_episodes and period_s must be >= 0")
+        check_env_id(self.env_id)
 
 
 class GridBackend:

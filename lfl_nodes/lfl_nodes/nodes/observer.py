@@ -37,6 +37,7 @@ from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.core.trex import TrexConfig
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     REWARD_MODEL_TOPIC,
@@ -75,6 +76,7 @@ class ObserverNodeConfig:
             raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.env_index < -1:
             raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
+        check_env_id(self.env_id)  # a typo would otherwise let the first chunk set the dims
         out = Path(self.output_dir)
         if out.exists() and not out.is_dir():  # found here, not by a crash at the first chunk
             raise ValueError(f"output_dir {self.output_dir} exists and is not a directory")
@@ -120,13 +122,14 @@ class ObserverNode(Node):
 
     def _env_dims(self) -> tuple[int, int, int, int] | None:
         """(obs_dim, act_dim, num_states, num_actions) of env_id: a chunk of another shape is refused
-        (inconsistent_dims) before it can size a fit. None for an env Gymnasium does not know."""
+        (inconsistent_dims) before it can size a fit. None for a registered env that does not build
+        here (an unknown env_id is refused at start, by the config)."""
         if self.cfg.env_id == "gridworld":
             w = make_gridworld()
             return (1, 1, w.num_states, w.num_actions)
         try:
             env = gym.make(self.cfg.env_id)
-        except Exception as e:  # a user's env that is not registered here: the first chunk decides
+        except Exception as e:  # a missing dependency, ...: the first chunk decides
             self.get_logger().warning(f"cannot make {self.cfg.env_id} ({type(e).__name__}); its dims come from "
                                       f"the first chunk")  # fmt: skip
             return None

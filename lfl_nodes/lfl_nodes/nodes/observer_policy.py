@@ -38,6 +38,7 @@ from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import REFUSE_REASONS, ObserverUpdate, Switched, WorkerModel, observer_ppo_worker
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     OBSERVER_PROGRESS_TOPIC,
@@ -64,6 +65,7 @@ class ObserverPolicyConfig:
     def __post_init__(self):
         if self.eval_every < 0 or self.eval_episodes < 1 or self.wait_for_progress_subscribers < 0:
             raise ValueError("eval_every and wait_for_progress_subscribers must be >= 0, eval_episodes >= 1")
+        check_env_id(self.env_id)
 
 
 class GridPolicy:
