@@ -1,7 +1,11 @@
 """Fuzzing the door: random TrajectoryChunk messages (sizes, dims, strings, NaN/Inf, discrete
 ranges) never crash the conversion, the buffer or a live observer; each is accepted or counted
 as rejected by reason, and valid chunks are accepted exactly once. Mutated RewardModel messages
-never crash the observer policy: each is refused and counted, and nothing starts training on it."""
+never crash the observer policy: each is refused and counted (over DDS, by the reason it must
+give, read on its status service), nothing starts training on it, and a valid one is taken once.
+
+Each live example runs its nodes in a namespace of its own, so that no earlier example's node
+hears it."""
 
 import array
 import hashlib
@@ -41,6 +45,18 @@ def chunks(draw):
     return m
 
 
+def valid_grid_policy(k: int, run="run-a", steps=10) -> list[TrajectoryChunk]:
+    """A grid-world policy's trajectory (state and action indices) in chunks of 4 steps."""
+    from lfl_nodes.core.gridworld import make_gridworld
+
+    w, rng = make_gridworld(), np.random.default_rng(k)
+    idx = lambda n: rng.integers(0, n, (steps, 1)).astype(np.float32)  # noqa: E731
+    no = np.zeros(steps, bool)
+    t = Trajectory(idx(w.num_states), idx(w.num_states), idx(w.num_actions), no, no, policy_index=k,
+                   num_states=w.num_states, num_actions=w.num_actions)  # fmt: skip
+    return trajectory_to_chunks(t, run, max_steps=4)
+
+
 def valid_policy(k: int, run="run-a", steps=10) -> list[TrajectoryChunk]:
     rng = np.random.default_rng(k)
     x = lambda d: rng.standard_normal((steps, d)).astype(np.float32)  # noqa: E731
@@ -73,27 +89,34 @@ def test_random_chunks_never_crash_and_are_all_accounted_for(junk, cut):
 
 
 @settings(max_examples=4, deadline=None, suppress_health_check=list(HealthCheck))  # a node per example
-@given(junk=st.lists(chunks(), min_size=10, max_size=20))
-def test_a_live_observer_takes_random_chunks_without_a_crash(graph, tmp_path, junk):
+@given(junk=st.lists(chunks(), min_size=10, max_size=20), cut=st.integers(0, 20))
+def test_a_live_observer_takes_random_chunks_without_a_crash(graph, tmp_path, junk, cut):
+    """Junk around two valid grid-world policies, in order, over DDS: every message accepted or
+    counted by reason, and the valid chunks, only they, accepted and stored, each exactly once. (No
+    junk chunk can be valid here: none has the grid world's 25 states and 4 actions.)"""
     import rclpy
 
     from lfl_nodes.nodes.common import TRAJECTORY_QOS, TRAJECTORY_TOPIC, overrides
     from lfl_nodes.nodes.observer import ObserverNode
 
-    out = tmp_path / f"obs{len(graph.nodes)}"
-    obs = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(
+    n = len(graph.nodes)
+    out = tmp_path / f"obs{n}"
+    obs = graph.add(ObserverNode(context=graph.context, namespace=f"/fuzz{n}", parameter_overrides=overrides(
         env_id="gridworld", output_dir=str(out), fit_every=0)))  # fmt: skip
-    node = graph.add(rclpy.create_node(f"fuzz_pub{len(graph.nodes)}", context=graph.context))
+    node = graph.add(rclpy.create_node("fuzz_pub", namespace=f"/fuzz{n}", context=graph.context))
     pub = node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
     graph.wait_for(lambda: pub.get_subscription_count() >= 1, 10, "discovery")
-    for m in junk:
+    good = [m for k in (7, 8) for m in valid_grid_policy(k)]
+    stream = junk[:cut] + good + junk[cut:]
+    for m in stream:
         pub.publish(m)
-    graph.wait_for(lambda: obs.buffer.accepted_chunks + sum(obs.buffer.rejected.values()) >= len(junk), 30,
+    b = obs.buffer
+    graph.wait_for(lambda: b.accepted_chunks + sum(b.rejected.values()) >= len(stream), 30,
                    "every message accounted for")  # fmt: skip
-    # A continuous junk chunk can never be accepted by a grid-world observer, nor can most others.
-    assert obs.buffer.accepted_chunks + sum(obs.buffer.rejected.values()) == len(junk)
-    assert all(p.stat().st_size > 0 for p in (out / "chunks").rglob("*.safetensors"))  # only accepted ones stored
-    assert len(list((out / "chunks").rglob("*.safetensors"))) == obs.buffer.accepted_chunks
+    assert b.accepted_chunks + sum(b.rejected.values()) == len(stream)
+    assert b.accepted_chunks == len(good) and b.complete_policies() == [7, 8] and b.run_id == "run-a"
+    stored = sorted((out / "chunks").rglob("*.safetensors"))
+    assert len(stored) == len(good) and all(p.parent.name == "run-a" for p in stored)  # only accepted ones
 
 
 def _valid_reward_model():
@@ -190,3 +213,133 @@ def test_the_observer_policy_refuses_every_mutated_reward_model(graph):
         assert node.refused == before + 1 and node.proc is None and node.version == 0
 
     check()
+
+
+TEXT = st.text(alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=40)
+ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True)
+
+
+def _copy_model(m):
+    from lfl_msgs.msg import RewardModel
+
+    out = RewardModel()
+    for f in m.get_fields_and_field_types():
+        setattr(out, f, getattr(m, f))
+    return out
+
+
+def _arch_reason(text: str) -> str:
+    """What observer_policy must say to an architecture_json of ``text`` (the rest valid)."""
+    import json
+
+    try:
+        arch = json.loads(text)
+    except ValueError:
+        return "malformed"
+    if not isinstance(arch, dict):
+        return "malformed"
+    return "wrong_env"  # a dict that is not the grid's own: drawn so that it never is
+
+
+@st.composite
+def grid_models(draw, base):
+    """(reason, message): the valid grid-world model ``base`` of run "run" with one field drawn at
+    random, and the reason an observer_policy following run "run" at v0 must refuse it with."""
+    import json
+
+    from lfl_nodes.core.checkpoint import encode_tensors, sha256
+
+    m = _copy_model(base)
+    m.version = draw(st.integers(1, 50))
+    arch = json.loads(m.architecture_json)
+    S, A = arch["num_states"], arch["num_actions"]
+    what = draw(st.sampled_from(["run", "version", "sha", "policy_sha", "payload", "arch_json", "dims", "kind",
+                                 "shape", "not_finite", "norm", "indices", "losses"]))  # fmt: skip
+    if what == "run":
+        m.run_id = draw(TEXT.filter(lambda r: r != "run"))
+        return "foreign_run", m
+    if what == "version":
+        m.version = 0
+        return "not_newer", m
+    if what in ("sha", "policy_sha"):
+        field = "weights_sha256" if what == "sha" else "policy_sha256"
+        setattr(m, field, draw(st.one_of(TEXT, st.just("0" * 64)).filter(lambda h: h != getattr(base, field))))
+        return "checksum", m
+    if what == "payload":  # bytes that are no safetensors (or none), with the checksum they have
+        m.weights = draw(st.binary(max_size=64))
+        m.weights_sha256 = sha256(bytes(m.weights))
+        return "malformed", m
+    if what == "arch_json":
+        m.architecture_json = draw(st.one_of(TEXT, st.sampled_from(["null", "[1]", "{", '"x"', "3", "{}", "NaN"])))
+        return _arch_reason(m.architecture_json), m
+    if what in ("dims", "kind"):
+        key = draw(st.sampled_from(["num_states", "num_actions"])) if what == "dims" else "kind"
+        right = arch[key]
+        value = draw(st.one_of(st.integers(-(2**40), 2**40), TEXT, st.none(), st.booleans(), ANY_FLOAT)
+                     .filter(lambda v: not (v == right)))  # fmt: skip
+        m.architecture_json = json.dumps({**arch, key: value})
+        return "wrong_env", m
+    if what in ("shape", "not_finite"):
+        if what == "shape":
+            shape = draw(st.tuples(st.integers(0, 30), st.integers(0, 6)).filter(lambda sh: sh != (S, A)))
+            reward = np.zeros(shape)
+        else:
+            reward = np.zeros((S, A))
+            at = draw(st.integers(0, S - 1)), draw(st.integers(0, A - 1))
+            reward[at] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+        m.weights = encode_tensors({"reward": reward})
+        m.weights_sha256 = sha256(bytes(m.weights))
+        return ("wrong_env" if what == "shape" else "not_finite"), m
+    if what == "norm":  # lengths that differ, or a value that is not finite
+        m.obs_mean = draw(st.lists(ANY_FLOAT, max_size=4))
+        m.obs_var = draw(st.lists(ANY_FLOAT, max_size=4))
+        m.obs_count = draw(ANY_FLOAT)
+        values = [*m.obs_mean, *m.obs_var, m.obs_count]
+        if len(m.obs_mean) == len(m.obs_var) and all(np.isfinite(values)):
+            m.obs_count = float("nan")
+        return "malformed", m
+    if what == "indices":
+        m.policy_indices = []
+        return "malformed", m
+    m.loss_names = draw(st.lists(TEXT, max_size=3))
+    m.loss_values = draw(st.lists(ANY_FLOAT, max_size=3).filter(lambda v: len(v) != len(m.loss_names)))
+    return "malformed", m
+
+
+@settings(max_examples=15, deadline=None, suppress_health_check=list(HealthCheck))  # a node per example
+@given(data=st.data())
+def test_a_live_observer_policy_refuses_random_reward_models_over_dds_by_reason(graph, data):
+    """Random broken grid-world RewardModels published one by one to a live observer_policy: none
+    crashes it, each is refused and counted under the reason it must be (read on its status service),
+    and then a valid model is taken, once: sent again it is refused as not newer."""
+    from collections import Counter
+
+    import rclpy
+    from conftest import grid_reward_model
+
+    from lfl_msgs.msg import RewardModel
+    from lfl_msgs.srv import ObserverPolicyStatus
+    from lfl_nodes.nodes.common import LATCHED_QOS, POLICY_STATUS_SERVICE, REWARD_MODEL_TOPIC, overrides
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyNode
+
+    base = grid_reward_model(version=100, run_id="run")
+    sent = data.draw(st.lists(grid_models(base), min_size=6, max_size=12))
+    ns = f"/fuzz{len(graph.nodes)}"
+    node = graph.add(ObserverPolicyNode(context=graph.context, namespace=ns,
+                                        parameter_overrides=overrides(run_id="run")))  # fmt: skip
+    pub_node = graph.add(rclpy.create_node("fuzz_pub", namespace=ns, context=graph.context))
+    pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() >= 1, 10, "discovery")
+    stream = [*sent, (None, base), ("not_newer", base)]
+    for i, (_, m) in enumerate(stream):  # one at a time: the subscription keeps the last one only
+        pub.publish(m)
+        graph.wait_for(lambda n=i: node.refused + node.accepted_models == n + 1, 20, f"model {i} handled")
+    client = pub_node.create_client(ObserverPolicyStatus, POLICY_STATUS_SERVICE)
+    assert client.wait_for_service(timeout_sec=10)
+    future = client.call_async(ObserverPolicyStatus.Request())
+    graph.wait_for(future.done, 10, "the status answer")
+    status = future.result()
+    expected = Counter(reason for reason, _ in stream if reason)
+    got = dict(zip(status.refused_reasons, status.refused_counts, strict=True))
+    assert set(expected) <= set(got) and got == {r: expected[r] for r in got}, [r for r, _ in stream]
+    assert status.accepted_models == 1 and status.version == 100 and status.progress_messages == 1
