@@ -1,7 +1,7 @@
 """Multi-host over DDS, tested only inside two network namespaces that the test creates and removes,
 joined by a veth pair and with no route to the host's interfaces: a learner in one "host" and an
-observer in the other find each other only as named unicast peers (LFL_PEERS), and not at all
-without them (discovery stays on each namespace's loopback)."""
+observer with observer_policy in the other find each other only as named unicast peers
+(LFL_PEERS), and not at all without them (discovery stays on each namespace's loopback)."""
 
 import os
 import shutil
@@ -59,7 +59,9 @@ def _in(ns: str, peers: str, *argv: str) -> list[str]:
     return ["ip", "netns", "exec", ns, *env, str(ROOT / "scripts/ros2"), "run", "lfl_nodes", *argv]
 
 
-def test_a_learner_and_an_observer_on_two_hosts_meet_only_as_unicast_peers(two_hosts, processes, tmp_path):
+def test_the_pipeline_on_two_hosts_meets_only_as_unicast_peers(two_hosts, processes, tmp_path):
+    """The grid-world pipeline across the veth: the learner's chunks reach the observer, whose
+    models reach observer_policy, whose status is then read from the learner's host."""
     (ns_a, ip_a), (ns_b, ip_b) = two_hosts["a"], two_hosts["b"]
     learner_args = ("learner", "--ros-args", "-p", "env_id:=gridworld", "-p", "trajectory_length:=200",
                     "-p", "improvements:=2")  # fmt: skip
@@ -72,12 +74,25 @@ def test_a_learner_and_an_observer_on_two_hosts_meet_only_as_unicast_peers(two_h
         p.send_signal(signal.SIGINT)
         processes.wait(p, timeout=30)
     assert "complete (" not in processes.log(alone)  # no "policy k complete (N steps)"
-    # With each other as peers: the chunks cross the veth pair and the observer fits on them.
-    observer = processes.start(_in(ns_b, ip_a, "observer", "--ros-args", "-p", f"output_dir:={tmp_path / 'o2'}",
-                                   "-p", "fit_every:=0"), "observer")  # fmt: skip
+    # With each other as peers: the chunks cross the veth pair, the observer fits on them and
+    # observer_policy, beside it, acts on each model.
+    observer = processes.start(_in(ns_b, ip_a, "observer", "--ros-args", "-p", f"output_dir:={tmp_path / 'o2'}"),
+                               "observer")  # fmt: skip
+    policy = processes.start(_in(ns_b, ip_a, "observer_policy"), "observer_policy")
     learner = processes.start(_in(ns_a, ip_b, *learner_args), "learner")
     assert processes.wait(learner, timeout=120) == 0, processes.log(learner) + processes.log(observer)
     processes.wait_for_line(observer, "policy 2 complete", timeout=30)
-    observer.send_signal(signal.SIGINT)
-    assert processes.wait(observer, timeout=30) == 0, processes.log(observer)
+    processes.wait_for_line(observer, "reward model v", timeout=60)
+    processes.wait_for_line(policy, "observer J = ", timeout=60)  # a model taken, its progress published
+    # Its status, asked from the learner's host: a service call across the veth.
+    status = processes.start(_in(ns_a, ip_b, "observer_status", "--policy", "--timeout", "30"), "status")
+    assert processes.wait(status, timeout=60) == 0, processes.log(status)
+    out = processes.log(status)
+    version = int(out.split("reward model version: ")[1].split()[0])
+    assert version >= 1 and "accepted reward models: " in out and "refused: " in out, out
+    assert int(out.split("progress messages: ")[1].split()[0]) >= 1, out
+    for p in (policy, observer):
+        p.send_signal(signal.SIGINT)
+        assert processes.wait(p, timeout=30) == 0, processes.log(p)
     assert "done: 3 policies published" in processes.log(learner)
+    assert "Traceback" not in processes.log(policy) + processes.log(observer)
