@@ -53,6 +53,7 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("learner", ["q_lr:=2.0"], "q_lr and svi_step must be in (0, 1]"),
         ("learner", ["learner:=bogus"], "learner must be one of ('spi', 'svi', 'qlearning', 'random'), got 'bogus'"),
         ("learner", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered Gymnasium env"),
+        ("learner", ["env_id:=HalfCheetah-v5", "backend:=bogus"], "backend must be lfl or sb3, got 'bogus'"),
         ("observer", ["env_id:=HalfCheeta-v5"], "env_id 'HalfCheeta-v5' is neither gridworld nor a registered"),
         ("observer_policy", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
     ],
