@@ -51,6 +51,11 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("observer_policy", ["env_id:=HalfCheetah-v5", "device:=tpu"], "device must be auto, cpu or cuda"),
         ("observer_policy", ["eval_every:=-1"], "eval_every and wait_for_progress_subscribers must be >= 0"),
         ("learner", ["q_lr:=2.0"], "q_lr and svi_step must be in (0, 1]"),
+        ("learner", ["learner:=bogus"], "learner must be one of ('spi', 'svi', 'qlearning', 'random'), got 'bogus'"),
+        ("learner", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered Gymnasium env"),
+        ("learner", ["env_id:=HalfCheetah-v5", "backend:=bogus"], "backend must be lfl or sb3, got 'bogus'"),
+        ("observer", ["env_id:=HalfCheeta-v5"], "env_id 'HalfCheeta-v5' is neither gridworld nor a registered"),
+        ("observer_policy", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):
@@ -61,6 +66,31 @@ def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params,
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
     assert r.returncode == 2 and len(errors) == 1 and problem in errors[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("node", ["learner", "observer", "observer_policy"])
+@pytest.mark.parametrize(
+    "content, problem",
+    [
+        (None, "params file not found"),
+        ("observer: [\n", "cannot read params file"),
+        ("just some text\n", "not a params file"),
+        ("someone_else:\n  ros__parameters:\n    seed: 1\n", "no '{node}' (or '/**') section"),
+    ],
+    ids=["missing", "not_yaml", "not_params", "other_node"],
+)
+def test_a_bad_params_file_is_refused_naming_it(node, content, problem, tmp_path):
+    """A params file that is missing, not YAML, no params file or without the node's section: one
+    error line naming the file, exit 2, before the node does anything (rcl printed a traceback for
+    the first two and silently applied nothing for the last two)."""
+    f = tmp_path / "params.yaml"
+    if content is not None:
+        f.write_text(content)
+    r = run_node(node, "--ros-args", "--params-file", str(f), "-p", f"output_dir:={tmp_path / 'o'}")
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and len(errors) == 1, r.stderr
+    assert errors[0].startswith(f"error: {f}: ") and problem.format(node=node) in errors[0], errors
+    assert "Traceback" not in r.stderr and "[ERROR]" not in r.stderr and not (tmp_path / "o").exists()
 
 
 def test_an_output_dir_that_is_a_file_is_refused_at_start(tmp_path):
@@ -99,6 +129,36 @@ def test_an_inherited_subnet_discovery_range_is_overridden(tmp_path):
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
                        env={**env, "LFL_PEERS": "10.0.0.2;10.0.0.3"})  # fmt: skip
     assert "range LOCALHOST 10.0.0.2;10.0.0.3" in r.stdout, r.stdout + r.stderr
+
+
+def _console_scripts() -> list[tuple[str, str, str]]:
+    """(name, module, function) of every console_scripts entry point of lfl_nodes' setup.py."""
+    import ast
+    import re
+
+    from conftest import ROOT
+
+    tree = ast.parse((ROOT / "lfl_nodes" / "setup.py").read_text())
+    setup = next(n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, "id", "") == "setup")
+    entry_points = ast.literal_eval(next(k.value for k in setup.keywords if k.arg == "entry_points"))
+    return [re.fullmatch(r"(\w+) = ([\w.]+):(\w+)", e).groups() for e in entry_points["console_scripts"]]
+
+
+@pytest.mark.parametrize("name, module, function", _console_scripts(), ids=[e[0] for e in _console_scripts()])
+def test_every_entry_point_overrides_an_inherited_subnet_discovery_range(name, module, function):
+    """Each console script (observer_status and the offline tools included) runs with LOCALHOST
+    discovery whatever it inherits: the range is read where the script would start DDS (rclpy.init,
+    replaced here so that no participant is made) or, for a tool that never does, as it exits."""
+    code = ("import atexit, os, rclpy\n"
+            "def report(*args, **kwargs):\n"
+            "    print('range', os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'], flush=True)\n"
+            "    os._exit(0)\n"
+            "rclpy.init = report\n"
+            "atexit.register(report)\n"
+            f"from {module} import {function}\n{function}()\n")  # fmt: skip
+    env = {**os.environ, "ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET", "LFL_SHUTDOWN_GRACE_S": "5"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert r.stdout.splitlines()[-1:] == ["range LOCALHOST"], (name, r.stdout, r.stderr)
 
 
 def test_a_killed_observer_stops_counting_as_a_subscriber_within_the_projects_lease(graph, processes, tmp_path):
