@@ -56,6 +56,14 @@ def expected_config(params_file: str, seed: int) -> dict:
     return json.loads(json.dumps(run["sections"]))
 
 
+def same_experiment(record: dict, config: dict) -> bool:
+    """A saved run's config is ``config`` but for what the demo set for that run alone (its paths and
+    waits, ``run_params``)."""
+    local = record.get("run_params", {})
+    strip = lambda c: {n: {k: v for k, v in s.items() if k not in local.get(n, {})} for n, s in c.items()}  # noqa: E731
+    return strip(record.get("config", {})) == strip(config)
+
+
 def _path(params_file: str) -> Path:
     """A params file as given, or relative to the checkout (the defaults)."""
     p = Path(params_file)
@@ -127,7 +135,7 @@ def run_all(params_files: list[str], seeds: int, seed_dir: Path, work: Path, tim
         record = json.loads(path.read_text()) if path.exists() else None
         if (
             record is not None
-            and record.get("config") == config
+            and same_experiment(record, config)
             and (record.get("arms") or (out / "observer" / "checkpoints").is_dir())
         ):
             logging.info(f"[{env} seed {s}] loaded from {path} (same experiment)")
@@ -137,9 +145,10 @@ def run_all(params_files: list[str], seeds: int, seed_dir: Path, work: Path, tim
             out.parent.mkdir(parents=True, exist_ok=True)
             logging.info(f"[{env} seed {s}] running the three nodes with an SB3 learner (logs in {out})")
             res = run_one(f, s, out, timeout_s)
-            record = {"config": res["config"], "params_file": f, "result": {k: res.get(k) for k in
-                      (*KEYS, "env", "seed", "wall_seconds", "observed_policies", "bc_normalized",
-                       "bc_normalized_mean_action")}, **stamp()}  # fmt: skip
+            record = {"config": res["config"], "run_params": res.get("run_params", {}), "params_file": f,
+                      "result": {k: res.get(k) for k in (*KEYS, "env", "seed", "wall_seconds", "observed_policies",
+                                                         "bc_normalized", "bc_normalized_mean_action")},
+                      **stamp()}  # fmt: skip
             _save(path, record)
         if not record.get("arms"):
             logging.info(f"[{env} seed {s}] the controls {', '.join(CONTROLS)} from {out / 'observer'}")

@@ -322,6 +322,7 @@ def main(argv=None) -> int:
         "seed": run["sections"]["learner"].get("seed", 0),
         "params_file": _shown(Path(args.params_file)),
         "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
+        "run_params": demo_params,  # what of config the demo set for this run (paths, waits)
         "commit": _commit(),
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
