@@ -152,3 +152,26 @@ def test_every_bench_and_tool_flag_has_help_and_a_field_flag_the_fields():
     assert len(calls) > 60
     assert all(has_help for *_, has_help in calls), [c for c in calls if not c[2]]
     assert field_help(ObserverNodeConfig)["window"] in " ".join(observer_memory.parser().format_help().split())
+
+
+def test_a_saved_seed_matches_when_only_a_field_added_since_is_missing_at_its_default():
+    """Resume: a seed saved before a config field existed is the same experiment while the field is
+    at its default (the code then runs as before), and another one otherwise."""
+    import copy
+    import json
+    from dataclasses import asdict, replace
+
+    from lfl_nodes.bench.experiment import experiment_from_params
+    from lfl_nodes.bench.lfl_mujoco import same_config
+
+    cfg = experiment_from_params(CONFIG / "mujoco_hopper.yaml", 0)
+    config = json.loads(json.dumps(asdict(cfg)))
+    old = copy.deepcopy(config)
+    del old["algorithm1"]["residual"]  # saved before the field existed
+    assert same_config(config, config, cfg) and same_config(old, config, cfg)
+    on = replace(cfg, algorithm1=replace(cfg.algorithm1, residual=True))
+    assert not same_config(old, json.loads(json.dumps(asdict(on))), on)  # the field now differs from before
+    changed = copy.deepcopy(config)
+    changed["algorithm1"]["alpha_m"] = 0.5
+    assert not same_config(changed, config, cfg) and not same_config(None, config, cfg)
+    assert not same_config({**config, "gone": 1}, config, cfg)  # a field the code no longer has

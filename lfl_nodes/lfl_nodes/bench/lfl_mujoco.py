@@ -15,7 +15,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import MISSING, asdict, fields, is_dataclass
 from pathlib import Path
 
 from lfl_nodes.bench.experiment import (
@@ -28,6 +28,32 @@ from lfl_nodes.bench.experiment import (
 from lfl_nodes.bench.params import parse_sets
 from lfl_nodes.bench.results import repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
+
+
+def same_config(saved: dict | None, config: dict, cfg) -> bool:
+    """``saved`` is ``config``, where a field added to the code since it was saved counts as saved at
+    its default (the code then behaves as before the field existed)."""
+    if saved is None:
+        return False
+    for f in fields(cfg):
+        have, want = saved.get(f.name, _MISSING), config[f.name]
+        value = getattr(cfg, f.name)
+        if is_dataclass(value) and isinstance(have, dict):
+            if not same_config(have, want, value):
+                return False
+        elif have is _MISSING:
+            default = f.default_factory() if f.default_factory is not MISSING else f.default
+            if (
+                default is MISSING
+                or json.loads(json.dumps(asdict(default) if is_dataclass(default) else default)) != want
+            ):
+                return False
+        elif have != want:
+            return False
+    return set(saved) <= set(config)
+
+
+_MISSING = object()
 
 
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
@@ -43,7 +69,7 @@ def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = 
         config = json.loads(json.dumps(asdict(cfg)))
         if path.exists():
             saved = json.loads(path.read_text())
-            if saved.get("config") == config:
+            if same_config(saved.get("config"), config, cfg):
                 logging.info(f"[seed {seed}] loaded from {path} (same experiment)")
                 results.append(saved["result"])
                 continue
