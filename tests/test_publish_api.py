@@ -90,7 +90,23 @@ def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
     node = graph.add(rclpy.create_node("sb3_learner", context=graph.context))
     pub = TrajectoryPublisher(node)
     assert pub.wait_for_subscribers(1, timeout_s=20)
-    env = VecNormalize(make_vec_env(ENV, n_envs=2, seed=0))
+    ends_seen = {0: [], 1: []}  # each env's raw terminal observations, under VecNormalize
+
+    class KeepEnds(gym.Wrapper):
+        def step(self, action):
+            o, r, term, trunc, info = self.env.step(action)
+            if term or trunc:
+                ends_seen[self.index].append(np.asarray(o, np.float32))
+            return o, r, term, trunc, info
+
+    made = []
+
+    def keep_ends(e):  # DummyVecEnv makes env 0, then env 1
+        made.append(KeepEnds(e))
+        made[-1].index = len(made) - 1
+        return made[-1]
+
+    env = VecNormalize(make_vec_env(ENV, n_envs=2, seed=0, wrapper_class=keep_ends))
     model = PPO("MlpPolicy", env, n_steps=200, batch_size=100, n_epochs=1, seed=0, device="cpu")
     model.learn(total_timesteps=3 * 2 * 200, callback=LfLCallback(pub, envs=[0, 1]))
     graph.wait_for(lambda: len(obs.buffer.complete) == 6, 30, "3 policies x 2 envs")
@@ -118,13 +134,21 @@ def test_an_sb3_learner_is_observed_through_its_callback(graph, tmp_path):
             rms.update(raw)
         want = np.clip((raw - rms.mean) / np.sqrt(rms.var + env.epsilon), -env.clip_obs, env.clip_obs)
         assert np.allclose(want, buf["observations"][:, t], atol=1e-5), t
+    # s' at each episode end is the raw terminal observation, un-normalised from VecNormalize's
+    # normalised copy: the same to float rounding where no entry reached clip_obs.
+    for e in (0, 1):
+        published = [t.next_observations[t.terminated | t.truncated] for k, ee in sorted(obs.buffer.complete)
+                     if ee == e for t in [obs.buffer.complete[(k, e)]]]  # fmt: skip
+        got = np.concatenate(published)
+        assert len(got) == len(ends_seen[e]) > 0
+        assert np.allclose(got, np.stack(ends_seen[e]), rtol=1e-4, atol=1e-4), e
     with pytest.raises(TypeError, match="on-policy"):
         SAC("MlpPolicy", gym.make(ENV), seed=0, device="cpu").learn(10, callback=LfLCallback(pub))
 
 
 def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph, tmp_path):
-    """A2C, no VecNormalize: every published row is what SB3 handed its callbacks at that step,
-    exactly, and s' at an episode end is SB3's ``terminal_observation`` (not the reset one)."""
+    """A2C, no VecNormalize, env 1 of 2 chosen: every published row is what SB3 handed its callbacks
+    at that step, exactly, and s' at an episode end is SB3's ``terminal_observation`` (not the reset one)."""
     import rclpy
     from stable_baselines3 import A2C
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
@@ -133,8 +157,9 @@ def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph
     from lfl_nodes.nodes.sb3 import LfLCallback
 
     class Record(BaseCallback):
-        def _init_callback(self) -> None:
-            self.rows = []
+        def __init__(self):
+            super().__init__()
+            self.rows = []  # across both learn calls
 
         def _on_step(self) -> bool:
             loc = self.locals
@@ -152,12 +177,16 @@ def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph
     assert pub.wait_for_subscribers(1, timeout_s=20)
     record = Record()
     model = A2C("MlpPolicy", make_vec_env(ENV, n_envs=2, seed=1), n_steps=100, seed=1, device="cpu")
-    model.learn(total_timesteps=3 * 2 * 100, callback=CallbackList([LfLCallback(pub), record]))
-    graph.wait_for(lambda: len(obs.buffer.complete) == 6, 30, "3 policies x 2 envs")
+    model.learn(total_timesteps=3 * 2 * 100, callback=CallbackList([LfLCallback(pub, envs=[1]), record]))
+    # A learn that continues the model continues the policy count (SB3's updates, not this callback's).
+    model.learn(total_timesteps=2 * 100, callback=CallbackList([LfLCallback(pub, envs=[1]), record]),
+                reset_num_timesteps=False)  # fmt: skip
+    graph.wait_for(lambda: len(obs.buffer.complete) == 4, 30, "4 policies of env 1")
+    assert sorted(obs.buffer.complete) == [(k, 1) for k in range(4)]  # env 1 alone, as asked
     n_ends = 0
-    for k in range(3):
+    for k in range(4):
         rows = record.rows[100 * k : 100 * (k + 1)]
-        for e in (0, 1):
+        for e in (1,):
             t = obs.buffer.complete[(k, e)]
             assert t.policy_index == k and t.env_index == e and t.num_steps == 100
             for i, (o, new, a, done, ends, trunc) in enumerate(rows):
@@ -167,4 +196,4 @@ def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph
                 assert np.array_equal(t.next_observations[i], np.asarray(want_next, np.float32)), (k, e, i)
                 assert (t.terminated[i], t.truncated[i]) == (bool(done[e]) and not trunc[e], bool(done[e]) and trunc[e])
                 n_ends += bool(done[e])
-    assert n_ends >= 6  # InvertedPendulum falls often under an untrained policy: the ends were exercised
+    assert n_ends >= 4  # InvertedPendulum falls often under an untrained policy: the ends were exercised

@@ -7,10 +7,13 @@
     model.learn(total_timesteps=1_000_000, callback=LfLCallback(TrajectoryPublisher(node), envs=[0]))
 
 Each rollout is published as the steps of one policy: policy_index = the number of policy updates
-before it (0 for the initial policy), one trajectory per chosen env. Observations are the raw ones
-(un-normalised when a VecNormalize wraps the env, whose statistics travel beside them), next
-observations the true ones (SB3's terminal_observation at an episode end), actions as sampled
-(before clipping to the action space), terminated apart from truncated (TimeLimit.truncated).
+before it (0 for the initial policy; counted from the model's timesteps, so a ``learn`` that
+continues, ``reset_num_timesteps=False``, continues the count), one trajectory per chosen env.
+Observations are the raw ones (un-normalised when a VecNormalize wraps the env, whose statistics
+travel beside them), next observations the true ones (SB3's terminal_observation at an episode
+end; VecNormalize keeps only its normalised copy, so there s' is un-normalised from it: exact to
+float rounding, but an entry clipped at clip_obs stays clipped), actions as sampled (before
+clipping to the action space), terminated apart from truncated (TimeLimit.truncated).
 On-policy algorithms only (PPO, A2C): an off-policy one (SAC, TD3) has no rollout per policy
 update and is refused.
 
@@ -54,6 +57,8 @@ class LfLCallback(BaseCallback):
         return self.vecnorm.unnormalize_obs(obs) if self.vecnorm is not None else obs
 
     def _on_rollout_start(self) -> None:
+        # One train() call per rollout of n_steps x n_envs steps: the updates before this rollout.
+        self.policy_index = self.model.num_timesteps // (self.model.n_steps * self.training_env.num_envs)
         last = self.vecnorm.get_original_obs() if self.vecnorm is not None else self.model._last_obs
         self.prev = np.array(last, np.float32).reshape(self.training_env.num_envs, -1)
         self.steps: list[tuple] = []
@@ -80,7 +85,8 @@ class LfLCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         obs, nxt, act, term, trunc = (np.stack(x, 1) for x in zip(*self.steps, strict=True))  # (envs, T, ...)
         for e in self.envs:
-            self.publisher.publish(self.rollouts, obs[e], nxt[e], act[e], term[e], trunc[e], env_index=e, **self.stats)
+            self.publisher.publish(self.policy_index, obs[e], nxt[e], act[e], term[e], trunc[e], env_index=e,
+                                   **self.stats)  # fmt: skip
         self.rollouts += 1
 
 
@@ -119,7 +125,7 @@ class _WorkerCallback(LfLCallback):
         self.t0 = time.perf_counter()
 
     def _on_rollout_end(self) -> None:
-        k = self.rollouts
+        k = self.policy_index
         super()._on_rollout_end()  # the rollout's steps, as LfLCallback publishes them
         trajs, self.publisher.trajectories = self.publisher.trajectories, []
         rate = self.num_timesteps / max(time.perf_counter() - self.t0, 1e-9)
