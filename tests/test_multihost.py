@@ -45,8 +45,13 @@ def two_hosts():
             _ip("-n", ns, "addr", "add", addr, "dev", dev)
             _ip("-n", ns, "link", "set", dev, "up")
             _ip("-n", ns, "link", "set", "lo", "up")
-        routes = subprocess.run(["ip", "-n", a, "route"], capture_output=True, text=True, check=True).stdout
-        assert "default" not in routes and routes.count("\n") == 1  # only the veth's own /24
+        for ns, dev in ((a, f"va{tag}"), (b, f"vb{tag}")):  # in each "host": no way out but the veth
+            routes = subprocess.run(["ip", "-n", ns, "route"], capture_output=True, text=True, check=True).stdout
+            assert len(routes.splitlines()) == 1 and "default" not in routes, (ns, routes)
+            assert routes.startswith("10.231.7.0/24 ") and f" dev {dev} " in routes, (ns, routes)  # its own /24
+            links = subprocess.run(["ip", "-n", ns, "-o", "link"], capture_output=True, text=True, check=True).stdout
+            names = sorted(line.split(":")[1].strip().split("@")[0] for line in links.splitlines())
+            assert names == sorted(["lo", dev]), (ns, names)  # none of the host's interfaces
         yield {"a": (a, "10.231.7.1"), "b": (b, "10.231.7.2")}
     finally:
         _ip("netns", "del", a)  # takes the veth pair with it
