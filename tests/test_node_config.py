@@ -56,6 +56,10 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("learner", ["env_id:=HalfCheetah-v5", "backend:=bogus"], "backend must be lfl or sb3, got 'bogus'"),
         ("observer", ["env_id:=HalfCheeta-v5"], "env_id 'HalfCheeta-v5' is neither gridworld nor a registered"),
         ("observer_policy", ["env_id:=NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
+        ("learner", ["env_id:=HalfCheetah-v5", "learning_rate:=-1.0"], "learning_rate must be > 0, got -1.0"),
+        ("observer_policy", ["env_id:=HalfCheetah-v5", "gamma:=5.0"], "gamma must be in [0, 1], got 5.0"),
+        ("observer", ["env_id:=HalfCheetah-v5", "neural_entropy_coef:=-0.1"], "entropy_coef must be >= 0"),
+        ("learner", ["wait_for_subscribers:=-1"], "wait_for_subscribers must be >= 0, got -1"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):
@@ -66,6 +70,50 @@ def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params,
     errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
     assert r.returncode == 2 and len(errors) == 1 and problem in errors[0], r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "o").exists()
+
+
+def _configs():
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.core.gridworld_learners import GridLearnerConfig
+    from lfl_nodes.core.ppo import PPOConfig
+    from lfl_nodes.core.trex import TrexConfig
+    from lfl_nodes.nodes.learner import LearnerNodeConfig
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+
+    return {"PPOConfig": PPOConfig, "Algorithm1Config": Algorithm1Config, "TrexConfig": TrexConfig,
+            "TabularAlgorithm1Config": TabularAlgorithm1Config, "GridLearnerConfig": GridLearnerConfig,
+            "LearnerNodeConfig": LearnerNodeConfig, "ObserverNodeConfig": ObserverNodeConfig,
+            "ObserverPolicyConfig": ObserverPolicyConfig}  # fmt: skip
+
+
+NAN = float("nan")
+
+
+@pytest.mark.parametrize("config, field, value", [
+    *[("PPOConfig", f, v) for f in ("learning_rate", "clip_coef", "max_grad_norm", "clip_obs")
+      for v in (0.0, -1.0, NAN)],
+    *[("PPOConfig", f, v) for f in ("gamma", "gae_lambda") for v in (-0.1, 5.0, NAN)],
+    *[("PPOConfig", f, -1.0) for f in ("vf_coef", "ent_coef")],
+    ("PPOConfig", "torch_threads", -1), ("PPOConfig", "seed", -1),
+    ("PPOConfig", "record_env", -2), ("PPOConfig", "record_env", 32),  # 32 envs: 0..31, or -1
+    ("Algorithm1Config", "entropy_coef", -0.01), ("Algorithm1Config", "entropy_coef", NAN),
+    ("Algorithm1Config", "clone_window", -1), ("Algorithm1Config", "absorbing_quantile", 1.5),
+    ("Algorithm1Config", "seed", -1), ("TrexConfig", "seed", -1), ("TrexConfig", "absorbing_quantile", NAN),
+    ("TabularAlgorithm1Config", "policy_prior", NAN), ("GridLearnerConfig", "seed", -1),
+    ("GridLearnerConfig", "q_init", float("inf")),
+    ("LearnerNodeConfig", "wait_for_subscribers", -1), ("LearnerNodeConfig", "wait_for_progress_subscribers", -1),
+    ("LearnerNodeConfig", "eval_seed", -1), ("LearnerNodeConfig", "period_s", NAN),
+    ("ObserverNodeConfig", "fit_period_s", NAN), ("ObserverPolicyConfig", "eval_seed", -1),
+])  # fmt: skip
+def test_every_numeric_parameter_has_its_range_checked(config, field, value):
+    """Each config refuses a value out of its field's range (NaN included) in __post_init__, naming
+    the field: a node refuses it at start (exit 2) instead of training on it."""
+    cls = _configs()[config]
+    with pytest.raises(ValueError, match=field):
+        cls(**{field: value})
+    cls()  # the defaults pass
 
 
 @pytest.mark.parametrize("node", ["learner", "observer", "observer_policy"])

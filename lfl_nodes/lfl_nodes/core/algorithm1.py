@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import torch
 
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.improvements import improvement_targets
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observed import Observed, observe
@@ -128,6 +129,8 @@ class Algorithm1Config:
             raise ValueError("eval_every, policy_hidden and shaping_hidden must be >= 1 and clip_obs > 0")
         if self.batch_pairs < 0:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
+        check_range(self, "entropy_coef clone_window seed", 0)
+        check_range(self, "absorbing_quantile", high=1)  # < 0: off
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
         # not after it has waited for K + 1 policies.
         if self.kl_target not in ("closed_form", "one_sample"):

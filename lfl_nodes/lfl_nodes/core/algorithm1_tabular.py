@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.inversion import shaping_design
 from lfl_nodes.core.soft_mdp import kl_rows
 from lfl_nodes.core.trajectory import Trajectory
@@ -51,8 +52,7 @@ class TabularAlgorithm1Config:
     def __post_init__(self):
         if not self.alpha_m > 0 or not 0 <= self.gamma < 1:
             raise ValueError(f"alpha_m must be > 0 and gamma in [0, 1), got {self.alpha_m}, {self.gamma}")
-        if self.policy_prior < 0 or self.reward_ridge < 0 or self.potential_ridge < 0:
-            raise ValueError("policy_prior, reward_ridge and potential_ridge must be >= 0")
+        check_range(self, "policy_prior reward_ridge potential_ridge", 0)
         if self.reward_form not in ("state_action", "state") or self.weighting not in ("state", "samples"):
             raise ValueError(f"reward_form must be state_action | state and weighting state | samples, got "
                              f"{self.reward_form!r}, {self.weighting!r}")  # fmt: skip

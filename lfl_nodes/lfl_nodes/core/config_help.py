@@ -46,3 +46,19 @@ def field_help(cls: type) -> dict[str, str]:
                 text = " ".join(above)
             out[m.group(1)] = re.sub(r"\s*(fmt: skip|noqa.*)$", "", text).strip()
     return out
+
+
+def check_range(cfg, names: str, low: float | None = None, high: float | None = None, *,
+                above: float | None = None) -> None:  # fmt: skip
+    """Raise ValueError naming the first of ``names`` (space-separated fields of ``cfg``) outside
+    [low, high] (either bound may be None) or not above ``above``; NaN is outside every range."""
+    for name in names.split():
+        v = getattr(cfg, name)
+        ok = v == v and (above is None or v > above) and (low is None or v >= low) and (high is None or v <= high)
+        if not ok:
+            want = [f"> {above}"] if above is not None else []
+            if low is not None and high is not None:
+                want.append(f"in [{low}, {high}]")
+            elif low is not None or high is not None:
+                want.append(f">= {low}" if low is not None else f"<= {high}")
+            raise ValueError(f"{name} must be {' and '.join(want)}, got {v}")

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lfl_nodes.core.algorithm1_tabular import counts
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.gridworld import GridWorld, sample_trajectory
 from lfl_nodes.core.soft_mdp import (
     soft_bellman_backup,
@@ -69,6 +70,9 @@ class GridLearnerConfig:
             raise ValueError("improvements must be >= 0; trajectory_length, q_passes and random_points >= 1")
         if not (0 < self.q_lr <= 1 and 0 < self.svi_step <= 1):
             raise ValueError(f"q_lr and svi_step must be in (0, 1], got {self.q_lr}, {self.svi_step}")
+        check_range(self, "seed", 0)
+        if not math.isfinite(self.q_init):
+            raise ValueError(f"q_init must be finite, got {self.q_init}")
         if self.svi_model not in ("experience", "true"):
             raise ValueError(f"svi_model must be experience or true, got {self.svi_model!r}")
 

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.policy import Agent, GaussianActor, PolicySnapshot, evaluate, layer, resolve_device
@@ -94,6 +95,10 @@ class PPOConfig:
         for name in ("num_envs", "num_steps", "num_updates", "update_epochs", "num_minibatches", "hidden"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_range(self, "learning_rate clip_coef max_grad_norm clip_obs", above=0)
+        check_range(self, "gamma gae_lambda", 0, 1)
+        check_range(self, "vf_coef ent_coef torch_threads seed", 0)
+        check_range(self, "record_env", -1, self.num_envs - 1)  # -1: none
         resolve_device(self.device)  # validates the name
         recorded_envs(self)  # validates publish_envs
 

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.policy_fits import check_stop
 from lfl_nodes.core.reward_model import RewardModelResult, TrexNet
 from lfl_nodes.core.trajectory import Trajectory
@@ -55,8 +56,9 @@ class TrexConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.learning_rate <= 0 or self.weight_decay < 0 or not 0 <= self.holdout < 1 or self.clip_obs <= 0:
             raise ValueError("learning_rate and clip_obs must be > 0, weight_decay >= 0 and holdout in [0, 1)")
-        if self.absorbing_quantile > 1:
+        if not self.absorbing_quantile <= 1:
             raise ValueError(f"absorbing_quantile must be <= 1 (or < 0 for off), got {self.absorbing_quantile}")
+        check_range(self, "seed", 0)
 
 
 @dataclass

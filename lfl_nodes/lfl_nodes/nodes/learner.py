@@ -25,6 +25,7 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 
 from lfl_msgs.msg import LearnerProgress
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
@@ -67,6 +68,7 @@ class LearnerNodeConfig:
             raise ValueError(f"backend must be lfl or sb3, got {self.backend!r}")
         if self.publish_from < 0 or self.eval_episodes < 0 or self.period_s < 0:
             raise ValueError("publish_from, eval_episodes and period_s must be >= 0")
+        check_range(self, "period_s wait_for_subscribers wait_for_progress_subscribers eval_seed", 0)
         check_env_id(self.env_id)
 
 

@@ -30,6 +30,7 @@ from lfl_nodes.core.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
@@ -69,9 +70,7 @@ class ObserverNodeConfig:
     algorithm: str = "lfl"
 
     def __post_init__(self):
-        for name in ("fit_every", "fit_period_s", "window", "min_policies"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_range(self, "fit_every fit_period_s window min_policies", 0)
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.env_index < -1:

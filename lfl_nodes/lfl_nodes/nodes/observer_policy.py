@@ -32,6 +32,7 @@ from std_msgs.msg import Header
 from lfl_msgs.msg import ObserverProgress, RewardModel
 from lfl_msgs.srv import ObserverPolicyStatus
 from lfl_nodes.core.checkpoint import CheckpointError, ChecksumMismatch
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
@@ -65,6 +66,7 @@ class ObserverPolicyConfig:
     def __post_init__(self):
         if self.eval_every < 0 or self.eval_episodes < 1 or self.wait_for_progress_subscribers < 0:
             raise ValueError("eval_every and wait_for_progress_subscribers must be >= 0, eval_episodes >= 1")
+        check_range(self, "eval_seed", 0)
         check_env_id(self.env_id)
 
 
