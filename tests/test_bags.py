@@ -107,8 +107,38 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
         params.write_text(text)
         r = subprocess.run([sys.executable, "-c", main, bag, "--out", str(tmp_path / "bad"), "--params-file",
                             str(params)], capture_output=True, text=True)  # fmt: skip
-        assert r.returncode == 1 and f"error: {params}: " in r.stderr and problem in r.stderr, (text, r.stderr)
+        assert r.returncode == 2 and f"error: {params}: " in r.stderr and problem in r.stderr, (text, r.stderr)
         assert "Traceback" not in r.stderr and not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("flags, problem", [
+    (["--alpha-m", "-1"], "alpha_m must be > 0"),
+    (["--neural-entropy-coef", "-1"], "entropy_coef"),
+    (["--window", "-1"], "--window must be >= 0"),
+    (["--params-file", "{tmp}/missing.yaml"], "missing.yaml: params file not found"),
+    (["--params-file", "{tmp}/typo.yaml"], "unknown observer parameter(s) polcy_prior"),
+    (["--params-file", "{tmp}/range.yaml"], "alpha_m must be > 0"),
+    (["--out", "{tmp}"], "output directory exists"),
+])  # fmt: skip
+def test_bag_observer_usage_errors_are_one_line_and_exit_2(tmp_path, flags, problem):
+    """Bad usage (a value out of range, a params file that cannot be used, an existing output) is one
+    line on stderr and exit 2, before the bag is read (here there is none); bad data stays exit 1."""
+    (tmp_path / "typo.yaml").write_text("observer:\n  ros__parameters:\n    polcy_prior: 0.5\n")
+    (tmp_path / "range.yaml").write_text("observer:\n  ros__parameters:\n    alpha_m: -1.0\n")
+    argv = [str(tmp_path / "no_bag"), "--out", str(tmp_path / "out"), *(f.format(tmp=tmp_path) for f in flags)]
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()", *argv],
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1 and problem in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
+def test_bag_observer_on_a_bag_that_is_not_there_exits_1(tmp_path):
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()",
+                        str(tmp_path / "no_bag"), "--out", str(tmp_path / "out")], capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 1 and r.stderr.startswith("error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()  # bad data: exit 1
 
 
 def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):

@@ -14,13 +14,13 @@ from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trajectory import TrajectoryError, check_run_id
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
 from lfl_nodes.nodes.observer import ObserverNodeConfig
-from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+from lfl_nodes.nodes.params import params_section, typed
 
 
 def offline_observer(
@@ -121,28 +121,41 @@ def main(args=None):
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
     _add_dataclass_args(ap, TrexConfig, prefix="trex_")
     argv = args if args is not None else sys.argv[1:]
+    try:
+        ns, tab, neu, trex = _usage(ap, argv)
+    except ValueError as e:  # bad usage: a params file, a value out of range; exit 2, as argparse's own
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
+                                neu, ns["min_policies"], ns["algorithm"], trex)  # fmt: skip
+    except (BagError, ValueError) as e:  # bad data: the bag, what it holds, a fit it cannot make
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(f"reward model written: {path}")
+
+
+def _usage(ap: argparse.ArgumentParser, argv: list[str]):
+    """(flags, tabular, neural, trex configs) from the command line and its params file; ValueError
+    (one line) for a params file that cannot be used and for any value a config refuses."""
     params_file = ap.parse_known_args(argv)[0].params_file
     if params_file:
         known = {a.dest for a in ap._actions} - {"help", "bag", "out", "params_file"}
-        try:
-            defaults = params_section(params_file, "observer", known, ignored=_LIVE_ONLY)
-        except ParamsFileError as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
+        defaults = params_section(params_file, "observer", known, ignored=_LIVE_ONLY)  # ParamsFileError
         kinds = {a.dest: type(a.default) for a in ap._actions if a.dest in defaults}
         try:
             ap.set_defaults(**{k: typed(v, kinds[k], k) for k, v in defaults.items()})
         except ValueError as e:
-            print(f"error: {params_file}: params file: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
+            raise ValueError(f"{params_file}: params file: {e}") from None
     ns = vars(ap.parse_args(argv))
+    if Path(ns["out"]).exists():
+        raise ValueError(f"{ns['out']}: output directory exists")
+    if ns["run_id"]:
+        check_run_id(ns["run_id"])
+    for name, low in (("env_index", -1), ("window", 0), ("min_policies", 0)):
+        if ns[name] < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {ns[name]}")
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
-    try:
-        neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
-        trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
-        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu, ns["min_policies"], ns["algorithm"], trex)  # fmt: skip
-    except (BagError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
-    print(f"reward model written: {path}")
+    neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
+    trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
+    return ns, tab, neu, trex
