@@ -148,6 +148,29 @@ def test_an_output_dir_that_is_a_file_is_refused_at_start(tmp_path):
     assert r.returncode == 2 and "exists and is not a directory" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize("where", ["under_a_file", "read_only_dir"])
+def test_an_output_dir_that_cannot_be_written_is_refused_at_start(tmp_path, where):
+    """An output_dir the observer cannot create or write a file in: one line, exit 2, at start (not a
+    crash at the first chunk), and the probe leaves nothing behind."""
+    if where == "under_a_file":  # a path no one can make a directory of, root included
+        (tmp_path / "file").write_text("x")
+        out = tmp_path / "file" / "observer"
+    else:
+        if os.geteuid() == 0:
+            pytest.skip("root writes into a 0o500 directory: the under_a_file case covers root")
+        ro = tmp_path / "ro"
+        ro.mkdir(mode=0o500)
+        out = ro / "observer"
+    try:
+        r = run_node("observer", "--ros-args", "-p", f"output_dir:={out}")
+    finally:
+        if where == "read_only_dir":
+            ro.chmod(0o700)
+    errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+    assert r.returncode == 2 and len(errors) == 1 and f"output_dir {out} is not writable" in errors[0], r.stderr
+    assert "Traceback" not in r.stderr and not out.exists()
+
+
 def test_parameters_are_read_only_and_described(graph, tmp_path):
     from rclpy.parameter import Parameter
 

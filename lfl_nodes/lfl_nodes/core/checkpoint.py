@@ -191,3 +191,29 @@ def highest_version(directory: Path) -> int:
         int(m.group(1)) for p in Path(directory).glob("*reward_v*") if (m := re.search(r"reward_v(\d{4})", p.name))
     ]
     return max(versions, default=0)
+
+
+def check_writable_dir(path: str | Path, name: str = "output_dir") -> None:
+    """Raise ValueError (one line, naming ``name``) unless ``path`` is a directory, or can be made
+    one, that this process can create and remove a file in. The probe leaves nothing behind: the
+    directories it made are removed again (the node makes them when it writes)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"{name} {path} exists and is not a directory")
+    made: list[Path] = []
+    try:
+        for d in [*reversed(p.parents), p]:
+            if not d.is_dir():
+                d.mkdir()
+                made.append(d)
+        fd, probe = tempfile.mkstemp(dir=p, prefix=".write_probe.")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise ValueError(f"{name} {path} is not writable ({type(e).__name__}: {e.strerror or e})") from None
+    finally:
+        for d in reversed(made):
+            try:
+                d.rmdir()
+            except OSError:
+                pass

@@ -25,6 +25,7 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
+    check_writable_dir,
     checkpoint_headers,
     highest_version,
     load_checkpoint,
@@ -76,9 +77,7 @@ class ObserverNodeConfig:
         if self.env_index < -1:
             raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
         check_env_id(self.env_id)  # a typo would otherwise let the first chunk set the dims
-        out = Path(self.output_dir)
-        if out.exists() and not out.is_dir():  # found here, not by a crash at the first chunk
-            raise ValueError(f"output_dir {self.output_dir} exists and is not a directory")
+        check_writable_dir(self.output_dir)  # found here, not by a crash at the first chunk
 
 
 class ObserverNode(Node):
