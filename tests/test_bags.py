@@ -536,6 +536,7 @@ def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):
 
 
 def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_path):
+    from mcap.reader import make_reader
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
@@ -551,8 +552,12 @@ def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_p
     assert at > 0
     data[at] ^= 0x01
     mcap.write_bytes(bytes(data))
-    with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)"):
+    with mcap.open("rb") as f:  # where the changed chunk starts, from the file's own chunk index
+        index = make_reader(f).get_summary().chunk_indexes
+    (start,) = [c.chunk_start_offset for c in index if 0 <= at - c.chunk_start_offset < c.chunk_length]
+    with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)") as e:
         list(read_bag(bag))
+    assert f"the chunk at byte {start} " in str(e.value) and "\n" not in str(e.value), e.value
 
 
 def test_every_bag_reader_refuses_a_bag_with_a_message_whose_cdr_does_not_decode(recorded, graph, processes,

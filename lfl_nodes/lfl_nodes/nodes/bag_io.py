@@ -8,6 +8,7 @@ raises ``BagError`` naming the bag and the problem.
 from __future__ import annotations
 
 import functools
+import io
 import shutil
 import sqlite3
 import struct
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -195,11 +196,44 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
                 if topics is None or conn.topic in topics:
                     yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data, index)
     except ReaderError as e:
-        raise BagError(source, f"unreadable ({e})") from e
+        where = _crc_failure(source) if source.suffix == ".mcap" else ""
+        raise BagError(source, f"unreadable: {where}" if where else f"unreadable ({e})") from e
     except BagError:
         raise
     except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
         raise BagError(source, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
+
+
+def _crc_failure(mcap_file: Path) -> str:
+    """Where the first chunk of ``mcap_file`` whose CRC does not check is (its offset in the file)
+    and both CRCs, as words for an error; "" where none is found. MCAP records are an opcode
+    (1 byte) and a length (8), after the 8-byte magic; a chunk's opcode is 0x06."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
+
+    try:
+        with mcap_file.open("rb") as f:
+            f.seek(8)
+            while header := f.read(9):
+                if len(header) < 9:
+                    return ""
+                opcode, length = struct.unpack("<BQ", header)
+                at = f.tell() - 9
+                if opcode == 0x02:  # the footer: no chunk after it
+                    return ""
+                if opcode != 0x06:
+                    f.seek(length, 1)
+                    continue
+                content = f.read(length)
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(content)))
+                try:
+                    get_chunk_data_stream(chunk, validate_crc=True)
+                except CRCValidationError as e:
+                    return (f"the chunk at byte {at} ({length + 9} bytes) fails its CRC (stored {e.expected:#010x}, "
+                            f"its records give {e.actual:#010x}): changed after it was written")  # fmt: skip
+    except Exception:  # a torn file: the reader's own message stands alone
+        return ""
+    return ""
 
 
 def decoded_messages(path: Path | str, topics: list[str] | None = None) -> Iterator[tuple[BagMessage, object]]:
