@@ -141,6 +141,36 @@ def test_bag_observer_on_a_bag_that_is_not_there_exits_1(tmp_path):
     assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()  # bad data: exit 1
 
 
+def test_bag_observer_refuses_chunks_over_its_size_limits_before_any_fit(tmp_path):
+    """A bag of two complete policies with num_states 20000 (a 1.4 KB chunk whose tabular fit would
+    allocate 12 GiB): bag_observer drops each as too_large and refuses, exit 1, with one error line;
+    --max-states lets them in and the fit refuses up front (max_fit_mib), still exit 1."""
+    from rclpy.serialization import serialize_message
+
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.bag_io import BagWriter
+    from lfl_nodes.nodes.conversions import trajectory_to_chunks
+
+    with BagWriter(tmp_path / "big") as w:
+        for k in range(2):
+            s = np.full((40, 1), 19_999, np.float32)
+            t = Trajectory(s, s, np.zeros((40, 1), np.float32), np.zeros(40, bool), np.zeros(40, bool),
+                           policy_index=k, num_states=20_000, num_actions=4)  # fmt: skip
+            for m in trajectory_to_chunks(t, "big-run", 40):
+                w.write(TRAJECTORY_TOPIC, k, serialize_message(m))
+    main = "from lfl_nodes.nodes.bag_observer import main; main()"
+    for flags, problem in (([], "found 0 (chunks dropped: too_large 2)"),
+                           (["--max-states", "20000"], "20000 states x 4 actions and 1 improvements")):  # fmt: skip
+        r = subprocess.run([sys.executable, "-c", main, str(tmp_path / "big"), "--out", str(tmp_path / "out"),
+                            *flags], capture_output=True, text=True)  # fmt: skip
+        errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+        assert r.returncode == 1 and len(errors) == 1 and problem in errors[0], r.stderr
+        assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+        others = [ln for ln in r.stderr.splitlines() if not ln.startswith("error: ")]
+        assert all(ln.startswith("dropped chunk: too_large: num_states: 20000 is over") for ln in others), others
+    assert "max_fit_mib 1024" in errors[0]
+
+
 def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):
     header_path = offline_observer(str(recorded / "bag"), str(tmp_path / "offline"), env_id="gridworld")
     offline, _, _ = load_checkpoint(header_path)

@@ -105,20 +105,74 @@ def test_a_run_id_that_is_no_directory_name_binds_nothing(run_id):
     assert buf.run_id == "r-1.a_b" and buf.complete_policies() == [0]
 
 
+def grid(t=2, states=25, actions=4):
+    """A discrete chunk of ``t`` steps (state and action 0) of a ``states`` x ``actions`` world."""
+    piece = traj(t=t, d=1, a=1)
+    piece.num_states, piece.num_actions = states, actions
+    piece.observations[:] = piece.next_observations[:] = piece.actions[:] = 0
+    return piece
+
+
 def test_absurd_sizes_are_refused_before_they_fix_the_runs_dims():
-    from lfl_nodes.core.trajectory import MAX_DIM, TrajectoryError
+    from lfl_nodes.core.trajectory import TrajectoryError
 
     empty = Trajectory(np.zeros((0, 2**32 - 1), np.float32), np.zeros((0, 2**32 - 1), np.float32),
                        np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, bool))  # fmt: skip
     with pytest.raises(TrajectoryError, match="num_steps"):
         empty.validate()
-    with pytest.raises(TrajectoryError, match="obs_dim"):
-        traj(t=1, d=MAX_DIM + 1).validate()
-    grid = traj(t=2, d=1, a=1)
-    grid.num_states, grid.num_actions = 20_000_000, 4
-    grid.observations[:] = grid.next_observations[:] = grid.actions[:] = 0
-    with pytest.raises(TrajectoryError, match="num_states"):
-        grid.validate()
+    buf = TrajectoryBuffer()  # an observer without env dims (bag_observer, an env that does not build here)
+    for piece, field in ((traj(t=1, d=65_537), "obs_dim"), (traj(t=1, a=65_537), "act_dim"),
+                         (grid(states=20_000_000), "num_states"), (grid(states=20_000), "num_states"),
+                         (grid(actions=65), "num_actions")):  # fmt: skip
+        with pytest.raises(ChunkRejected, match=f"{field}: .* over this observer's max_") as e:
+            buf.add("r", 0, True, piece)
+        assert e.value.reason == "too_large"
+    assert buf.rejected == {"too_large": 5} and buf.dims is None and buf.run_id == "" and not buf.complete
+    feed(buf, "r", grid(t=8))  # the grid world's 25 x 4 is well inside the defaults
+    assert buf.dims == (1, 1, 25, 4) and buf.complete_policies() == [0]
+
+
+def test_the_size_limits_are_the_observers_parameters():
+    """num_states 20000 (whose tabular fit would hold 12 GiB) passes only where max_states says so;
+    chunks over max_steps or max_chunk_bytes are refused, counted as too_large, and bind nothing."""
+    from lfl_nodes.core.trajectory import ChunkLimits
+
+    with pytest.raises(ValueError, match="max_states must be >= 1"):
+        ChunkLimits(max_states=0)
+    limits = ChunkLimits(max_steps=100, max_chunk_bytes=10_000)
+    buf = TrajectoryBuffer(limits=limits)
+    with pytest.raises(ChunkRejected, match="num_steps: 101 is over this observer's max_steps 100") as e:
+        buf.add("r", 0, True, traj(t=101, d=1, a=1))  # 101 x (2 + 1) x 4 + 2 x 101 = 1,414 bytes: steps alone
+    assert e.value.reason == "too_large"
+    big = traj(t=100, d=12, a=2)  # 100 x (12 + 12 + 2) x 4 + 200 = 10,600 bytes
+    assert big.nbytes == 10_600
+    with pytest.raises(ChunkRejected, match="chunk_bytes: 10600 is over this observer's max_chunk_bytes 10000"):
+        buf.add("r", 0, True, big)
+    assert buf.rejected == {"too_large": 2} and buf.dims is None
+    feed(buf, "r", traj(t=100, d=11, a=2))  # 100 x 24 x 4 + 200 = 9,800 bytes: taken
+    assert buf.complete_policies() == [0]
+    roomy = TrajectoryBuffer(limits=ChunkLimits(max_states=20_000))
+    roomy.add("r", 0, True, grid(states=20_000))
+    assert roomy.dims == (1, 1, 20_000, 4)
+
+
+def test_a_tabular_fit_too_large_for_its_memory_limit_is_refused_before_it_allocates():
+    import tracemalloc
+
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, fit_bytes, fit_reward
+
+    pieces = [grid(t=50, states=20_000) for _ in range(2)]
+    for k, p in enumerate(pieces):
+        p.policy_index = k
+    assert fit_bytes(20_000, 4, 1) > 12 * 2**30  # (S, A, S) alone: 11.9 GiB
+    tracemalloc.start()
+    try:
+        with pytest.raises(ValueError, match=r"20000 states x 4 actions .* needs about \d+ MiB, over max_fit_mib 1024"):
+            fit_reward(pieces, TabularAlgorithm1Config())
+        assert tracemalloc.get_traced_memory()[1] < 2**20  # nothing sized from S was allocated
+    finally:
+        tracemalloc.stop()
+    assert fit_bytes(25, 4, 50) < 2**30  # the grid world, 51 policies (qlearning's K): well inside
 
 
 def test_a_chunk_of_another_env_is_refused_when_the_envs_dims_are_known():

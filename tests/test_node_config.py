@@ -60,6 +60,7 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("observer_policy", ["env_id:=HalfCheetah-v5", "gamma:=5.0"], "gamma must be in [0, 1], got 5.0"),
         ("observer", ["env_id:=HalfCheetah-v5", "neural_entropy_coef:=-0.1"], "entropy_coef must be >= 0"),
         ("learner", ["wait_for_subscribers:=-1"], "wait_for_subscribers must be >= 0, got -1"),
+        ("observer", ["max_states:=0"], "max_states must be >= 1, got 0"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):

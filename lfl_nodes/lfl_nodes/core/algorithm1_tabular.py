@@ -48,11 +48,15 @@ class TabularAlgorithm1Config:
     potential_ridge: float = 1e-6  # keeps the potentials unique (the shaping is a null space)
     reward_form: str = "state_action"  # state_action | state
     weighting: str = "state"  # state | samples (see fit_reward)
+    # Refuse a fit whose dense arrays (the (S, A, S) dynamics, the least-squares system over the
+    # K improvements) would take more than this many MiB: said before anything is allocated.
+    max_fit_mib: int = 1024
 
     def __post_init__(self):
         if not self.alpha_m > 0 or not 0 <= self.gamma < 1:
             raise ValueError(f"alpha_m must be > 0 and gamma in [0, 1), got {self.alpha_m}, {self.gamma}")
         check_range(self, "policy_prior reward_ridge potential_ridge", 0)
+        check_range(self, "max_fit_mib", 1)
         if self.reward_form not in ("state_action", "state") or self.weighting not in ("state", "samples"):
             raise ValueError(f"reward_form must be state_action | state and weighting state | samples, got "
                              f"{self.reward_form!r}, {self.weighting!r}")  # fmt: skip
@@ -89,6 +93,15 @@ def fit_policy(N: np.ndarray, prior: float) -> np.ndarray:
     return (N + prior) / (N.sum(axis=1, keepdims=True) + prior * N.shape[1])
 
 
+def fit_bytes(S: int, A: int, K: int, reward_form: str = "state_action") -> int:
+    """About the most memory ``fit_reward`` holds at once, in bytes (float64): a few (S, A, S) arrays
+    (pooled counts, one trajectory's, P_hat, the shaping design), the reward design and the
+    least-squares system (at most K * S * A rows, with the regulariser's, and its copy in lstsq)."""
+    nr = S * A if reward_form == "state_action" else S
+    cols = nr + K * S
+    return 8 * (4 * S * A * S + S * A * nr + 3 * (K * S * A + cols) * cols)
+
+
 def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> TabularRewardModel:
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories of a discrete MDP."""
     if len(trajectories) < 2:
@@ -96,11 +109,19 @@ def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> 
     S, A = trajectories[0].num_states, trajectories[0].num_actions
     if S <= 0 or A <= 0 or any((t.num_states, t.num_actions) != (S, A) for t in trajectories):
         raise ValueError("tabular Algorithm 1 needs discrete trajectories with equal num_states/num_actions")
+    need = fit_bytes(S, A, len(trajectories) - 1, cfg.reward_form)
+    if need > cfg.max_fit_mib * 2**20:
+        raise ValueError(f"tabular Algorithm 1 on {S} states x {A} actions and {len(trajectories) - 1} improvements "
+                         f"needs about {need / 2**20:.0f} MiB, over max_fit_mib {cfg.max_fit_mib} (raise it, or fit "
+                         f"on a window of fewer policies)")  # fmt: skip
     order = np.argsort([t.policy_index for t in trajectories], kind="stable")
     trajectories = [trajectories[i] for i in order]
-    stats = [counts(t, S, A) for t in trajectories]
-    N = np.stack([n for n, _ in stats])  # (K+1, S, A)
-    P_hat = estimate_dynamics(sum(c for _, c in stats))
+    N = np.empty((len(trajectories), S, A))  # (K+1, S, A)
+    C = np.zeros((S, A, S))  # transitions pooled over every trajectory
+    for k, t in enumerate(trajectories):
+        N[k], c = counts(t, S, A)
+        C += c
+    P_hat = estimate_dynamics(C)
     pis = np.stack([fit_policy(n, cfg.policy_prior) for n in N])  # (K+1, S, A)
     K = len(trajectories) - 1
     log_pi = np.log(pis)
@@ -121,7 +142,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> 
     nr = R_design.shape[1]
     G = shaping_design(P_hat, cfg.gamma)  # (S*A, S)
     blocks, rhs, total_w = [], [], 0.0
-    seen = (sum(c for _, c in stats).sum(axis=2) > 0).reshape(-1)  # P_hat(.|s,a) is estimated
+    seen = (C.sum(axis=2) > 0).reshape(-1)  # P_hat(.|s,a) is estimated
     visits = N.sum(axis=2)  # (K+1, S)
     for k in range(K):
         if cfg.weighting == "state":

@@ -10,9 +10,10 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
-from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
+from lfl_nodes.core.trajectory import ChunkLimits, Trajectory, TrajectoryError, check_run_id
 
-REJECT_REASONS = ("malformed", "foreign_run", "duplicate", "out_of_order", "inconsistent_dims", "wrong_env")
+REJECT_REASONS = ("malformed", "foreign_run", "duplicate", "out_of_order", "inconsistent_dims", "wrong_env",
+                  "too_large")  # fmt: skip
 
 
 class ChunkRejected(Exception):
@@ -40,11 +41,12 @@ class TrajectoryBuffer:
     """
 
     def __init__(self, run_id: str = "", env_index: int = -1, dims: tuple[int, int, int, int] | None = None,
-                 keep: int = 0):  # fmt: skip
+                 keep: int = 0, limits: ChunkLimits | None = None):  # fmt: skip
         """``dims``: the (obs_dim, act_dim, num_states, num_actions) the observed env has, when known
         (else the first accepted chunk fixes them). ``keep`` > 0: only the last ``keep`` complete
         policies stay in memory (a fit on a window never reads older ones); older ones are still
-        counted as complete and their chunks still refused as duplicates."""
+        counted as complete and their chunks still refused as duplicates. ``limits``: the largest
+        chunk taken (default ``ChunkLimits()``); a larger one is refused as ``too_large``."""
         self.run_id = run_id
         self.env_index = env_index
         self.partial: dict[tuple[int, int], _Partial] = {}
@@ -54,6 +56,7 @@ class TrajectoryBuffer:
         self.dims: tuple[int, int, int, int] | None = dims
         self.keep = keep
         self.evicted: set[tuple[int, int]] = set()
+        self.limits = limits or ChunkLimits()
 
     def add(self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Trajectory | None:
         """Accept a validated chunk; return the whole trajectory when this chunk completes it.
@@ -78,6 +81,10 @@ class TrajectoryBuffer:
             check_run_id(run_id)
         except TrajectoryError as e:
             raise ChunkRejected("malformed", str(e)) from None
+        try:  # before its sizes can fix the run's dims or size a fit
+            self.limits.check(piece)
+        except TrajectoryError as e:
+            raise ChunkRejected("too_large", str(e)) from None
         if self.run_id and run_id != self.run_id:
             raise ChunkRejected("foreign_run", f"run_id {run_id!r}, this observer follows {self.run_id!r}")
         if self.env_index >= 0 and piece.env_index != self.env_index:

@@ -13,10 +13,6 @@ import numpy as np
 
 from lfl_nodes.core.normalization import RunningMeanStd
 
-# Bounds no real task reaches (Humanoid: 348 obs) but a hostile 1 KB chunk would: an observer
-# sizes its fits from the first chunk it accepts.
-MAX_DIM = 65_536
-MAX_DISCRETE = 100_000
 RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 
 
@@ -28,6 +24,41 @@ def check_run_id(run_id: str) -> str:
         raise TrajectoryError("run_id", f"{shown!r} is not a usable run id (A-Z a-z 0-9 _ . -, not starting with "
                               ". , at most 128 characters)")  # fmt: skip
     return run_id
+
+
+@dataclass
+class ChunkLimits:
+    """The largest chunk an observer accepts (checked before anything is stored or sized from it):
+    an observer sizes its fits from the chunks it takes, and the defaults are far above any task
+    here but below what would exhaust a machine."""
+
+    max_obs_dim: int = 65_536  # largest observation dimension of a chunk (Humanoid: 348)
+    max_act_dim: int = 65_536  # largest action dimension of a chunk (Humanoid: 17)
+    max_steps: int = 1_048_576  # most steps in one chunk (the learner's chunk_steps: 2048)
+    # Most discrete states (the grid world: 25). The tabular fit holds (S, A, S) float64 arrays:
+    # 1024 states x 64 actions is 512 MiB each.
+    max_states: int = 1024
+    max_actions: int = 64  # most discrete actions of a chunk (the grid world: 4)
+    max_chunk_bytes: int = 268_435_456  # most bytes of arrays in one chunk (256 MiB)
+
+    def __post_init__(self):
+        for name in ("max_obs_dim", "max_act_dim", "max_steps", "max_states", "max_actions", "max_chunk_bytes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+
+    def check(self, piece: Trajectory) -> None:
+        """Raise TrajectoryError naming the first size of ``piece`` over its limit."""
+        for name, value, limit in (
+            ("num_steps", piece.num_steps, self.max_steps),
+            ("obs_dim", piece.obs_dim, self.max_obs_dim),
+            ("act_dim", piece.act_dim, self.max_act_dim),
+            ("num_states", piece.num_states, self.max_states),
+            ("num_actions", piece.num_actions, self.max_actions),
+            ("chunk_bytes", piece.nbytes, self.max_chunk_bytes),
+        ):
+            if value > limit:
+                raise TrajectoryError(name, f"{value} is over this observer's max_{name.removeprefix('num_')} "
+                                      f"{limit}")  # fmt: skip
 
 
 class TrajectoryError(ValueError):
@@ -72,6 +103,12 @@ class Trajectory:
         return int(self.observations.shape[0])
 
     @property
+    def nbytes(self) -> int:
+        """Bytes of its arrays."""
+        names = ("observations", "next_observations", "actions", "terminated", "truncated", "obs_mean", "obs_var")
+        return sum(np.asarray(getattr(self, n)).nbytes for n in names)
+
+    @property
     def obs_dim(self) -> int:
         return int(self.observations.shape[1])
 
@@ -86,12 +123,10 @@ class Trajectory:
         t, d = self.observations.shape
         if t == 0:
             raise TrajectoryError("num_steps", "a chunk needs at least one step")
-        if not 0 < d <= MAX_DIM:
-            raise TrajectoryError("obs_dim", f"must be in 1..{MAX_DIM}, got {d}")
-        if self.actions.ndim == 2 and self.actions.shape[1] > MAX_DIM:
-            raise TrajectoryError("act_dim", f"must be in 1..{MAX_DIM}, got {self.actions.shape[1]}")
-        if not (0 <= self.num_states <= MAX_DISCRETE and 0 <= self.num_actions <= MAX_DISCRETE):
-            raise TrajectoryError("num_states", f"num_states and num_actions must be in 0..{MAX_DISCRETE}")
+        if d == 0:
+            raise TrajectoryError("obs_dim", "must be >= 1")
+        if self.num_states < 0 or self.num_actions < 0:
+            raise TrajectoryError("num_states", "num_states and num_actions must be >= 0")
         if self.actions.ndim != 2 or self.actions.shape[0] != t or self.actions.shape[1] == 0:
             raise TrajectoryError("actions", f"expected shape ({t}, act_dim>0), got {self.actions.shape}")
         if self.next_observations.shape != (t, d):

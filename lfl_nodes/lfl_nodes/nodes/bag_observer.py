@@ -14,7 +14,7 @@ from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError, check_run_id
+from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError, check_run_id
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
@@ -35,6 +35,7 @@ def offline_observer(
     min_policies: int = 2,
     algorithm: str = "lfl",
     trex: TrexConfig | None = None,
+    limits: ChunkLimits | None = None,
 ) -> Path:
     """Algorithm 1 (or ``algorithm="trex_time"``: T-REX) on a bag's trajectory chunks, validated
     exactly as the live observer does.
@@ -44,7 +45,7 @@ def offline_observer(
     out_dir = Path(out)
     if out_dir.exists():
         raise BagError(out, "output directory exists")
-    buffer = TrajectoryBuffer(run_id, env_index)
+    buffer = TrajectoryBuffer(run_id, env_index, limits=limits)
     envs: dict[str, set[str]] = {}  # the envs each run's learner said it ran (its lfl/learner_progress)
     # Every message of the bag is decoded, a bad one refuses the bag, before anything is written.
     for m, msg in decoded_messages(bag, [TRAJECTORY_TOPIC, LEARNER_PROGRESS_TOPIC]):
@@ -63,7 +64,9 @@ def offline_observer(
               f"policies {', '.join(map(str, left))} left out (--window 0 uses all)", file=sys.stderr)  # fmt: skip
     need = max(2, min_policies)
     if len(trajectories) < need:
-        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
+        dropped = ", ".join(f"{r} {n}" for r, n in sorted(buffer.rejected.items()))
+        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}"
+                       + (f" (chunks dropped: {dropped})" if dropped else ""))  # fmt: skip
     ids = envs.get(buffer.run_id, set())
     if len(ids) > 1:
         raise BagError(bag, f"run {buffer.run_id!r}: learner_progress names several envs {sorted(ids)}")
@@ -120,15 +123,16 @@ def main(args=None):
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
     _add_dataclass_args(ap, TrexConfig, prefix="trex_")
+    _add_dataclass_args(ap, ChunkLimits)
     argv = args if args is not None else sys.argv[1:]
     try:
-        ns, tab, neu, trex = _usage(ap, argv)
+        ns, tab, neu, trex, limits = _usage(ap, argv)
     except ValueError as e:  # bad usage: a params file, a value out of range; exit 2, as argparse's own
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2) from None
     try:
         path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu, ns["min_policies"], ns["algorithm"], trex)  # fmt: skip
+                                neu, ns["min_policies"], ns["algorithm"], trex, limits)  # fmt: skip
     except (BagError, ValueError) as e:  # bad data: the bag, what it holds, a fit it cannot make
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(1) from None
@@ -136,7 +140,7 @@ def main(args=None):
 
 
 def _usage(ap: argparse.ArgumentParser, argv: list[str]):
-    """(flags, tabular, neural, trex configs) from the command line and its params file; ValueError
+    """(flags, tabular, neural, trex configs, chunk limits) from the command line and its params file; ValueError
     (one line) for a params file that cannot be used and for any value a config refuses."""
     params_file = ap.parse_known_args(argv)[0].params_file
     if params_file:
@@ -158,4 +162,5 @@ def _usage(ap: argparse.ArgumentParser, argv: list[str]):
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
     neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
     trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
-    return ns, tab, neu, trex
+    limits = ChunkLimits(**{f.name: ns[f.name] for f in dataclasses.fields(ChunkLimits)})
+    return ns, tab, neu, trex, limits

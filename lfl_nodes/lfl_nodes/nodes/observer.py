@@ -36,7 +36,7 @@ from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.core.vector_env import check_env_id
@@ -88,13 +88,14 @@ class ObserverNode(Node):
         self.alg_cfg = declare_config(self, TabularAlgorithm1Config)
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         self.trex_cfg = declare_config(self, TrexConfig, prefix="trex_")
+        limits = declare_config(self, ChunkLimits)  # max_states, max_chunk_bytes, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.quarantine_dir = out / "quarantine"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
         self.fit_seconds: dict[str, float] = {}
         # A fit on the last `window` policies never reads older ones: they stay on disk only.
-        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), keep=self.cfg.window)
+        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), self.cfg.window, limits)
         self.version = 0
         self.latest_msg: RewardModel | None = None
         self.fitted_on: tuple[int, ...] = ()
