@@ -131,3 +131,34 @@ def test_params_files_name_only_real_parameters():
         for node, section in doc.items():
             unknown = set(section["ros__parameters"]) - declared[node]
             assert not unknown, f"{path.name}: {node} has no parameters {sorted(unknown)}"
+        _configs_accept_the_values(path, doc)
+
+
+def _configs_accept_the_values(path, doc) -> None:
+    """Every config a node builds from ``doc`` passes its own range checks (a shipped file never
+    fails at start)."""
+    from lfl_nodes.core.algorithm1 import Algorithm1Config
+    from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
+    from lfl_nodes.core.gridworld_learners import GridLearnerConfig
+    from lfl_nodes.core.ppo import PPOConfig
+    from lfl_nodes.core.trajectory import ChunkLimits
+    from lfl_nodes.core.trex import TrexConfig
+    from lfl_nodes.nodes.learner import LearnerNodeConfig
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+    from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+    from lfl_nodes.nodes.params import build_config
+
+    values = {node: section["ros__parameters"] for node, section in doc.items()}
+    mujoco = values["learner"].get("env_id", "gridworld") != "gridworld"
+    configs = {"learner": [(LearnerNodeConfig, ""), (PPOConfig if mujoco else GridLearnerConfig, "")],
+               "observer": [(TabularAlgorithm1Config, ""), (ChunkLimits, ""), (Algorithm1Config, "neural_"),
+                            (TrexConfig, "trex_")],
+               "observer_policy": [(ObserverPolicyConfig, ""), (PPOConfig, "")]}  # fmt: skip
+    for node, classes in configs.items():
+        for cls, prefix in classes:
+            try:
+                build_config(cls, values[node], prefix)
+            except ValueError as e:
+                raise AssertionError(f"{path.name}: {node}: {cls.__name__}: {e}") from None
+    observer = {k: v for k, v in values["observer"].items() if k != "output_dir"}  # not made by a test
+    build_config(ObserverNodeConfig, observer, output_dir=str(ROOT / "out"))

@@ -21,6 +21,7 @@ def declared(env_id: str) -> dict[str, set[str]]:
     from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
     from lfl_nodes.core.gridworld_learners import GridLearnerConfig
     from lfl_nodes.core.ppo import PPOConfig
+    from lfl_nodes.core.trajectory import ChunkLimits
     from lfl_nodes.core.trex import TrexConfig
     from lfl_nodes.nodes.learner import LearnerNodeConfig  # nodes import rclpy: only when asked
     from lfl_nodes.nodes.observer import ObserverNodeConfig
@@ -29,7 +30,8 @@ def declared(env_id: str) -> dict[str, set[str]]:
     names = lambda *classes, prefix="": {prefix + f.name for c in classes for f in dataclasses.fields(c)}  # noqa: E731
     backend = GridLearnerConfig if env_id == "gridworld" else PPOConfig
     return {"learner": names(LearnerNodeConfig, backend),
-            "observer": names(ObserverNodeConfig, TabularAlgorithm1Config) | names(Algorithm1Config, prefix="neural_")
+            "observer": names(ObserverNodeConfig, TabularAlgorithm1Config, ChunkLimits)
+                        | names(Algorithm1Config, prefix="neural_")
                         | names(TrexConfig, prefix="trex_"),
             "observer_policy": names(PPOConfig, ObserverPolicyConfig)}  # fmt: skip
 
