@@ -144,6 +144,66 @@ def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
     g2.wait_for(lambda: models and models[-1].version == second.version, 10, "latched latest model")
 
 
+def _corrupt_stored_chunk(path, what: str) -> None:
+    """Change a stored chunk file the way a disk, a hand or a bug would: ``*_stale`` keeps the stored
+    checksum, ``*_resigned`` writes a checksum that matches the changed content."""
+    import json
+
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    from lfl_nodes.core.trajectory_store import _digest
+
+    with safe_open(str(path), framework="numpy") as f:
+        metadata = dict(f.metadata())
+        arrays = {k: f.get_tensor(k).copy() for k in f.keys()}  # noqa: SIM118 (safe_open is no dict)
+    meta = json.loads(metadata["lfl"])
+    change, signed = what.rsplit("_", 1)
+    if change == "nan":
+        arrays["observations"][3, 0] = np.nan
+    elif change == "state":
+        arrays["observations"][3, 0] = (arrays["observations"][3, 0] + 1) % 25  # still a valid state
+    elif change == "obs_dim":
+        meta["obs_dim"] = 2
+    elif change == "missing_key":
+        del meta["num_states"]
+    metadata["lfl"] = json.dumps(meta)
+    if change == "no_checksum":
+        del metadata["sha256"]
+    elif signed == "resigned":
+        metadata["sha256"] = _digest(arrays, metadata["lfl"])
+    save_file(arrays, str(path), metadata=metadata)
+
+
+@pytest.mark.parametrize("what", ["nan_stale", "nan_resigned", "state_stale", "obs_dim_stale", "obs_dim_resigned",
+                                  "missing_key_stale", "missing_key_resigned", "no_checksum_stale"])  # fmt: skip
+def test_a_stored_chunk_corrupt_at_restart_is_quarantined_and_the_rest_restored(graph, tmp_path, capfd, what):
+    """A restarted observer finds one of its stored chunks changed (NaN, a state, the header's obs_dim,
+    a header key gone, the checksum gone): that file goes to quarantine/ with an error line naming it,
+    never into the buffer; every other chunk is restored, and the node keeps serving (the chunk sent
+    again is taken)."""
+    from lfl_nodes.core.trajectory_store import save_chunk
+    from lfl_nodes.nodes.conversions import chunk_to_trajectory
+
+    chunks = _gridworld_chunks()  # 3 policies x 3 chunks
+    for m in (m for policy in chunks for m in policy):
+        save_chunk(tmp_path / "chunks", m.run_id, m.chunk_index, m.last_chunk, chunk_to_trajectory(m))
+    bad = tmp_path / "chunks" / "run-a" / "p000002_e000_c00002.safetensors"  # policy 2's last chunk
+    _corrupt_stored_chunk(bad, what)
+
+    params = overrides(output_dir=str(tmp_path), fit_every=0)
+    observer = graph.add(ObserverNode(context=graph.context, parameter_overrides=params))
+    b = observer.buffer
+    assert b.accepted_chunks == 8 and b.complete_policies() == [0, 1] and b.partial_policies() == [2]
+    assert not bad.exists() and [p.name for p in (tmp_path / "quarantine").iterdir()] == [f"run-a_{bad.name}"]
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if "quarantined" in ln]
+    assert len(lines) == 1 and f"['{bad.name}']" in lines[0] and str(bad) in lines[0], err
+    assert "Traceback" not in err and sum(b.rejected.values()) == 0  # restoring counts no live rejects
+    observer.on_chunk(chunks[2][2])  # the chunk again, as the learner would resend it
+    assert b.complete_policies() == [0, 1, 2] and bad.exists()  # taken, and stored anew
+
+
 @pytest.mark.slow
 def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused(make_graph, tmp_path):
     import rclpy
