@@ -590,6 +590,43 @@ def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_p
     assert f"the chunk at byte {start} " in str(e.value) and "\n" not in str(e.value), e.value
 
 
+def test_a_sqlite3_bag_carries_a_crc_per_message_and_a_changed_value_is_refused(tmp_path):
+    """rosbag2's sqlite3 schema has no checksum: BagWriter adds the CRC32 of each message's data in a
+    table of its own. A float changed inside a message (the bag still decodes) is refused, naming the
+    file and the message's id; a bag without that table (another recorder's) is read as it is."""
+    import sqlite3
+
+    from rclpy.serialization import serialize_message
+
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.bag_io import BagWriter, decoded_messages
+    from lfl_nodes.nodes.conversions import trajectory_to_chunks
+
+    rng = np.random.default_rng(0)
+    x = lambda d: rng.standard_normal((300, d)).astype(np.float32)  # noqa: E731
+    t = Trajectory(x(3), x(3), x(2), np.zeros(300, bool), np.zeros(300, bool), obs_mean=np.zeros(3), obs_var=np.ones(3))
+    with BagWriter(tmp_path / "bag", "sqlite3") as w:
+        for i, m in enumerate(trajectory_to_chunks(t, "r", 50)):
+            w.write(TRAJECTORY_TOPIC, i, serialize_message(m))
+    assert len(list(decoded_messages(tmp_path / "bag"))) == 6
+    (db,) = (tmp_path / "bag").glob("*.db3")
+    con = sqlite3.connect(db)
+    data = bytearray(con.execute("SELECT data FROM messages WHERE id = 4").fetchone()[0])
+    data[200] ^= 0x01  # inside its observations: it still decodes
+    con.execute("UPDATE messages SET data = ? WHERE id = 4", (bytes(data),))
+    con.commit()
+    con.close()
+    with pytest.raises(BagError, match=f"{db.name}: unreadable: the message with id 4 .* fails its CRC") as e:
+        list(read_bag(tmp_path / "bag"))
+    assert "\n" not in str(e.value)
+    shutil.copytree(tmp_path / "bag", tmp_path / "other")
+    con = sqlite3.connect(tmp_path / "other" / db.name)
+    con.execute("DROP TABLE lfl_message_crc")
+    con.commit()
+    con.close()
+    assert len(list(decoded_messages(tmp_path / "other"))) == 6  # no CRCs to check: read as recorded
+
+
 def test_every_bag_reader_refuses_a_bag_with_a_message_whose_cdr_does_not_decode(recorded, graph, processes,
                                                                                  tmp_path):  # fmt: skip
     """A corrupted CDR sequence length in the 6th message: bag_info, bag_replay, bag_observer and

@@ -39,6 +39,9 @@ LFL_TOPICS = {
     OBSERVER_PROGRESS_TOPIC: "lfl_msgs/msg/ObserverProgress",
 }
 STORAGE = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+# sqlite3 bags: the CRC32 of each message's data, by its id in rosbag2's messages table (an extra
+# table, which rosbag2 and rosbags ignore). A bag another recorder wrote has none and is not checked.
+CRC_TABLE = "lfl_message_crc"
 
 
 class BagError(RuntimeError):
@@ -84,11 +87,16 @@ class BagWriter:
         storage = self.writer.storage
         if hasattr(storage, "close_chunk"):
             storage.close_chunk = _with_chunk_crc(storage, storage.close_chunk)
+        self.crcs = getattr(storage, "cursor", None)  # sqlite3: rosbag2's schema has no checksum; we add one
+        if self.crcs is not None:
+            self.crcs.execute(f"CREATE TABLE {CRC_TABLE} (message_id INTEGER PRIMARY KEY, crc32 INTEGER NOT NULL)")
         self.count = 0
         self.flushed = 0
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         self.writer.write(self.connections[topic], timestamp_ns, data)
+        if self.crcs is not None:  # in the message's transaction: a flushed message has its CRC
+            self.crcs.execute(f"INSERT INTO {CRC_TABLE} VALUES(?, ?)", (self.crcs.lastrowid, zlib.crc32(data)))
         self.count += 1
 
     def flush(self) -> None:
@@ -192,6 +200,8 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
             unknown = sorted({c.msgtype for c in reader.connections if c.msgtype not in store.fielddefs})
             if unknown:
                 raise BagError(source, f"unknown message type(s) {unknown}")
+            if source.suffix == ".db3":
+                _check_message_crcs(source)
             for index, (conn, timestamp, raw) in enumerate(reader.messages()):  # indexed over every topic
                 if topics is None or conn.topic in topics:
                     yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data, index)
@@ -234,6 +244,25 @@ def _crc_failure(mcap_file: Path) -> str:
     except Exception:  # a torn file: the reader's own message stands alone
         return ""
     return ""
+
+
+def _check_message_crcs(db: Path) -> None:
+    """Raise BagError naming the first message of the sqlite3 bag ``db`` whose data does not give
+    its stored CRC32 (by its id, its row in the messages table), or that has none."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        if not con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (CRC_TABLE,)).fetchone():
+            return
+        rows = con.execute(f"SELECT m.id, m.data, c.crc32 FROM messages m LEFT JOIN {CRC_TABLE} c "
+                           "ON c.message_id = m.id ORDER BY m.id")  # fmt: skip
+        for message_id, data, crc in rows:
+            if crc is None or zlib.crc32(data) != crc:
+                why = "has no CRC" if crc is None else f"fails its CRC (stored {crc:#010x}, its data gives " \
+                      f"{zlib.crc32(data):#010x}): changed after it was written"  # fmt: skip
+                raise BagError(db, f"unreadable: the message with id {message_id} (its row in the messages table) "
+                               f"{why}")  # fmt: skip
+    finally:
+        con.close()
 
 
 def decoded_messages(path: Path | str, topics: list[str] | None = None) -> Iterator[tuple[BagMessage, object]]:
