@@ -79,11 +79,13 @@ def _configs():
     from lfl_nodes.core.gridworld_learners import GridLearnerConfig
     from lfl_nodes.core.ppo import PPOConfig
     from lfl_nodes.core.trex import TrexConfig
+    from lfl_nodes.nodes.bag_tools import RecorderConfig, ReplayConfig
     from lfl_nodes.nodes.learner import LearnerNodeConfig
     from lfl_nodes.nodes.observer import ObserverNodeConfig
     from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
 
-    return {"PPOConfig": PPOConfig, "Algorithm1Config": Algorithm1Config, "TrexConfig": TrexConfig,
+    return {"RecorderConfig": RecorderConfig, "ReplayConfig": ReplayConfig,
+            "PPOConfig": PPOConfig, "Algorithm1Config": Algorithm1Config, "TrexConfig": TrexConfig,
             "TabularAlgorithm1Config": TabularAlgorithm1Config, "GridLearnerConfig": GridLearnerConfig,
             "LearnerNodeConfig": LearnerNodeConfig, "ObserverNodeConfig": ObserverNodeConfig,
             "ObserverPolicyConfig": ObserverPolicyConfig}  # fmt: skip
@@ -107,6 +109,7 @@ NAN = float("nan")
     ("LearnerNodeConfig", "wait_for_subscribers", -1), ("LearnerNodeConfig", "wait_for_progress_subscribers", -1),
     ("LearnerNodeConfig", "eval_seed", -1), ("LearnerNodeConfig", "period_s", NAN),
     ("ObserverNodeConfig", "fit_period_s", NAN), ("ObserverPolicyConfig", "eval_seed", -1),
+    ("RecorderConfig", "flush_period", NAN), ("ReplayConfig", "rate", NAN), ("ReplayConfig", "stop_policy", -2),
 ])  # fmt: skip
 def test_every_numeric_parameter_has_its_range_checked(config, field, value):
     """Each config refuses a value out of its field's range (NaN included) in __post_init__, naming

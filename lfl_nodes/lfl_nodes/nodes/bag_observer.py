@@ -16,6 +16,7 @@ from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError, check_run_id
 from lfl_nodes.core.trex import TrexConfig
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
@@ -156,6 +157,8 @@ def _usage(ap: argparse.ArgumentParser, argv: list[str]):
         raise ValueError(f"{ns['out']}: output directory exists")
     if ns["run_id"]:
         check_run_id(ns["run_id"])
+    if ns["env_id"]:
+        check_env_id(ns["env_id"])
     for name, low in (("env_index", -1), ("window", 0), ("min_policies", 0)):
         if ns[name] < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {ns[name]}")

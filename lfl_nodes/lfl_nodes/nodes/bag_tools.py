@@ -22,6 +22,7 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 
 import lfl_msgs.msg
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, decoded_messages, recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
@@ -54,8 +55,7 @@ class RecorderConfig:
     def __post_init__(self):
         if self.storage not in ("mcap", "sqlite3"):
             raise ValueError(f"storage must be mcap or sqlite3, got {self.storage!r}")
-        if self.flush_period < 0:
-            raise ValueError(f"flush_period must be >= 0, got {self.flush_period}")
+        check_range(self, "flush_period", 0)
 
 
 class BagRecorder(Node):
@@ -163,8 +163,8 @@ class ReplayConfig:
     exit_when_done: bool = True  # stop the node after the last message
 
     def __post_init__(self):
-        if self.rate < 0 or self.start_policy < 0 or self.stop_policy < -1 or self.wait_for_subscribers < 0:
-            raise ValueError("rate, start_policy and wait_for_subscribers must be >= 0, stop_policy >= -1")
+        check_range(self, "rate start_policy wait_for_subscribers", 0)
+        check_range(self, "stop_policy", -1)  # -1: to the end
 
 
 class BagReplay(Node):
