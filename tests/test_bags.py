@@ -107,8 +107,70 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
         params.write_text(text)
         r = subprocess.run([sys.executable, "-c", main, bag, "--out", str(tmp_path / "bad"), "--params-file",
                             str(params)], capture_output=True, text=True)  # fmt: skip
-        assert r.returncode == 1 and f"error: {params}: " in r.stderr and problem in r.stderr, (text, r.stderr)
+        assert r.returncode == 2 and f"error: {params}: " in r.stderr and problem in r.stderr, (text, r.stderr)
         assert "Traceback" not in r.stderr and not (tmp_path / "bad").exists()
+
+
+@pytest.mark.parametrize("flags, problem", [
+    (["--alpha-m", "-1"], "alpha_m must be > 0"),
+    (["--neural-entropy-coef", "-1"], "entropy_coef"),
+    (["--window", "-1"], "--window must be >= 0"),
+    (["--env-id", "NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
+    (["--max-chunk-bytes", "0"], "max_chunk_bytes must be >= 1"),
+    (["--params-file", "{tmp}/missing.yaml"], "missing.yaml: params file not found"),
+    (["--params-file", "{tmp}/typo.yaml"], "unknown observer parameter(s) polcy_prior"),
+    (["--params-file", "{tmp}/range.yaml"], "alpha_m must be > 0"),
+    (["--out", "{tmp}"], "output directory exists"),
+])  # fmt: skip
+def test_bag_observer_usage_errors_are_one_line_and_exit_2(tmp_path, flags, problem):
+    """Bad usage (a value out of range, a params file that cannot be used, an existing output) is one
+    line on stderr and exit 2, before the bag is read (here there is none); bad data stays exit 1."""
+    (tmp_path / "typo.yaml").write_text("observer:\n  ros__parameters:\n    polcy_prior: 0.5\n")
+    (tmp_path / "range.yaml").write_text("observer:\n  ros__parameters:\n    alpha_m: -1.0\n")
+    argv = [str(tmp_path / "no_bag"), "--out", str(tmp_path / "out"), *(f.format(tmp=tmp_path) for f in flags)]
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()", *argv],
+                       capture_output=True, text=True)  # fmt: skip
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("error: ") and r.stderr.count("\n") == 1 and problem in r.stderr, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+
+
+def test_bag_observer_on_a_bag_that_is_not_there_exits_1(tmp_path):
+    r = subprocess.run([sys.executable, "-c", "from lfl_nodes.nodes.bag_observer import main; main()",
+                        str(tmp_path / "no_bag"), "--out", str(tmp_path / "out")], capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 1 and r.stderr.startswith("error: ") and r.stderr.count("\n") == 1, r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()  # bad data: exit 1
+
+
+def test_bag_observer_refuses_chunks_over_its_size_limits_before_any_fit(tmp_path):
+    """A bag of two complete policies with num_states 20000 (a 1.4 KB chunk whose tabular fit would
+    allocate 12 GiB): bag_observer drops each as too_large and refuses, exit 1, with one error line;
+    --max-states lets them in and the fit refuses up front (max_fit_mib), still exit 1."""
+    from rclpy.serialization import serialize_message
+
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.bag_io import BagWriter
+    from lfl_nodes.nodes.conversions import trajectory_to_chunks
+
+    with BagWriter(tmp_path / "big") as w:
+        for k in range(2):
+            s = np.full((40, 1), 19_999, np.float32)
+            t = Trajectory(s, s, np.zeros((40, 1), np.float32), np.zeros(40, bool), np.zeros(40, bool),
+                           policy_index=k, num_states=20_000, num_actions=4)  # fmt: skip
+            for m in trajectory_to_chunks(t, "big-run", 40):
+                w.write(TRAJECTORY_TOPIC, k, serialize_message(m))
+    main = "from lfl_nodes.nodes.bag_observer import main; main()"
+    for flags, problem in (([], "found 0 (chunks dropped: too_large 2)"),
+                           (["--max-states", "20000"], "20000 states x 4 actions and 1 improvements")):  # fmt: skip
+        r = subprocess.run([sys.executable, "-c", main, str(tmp_path / "big"), "--out", str(tmp_path / "out"),
+                            *flags], capture_output=True, text=True)  # fmt: skip
+        errors = [ln for ln in r.stderr.splitlines() if ln.startswith("error: ")]
+        assert r.returncode == 1 and len(errors) == 1 and problem in errors[0], r.stderr
+        assert "Traceback" not in r.stderr and not (tmp_path / "out").exists()
+        others = [ln for ln in r.stderr.splitlines() if not ln.startswith("error: ")]
+        assert all(ln.startswith("dropped chunk: too_large: num_states: 20000 is over") for ln in others), others
+    assert "max_fit_mib 1024" in errors[0]
 
 
 def test_replay_into_live_observer_gives_the_same_model(recorded, graph, tmp_path):
@@ -506,6 +568,7 @@ def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):
 
 
 def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_path):
+    from mcap.reader import make_reader
     from mcap.records import Chunk
     from mcap.stream_reader import StreamReader
 
@@ -521,8 +584,49 @@ def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_p
     assert at > 0
     data[at] ^= 0x01
     mcap.write_bytes(bytes(data))
-    with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)"):
+    with mcap.open("rb") as f:  # where the changed chunk starts, from the file's own chunk index
+        index = make_reader(f).get_summary().chunk_indexes
+    (start,) = [c.chunk_start_offset for c in index if 0 <= at - c.chunk_start_offset < c.chunk_length]
+    with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)") as e:
         list(read_bag(bag))
+    assert f"the chunk at byte {start} " in str(e.value) and "\n" not in str(e.value), e.value
+
+
+def test_a_sqlite3_bag_carries_a_crc_per_message_and_a_changed_value_is_refused(tmp_path):
+    """rosbag2's sqlite3 schema has no checksum: BagWriter adds the CRC32 of each message's data in a
+    table of its own. A float changed inside a message (the bag still decodes) is refused, naming the
+    file and the message's id; a bag without that table (another recorder's) is read as it is."""
+    import sqlite3
+
+    from rclpy.serialization import serialize_message
+
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.bag_io import BagWriter, decoded_messages
+    from lfl_nodes.nodes.conversions import trajectory_to_chunks
+
+    rng = np.random.default_rng(0)
+    x = lambda d: rng.standard_normal((300, d)).astype(np.float32)  # noqa: E731
+    t = Trajectory(x(3), x(3), x(2), np.zeros(300, bool), np.zeros(300, bool), obs_mean=np.zeros(3), obs_var=np.ones(3))
+    with BagWriter(tmp_path / "bag", "sqlite3") as w:
+        for i, m in enumerate(trajectory_to_chunks(t, "r", 50)):
+            w.write(TRAJECTORY_TOPIC, i, serialize_message(m))
+    assert len(list(decoded_messages(tmp_path / "bag"))) == 6
+    (db,) = (tmp_path / "bag").glob("*.db3")
+    con = sqlite3.connect(db)
+    data = bytearray(con.execute("SELECT data FROM messages WHERE id = 4").fetchone()[0])
+    data[200] ^= 0x01  # inside its observations: it still decodes
+    con.execute("UPDATE messages SET data = ? WHERE id = 4", (bytes(data),))
+    con.commit()
+    con.close()
+    with pytest.raises(BagError, match=f"{db.name}: unreadable: the message with id 4 .* fails its CRC") as e:
+        list(read_bag(tmp_path / "bag"))
+    assert "\n" not in str(e.value)
+    shutil.copytree(tmp_path / "bag", tmp_path / "other")
+    con = sqlite3.connect(tmp_path / "other" / db.name)
+    con.execute("DROP TABLE lfl_message_crc")
+    con.commit()
+    con.close()
+    assert len(list(decoded_messages(tmp_path / "other"))) == 6  # no CRCs to check: read as recorded
 
 
 def test_every_bag_reader_refuses_a_bag_with_a_message_whose_cdr_does_not_decode(recorded, graph, processes,

@@ -8,6 +8,7 @@ raises ``BagError`` naming the bag and the problem.
 from __future__ import annotations
 
 import functools
+import io
 import shutil
 import sqlite3
 import struct
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-from mcap.records import Channel, Message, Schema
+from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
@@ -38,6 +39,9 @@ LFL_TOPICS = {
     OBSERVER_PROGRESS_TOPIC: "lfl_msgs/msg/ObserverProgress",
 }
 STORAGE = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
+# sqlite3 bags: the CRC32 of each message's data, by its id in rosbag2's messages table (an extra
+# table, which rosbag2 and rosbags ignore). A bag another recorder wrote has none and is not checked.
+CRC_TABLE = "lfl_message_crc"
 
 
 class BagError(RuntimeError):
@@ -83,11 +87,16 @@ class BagWriter:
         storage = self.writer.storage
         if hasattr(storage, "close_chunk"):
             storage.close_chunk = _with_chunk_crc(storage, storage.close_chunk)
+        self.crcs = getattr(storage, "cursor", None)  # sqlite3: rosbag2's schema has no checksum; we add one
+        if self.crcs is not None:
+            self.crcs.execute(f"CREATE TABLE {CRC_TABLE} (message_id INTEGER PRIMARY KEY, crc32 INTEGER NOT NULL)")
         self.count = 0
         self.flushed = 0
 
     def write(self, topic: str, timestamp_ns: int, data: bytes) -> None:
         self.writer.write(self.connections[topic], timestamp_ns, data)
+        if self.crcs is not None:  # in the message's transaction: a flushed message has its CRC
+            self.crcs.execute(f"INSERT INTO {CRC_TABLE} VALUES(?, ?)", (self.crcs.lastrowid, zlib.crc32(data)))
         self.count += 1
 
     def flush(self) -> None:
@@ -191,15 +200,69 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
             unknown = sorted({c.msgtype for c in reader.connections if c.msgtype not in store.fielddefs})
             if unknown:
                 raise BagError(source, f"unknown message type(s) {unknown}")
+            if source.suffix == ".db3":
+                _check_message_crcs(source)
             for index, (conn, timestamp, raw) in enumerate(reader.messages()):  # indexed over every topic
                 if topics is None or conn.topic in topics:
                     yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data, index)
     except ReaderError as e:
-        raise BagError(source, f"unreadable ({e})") from e
+        where = _crc_failure(source) if source.suffix == ".mcap" else ""
+        raise BagError(source, f"unreadable: {where}" if where else f"unreadable ({e})") from e
     except BagError:
         raise
     except Exception as e:  # a truncated MCAP surfaces as assorted decoder errors
         raise BagError(source, f"unreadable, truncated or corrupt ({type(e).__name__}: {e})") from e
+
+
+def _crc_failure(mcap_file: Path) -> str:
+    """Where the first chunk of ``mcap_file`` whose CRC does not check is (its offset in the file)
+    and both CRCs, as words for an error; "" where none is found. MCAP records are an opcode
+    (1 byte) and a length (8), after the 8-byte magic; a chunk's opcode is 0x06."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.stream_reader import CRCValidationError, get_chunk_data_stream
+
+    try:
+        with mcap_file.open("rb") as f:
+            f.seek(8)
+            while header := f.read(9):
+                if len(header) < 9:
+                    return ""
+                opcode, length = struct.unpack("<BQ", header)
+                at = f.tell() - 9
+                if opcode == 0x02:  # the footer: no chunk after it
+                    return ""
+                if opcode != 0x06:
+                    f.seek(length, 1)
+                    continue
+                content = f.read(length)
+                chunk = Chunk.read(ReadDataStream(io.BytesIO(content)))
+                try:
+                    get_chunk_data_stream(chunk, validate_crc=True)
+                except CRCValidationError as e:
+                    return (f"the chunk at byte {at} ({length + 9} bytes) fails its CRC (stored {e.expected:#010x}, "
+                            f"its records give {e.actual:#010x}): changed after it was written")  # fmt: skip
+    except Exception:  # a torn file: the reader's own message stands alone
+        return ""
+    return ""
+
+
+def _check_message_crcs(db: Path) -> None:
+    """Raise BagError naming the first message of the sqlite3 bag ``db`` whose data does not give
+    its stored CRC32 (by its id, its row in the messages table), or that has none."""
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    try:
+        if not con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = ?", (CRC_TABLE,)).fetchone():
+            return
+        rows = con.execute(f"SELECT m.id, m.data, c.crc32 FROM messages m LEFT JOIN {CRC_TABLE} c "
+                           "ON c.message_id = m.id ORDER BY m.id")  # fmt: skip
+        for message_id, data, crc in rows:
+            if crc is None or zlib.crc32(data) != crc:
+                why = "has no CRC" if crc is None else f"fails its CRC (stored {crc:#010x}, its data gives " \
+                      f"{zlib.crc32(data):#010x}): changed after it was written"  # fmt: skip
+                raise BagError(db, f"unreadable: the message with id {message_id} (its row in the messages table) "
+                               f"{why}")  # fmt: skip
+    finally:
+        con.close()
 
 
 def decoded_messages(path: Path | str, topics: list[str] | None = None) -> Iterator[tuple[BagMessage, object]]:

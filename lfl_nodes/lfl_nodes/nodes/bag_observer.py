@@ -14,13 +14,14 @@ from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import save_checkpoint
 from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError, check_run_id
 from lfl_nodes.core.trex import TrexConfig
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
 from lfl_nodes.nodes.observer import ObserverNodeConfig
-from lfl_nodes.nodes.params import ParamsFileError, params_section, typed
+from lfl_nodes.nodes.params import params_section, typed
 
 
 def offline_observer(
@@ -35,6 +36,7 @@ def offline_observer(
     min_policies: int = 2,
     algorithm: str = "lfl",
     trex: TrexConfig | None = None,
+    limits: ChunkLimits | None = None,
 ) -> Path:
     """Algorithm 1 (or ``algorithm="trex_time"``: T-REX) on a bag's trajectory chunks, validated
     exactly as the live observer does.
@@ -44,7 +46,7 @@ def offline_observer(
     out_dir = Path(out)
     if out_dir.exists():
         raise BagError(out, "output directory exists")
-    buffer = TrajectoryBuffer(run_id, env_index)
+    buffer = TrajectoryBuffer(run_id, env_index, limits=limits)
     envs: dict[str, set[str]] = {}  # the envs each run's learner said it ran (its lfl/learner_progress)
     # Every message of the bag is decoded, a bad one refuses the bag, before anything is written.
     for m, msg in decoded_messages(bag, [TRAJECTORY_TOPIC, LEARNER_PROGRESS_TOPIC]):
@@ -63,7 +65,9 @@ def offline_observer(
               f"policies {', '.join(map(str, left))} left out (--window 0 uses all)", file=sys.stderr)  # fmt: skip
     need = max(2, min_policies)
     if len(trajectories) < need:
-        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}")
+        dropped = ", ".join(f"{r} {n}" for r, n in sorted(buffer.rejected.items()))
+        raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}"
+                       + (f" (chunks dropped: {dropped})" if dropped else ""))  # fmt: skip
     ids = envs.get(buffer.run_id, set())
     if len(ids) > 1:
         raise BagError(bag, f"run {buffer.run_id!r}: learner_progress names several envs {sorted(ids)}")
@@ -120,29 +124,46 @@ def main(args=None):
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
     _add_dataclass_args(ap, TrexConfig, prefix="trex_")
+    _add_dataclass_args(ap, ChunkLimits)
     argv = args if args is not None else sys.argv[1:]
+    try:
+        ns, tab, neu, trex, limits = _usage(ap, argv)
+    except ValueError as e:  # bad usage: a params file, a value out of range; exit 2, as argparse's own
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    try:
+        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
+                                neu, ns["min_policies"], ns["algorithm"], trex, limits)  # fmt: skip
+    except (BagError, ValueError) as e:  # bad data: the bag, what it holds, a fit it cannot make
+        print(f"error: {e}", file=sys.stderr)
+        raise SystemExit(1) from None
+    print(f"reward model written: {path}")
+
+
+def _usage(ap: argparse.ArgumentParser, argv: list[str]):
+    """(flags, tabular, neural, trex configs, chunk limits) from the command line and its params file; ValueError
+    (one line) for a params file that cannot be used and for any value a config refuses."""
     params_file = ap.parse_known_args(argv)[0].params_file
     if params_file:
         known = {a.dest for a in ap._actions} - {"help", "bag", "out", "params_file"}
-        try:
-            defaults = params_section(params_file, "observer", known, ignored=_LIVE_ONLY)
-        except ParamsFileError as e:
-            print(f"error: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
+        defaults = params_section(params_file, "observer", known, ignored=_LIVE_ONLY)  # ParamsFileError
         kinds = {a.dest: type(a.default) for a in ap._actions if a.dest in defaults}
         try:
             ap.set_defaults(**{k: typed(v, kinds[k], k) for k, v in defaults.items()})
         except ValueError as e:
-            print(f"error: {params_file}: params file: {e}", file=sys.stderr)
-            raise SystemExit(1) from None
+            raise ValueError(f"{params_file}: params file: {e}") from None
     ns = vars(ap.parse_args(argv))
+    if Path(ns["out"]).exists():
+        raise ValueError(f"{ns['out']}: output directory exists")
+    if ns["run_id"]:
+        check_run_id(ns["run_id"])
+    if ns["env_id"]:
+        check_env_id(ns["env_id"])
+    for name, low in (("env_index", -1), ("window", 0), ("min_policies", 0)):
+        if ns[name] < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {ns[name]}")
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
-    try:
-        neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
-        trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
-        path = offline_observer(ns["bag"], ns["out"], ns["run_id"], ns["env_index"], ns["window"], ns["env_id"], tab,
-                                neu, ns["min_policies"], ns["algorithm"], trex)  # fmt: skip
-    except (BagError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1) from None
-    print(f"reward model written: {path}")
+    neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
+    trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
+    limits = ChunkLimits(**{f.name: ns[f.name] for f in dataclasses.fields(ChunkLimits)})
+    return ns, tab, neu, trex, limits

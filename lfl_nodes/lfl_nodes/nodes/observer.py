@@ -25,16 +25,18 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
+    check_writable_dir,
     checkpoint_headers,
     highest_version,
     load_checkpoint,
     save_checkpoint,
 )
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import TrajectoryError
+from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.core.vector_env import check_env_id
@@ -69,17 +71,13 @@ class ObserverNodeConfig:
     algorithm: str = "lfl"
 
     def __post_init__(self):
-        for name in ("fit_every", "fit_period_s", "window", "min_policies"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        check_range(self, "fit_every fit_period_s window min_policies", 0)
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.env_index < -1:
             raise ValueError(f"env_index must be -1 (every env) or an index, got {self.env_index}")
         check_env_id(self.env_id)  # a typo would otherwise let the first chunk set the dims
-        out = Path(self.output_dir)
-        if out.exists() and not out.is_dir():  # found here, not by a crash at the first chunk
-            raise ValueError(f"output_dir {self.output_dir} exists and is not a directory")
+        check_writable_dir(self.output_dir)  # found here, not by a crash at the first chunk
 
 
 class ObserverNode(Node):
@@ -90,13 +88,14 @@ class ObserverNode(Node):
         self.alg_cfg = declare_config(self, TabularAlgorithm1Config)
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         self.trex_cfg = declare_config(self, TrexConfig, prefix="trex_")
+        limits = declare_config(self, ChunkLimits)  # max_states, max_chunk_bytes, ...
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.quarantine_dir = out / "quarantine"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
         self.fit_seconds: dict[str, float] = {}
         # A fit on the last `window` policies never reads older ones: they stay on disk only.
-        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), keep=self.cfg.window)
+        self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), self.cfg.window, limits)
         self.version = 0
         self.latest_msg: RewardModel | None = None
         self.fitted_on: tuple[int, ...] = ()
