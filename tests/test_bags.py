@@ -469,7 +469,7 @@ def test_recorder_stops_when_its_writer_fails_and_ignores_messages_after_close(g
 def test_killed_recorder_bag_is_recovered(recorded, graph, processes, tmp_path, storage):
     """SIGKILL skips close(): no metadata.yaml, no MCAP summary, no sqlite commit. What the recorder
     flushed before the kill comes back with bag_recover, and gives the same reward model."""
-    from lfl_nodes.nodes.bag_io import recover_bag
+    from lfl_nodes.nodes.bag_recovery import recover_bag
 
     bag = tmp_path / "killed"
     rec = processes.start([sys.executable, "-c", "from lfl_nodes.nodes.bag_tools import record_main; record_main()",
@@ -507,7 +507,7 @@ def test_killed_recorder_bag_is_recovered(recorded, graph, processes, tmp_path, 
 
 
 def test_recover_refuses_a_directory_without_storage(tmp_path):
-    from lfl_nodes.nodes.bag_io import recover_bag
+    from lfl_nodes.nodes.bag_recovery import recover_bag
 
     (tmp_path / "empty").mkdir()
     with pytest.raises(BagError, match="no storage file") as e:
@@ -783,3 +783,27 @@ def test_a_continuous_learners_arrays_and_float64_statistics_round_trip_bit_iden
         with np.load(src / f.name) as x, np.load(f) as y:
             assert sorted(x.files) == sorted(y.files)
             assert all(x[k].dtype == y[k].dtype and x[k].tobytes() == y[k].tobytes() for k in x.files), f.name
+
+
+@pytest.mark.parametrize("steps", [40, 41, 42, 43])
+@pytest.mark.parametrize("run_id", ["r", "run", "abcde"])
+def test_chunks_without_statistics_are_read_back_whatever_their_sizes(tmp_path, steps, run_id):
+    """Fast CDR pads an empty float64 sequence (a chunk with no normalisation statistics) to 8
+    bytes, depending on what precedes it; rosbags' decoder does not, and refuses about half of such
+    messages. The readers fall back on rclpy's own deserialiser: every size round-trips."""
+    from lfl_nodes.nodes.bag_convert import export_bag, import_arrays
+
+    rng = np.random.default_rng(steps)
+    src = tmp_path / "src"
+    src.mkdir()
+    for k in range(2):
+        s = rng.integers(0, 25, (steps, 1)).astype(np.float32)
+        np.savez(src / f"p{k:06d}_e000.npz", observations=s, next_observations=np.roll(s, -1, 0),
+                 actions=rng.integers(0, 4, (steps, 1)).astype(np.float32), terminated=np.zeros(steps, bool),
+                 truncated=np.zeros(steps, bool), policy_index=np.int64(k), num_states=np.int64(25),
+                 num_actions=np.int64(4))  # fmt: skip
+    import_arrays(src, tmp_path / "bag", run_id)
+    out = export_bag(tmp_path / "bag", tmp_path / "back")
+    for f in out:
+        with np.load(src / f.name) as x, np.load(f) as y:
+            assert all(x[k].tobytes() == y[k].tobytes() for k in x.files), f.name

@@ -1,14 +1,18 @@
 """rosbag2 bags of lfl topics, written and read with the ``rosbags`` library (no rosbag2 wheel).
 
 The lfl_msgs types are registered in a rosbags typestore from the package's own installed .msg
-files (one source of truth); their definitions are embedded in every bag. Any problem with a bag
+files (one source of truth); their definitions are embedded in every bag. A message rosbags'
+decoder refuses is read with rclpy's own (the bytes are Fast CDR's, which pads an empty float64
+sequence to 8 bytes where rosbags does not) before it counts as bad. Any problem with a bag
 raises ``BagError`` naming the bag and the problem.
 """
 
 from __future__ import annotations
 
 import functools
+import importlib
 import io
+import os
 import shutil
 import sqlite3
 import struct
@@ -20,8 +24,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-from mcap.records import Channel, Chunk, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Chunk
+from rclpy.serialization import deserialize_message
 from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -101,7 +105,7 @@ class BagWriter:
 
     def flush(self) -> None:
         """Hand everything written so far to the OS, so that a recorder killed afterwards (even by
-        SIGKILL, which skips close()) leaves it recoverable with ``recover_bag``. rosbags has no
+        SIGKILL, which skips close()) leaves it recoverable with ``bag_recovery.recover_bag``. rosbags has no
         public flush: its MCAP writer holds up to 1 MiB in a pending chunk and its sqlite3 writer
         one open transaction until close(), so this reaches into both."""
         if self.writer is None or self.flushed == self.count:
@@ -162,11 +166,13 @@ class BagMessage:
     index: int = -1  # its offset in the bag: the message's position among all of the bag's, in time order, from 0
 
     def decode(self, path):
-        """Deserialise with the lfl typestore; BagError (naming the storage file and the message's
-        offset) on bytes that do not decode."""
+        """Deserialise (rclpy's generated type where it imports, else the lfl typestore); BagError
+        (naming the storage file and the message's offset) on bytes that do not decode."""
         try:
             return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
         except Exception as e:  # rosbags raises assorted errors on bad CDR
+            if (fast_cdr := _rclpy_decode(self.raw, self.msgtype)) is not None:
+                return fast_cdr  # Fast CDR's padding of an empty float64 sequence, not a bad message
             # Never decoded with the bag's own definition: its bytes would then be replayed in a
             # layout no current subscriber reads.
             older = self.msgdef and self.msgdef != installed_msgdef(self.msgtype)
@@ -174,6 +180,35 @@ class BagMessage:
             problem = " ".join(str(e).split())  # one line, whatever the decoder said
             what = f"message {self.index} (a {self.msgtype} on {self.topic} at t={self.timestamp})"
             raise BagError(self.source or path, f"{what} does not decode{why} ({type(e).__name__}: {problem})") from e
+
+
+def _rclpy_decode(raw: bytes, msgtype: str):
+    """The message as rclpy (Fast CDR, which wrote it) reads it; None where it does not. Fast CDR
+    checks every length against the buffer (nothing is allocated from a bad one) and prints why
+    it refused to fd 2, which is silenced meanwhile: the caller's one error line says it."""
+    cls = rclpy_type(msgtype)
+    if cls is None:
+        return None
+    saved = os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            return deserialize_message(raw, cls)
+    except Exception:  # noqa: BLE001 - any refusal is the caller's BagError
+        return None
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+@functools.cache
+def rclpy_type(msgtype: str):
+    """The generated rclpy class of e.g. ``lfl_msgs/msg/TrajectoryChunk``; None where it does not import."""
+    pkg, _, name = msgtype.rpartition("/")
+    try:
+        return getattr(importlib.import_module(pkg.replace("/", ".")), name)
+    except (ImportError, AttributeError, ValueError):
+        return None
 
 
 @functools.cache
@@ -275,58 +310,6 @@ def decoded_messages(path: Path | str, topics: list[str] | None = None) -> Itera
         msg = m.decode(path)
         if topics is None or m.topic in topics:
             yield m, msg
-
-
-def _storage_messages(path: Path) -> Iterator[tuple[str, str, int, bytes]]:
-    """(topic, msgtype, timestamp, raw) of every complete message in the bag's storage file, read
-    without metadata.yaml or the MCAP summary (neither exists after a kill)."""
-    if (db := path / f"{path.name}.db3").exists():
-        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
-        try:
-            topics = {i: (n, t) for i, n, t in con.execute("SELECT id, name, type FROM topics")}
-            for tid, ts, data in con.execute("SELECT topic_id, timestamp, data FROM messages ORDER BY id"):
-                yield (*topics[tid], int(ts), bytes(data))
-        finally:
-            con.close()
-        return
-    if not (f := path / f"{path.name}.mcap").exists():
-        raise BagError(path, f"no storage file ({path.name}.mcap or {path.name}.db3)")
-    schemas, channels = {}, {}
-    with f.open("rb") as fh:
-        try:
-            for rec in StreamReader(fh).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = (rec.topic, schemas.get(rec.schema_id, ""))
-                elif isinstance(rec, Message) and rec.channel_id in channels:
-                    yield (*channels[rec.channel_id], int(rec.log_time), bytes(rec.data))
-        except Exception:  # the torn tail of a killed recording: a partial record or chunk
-            return
-
-
-def recover_bag(src: Path | str, dst: Path | str, storage: str = "mcap") -> int:
-    """Rebuild a complete bag at ``dst`` from whatever a killed recording left in ``src`` (like
-    ``ros2 bag reindex`` and ``mcap recover``): every complete message, in order, with
-    metadata.yaml. ``src`` is left untouched; nothing is left at ``dst`` on error. Returns the
-    number of messages recovered."""
-    src, dst = Path(src), Path(dst)
-    if not src.is_dir():
-        raise BagError(src, "no such bag directory")
-    if dst.exists():
-        raise BagError(dst, "output exists")
-    store = lfl_typestore()
-    msgs = list(_storage_messages(src))
-    topics = {}
-    for topic, msgtype, _, _ in msgs:
-        if msgtype not in store.fielddefs:
-            raise BagError(src, f"unknown message type {msgtype!r} on {topic}")
-        topics[topic] = msgtype
-    with built_atomically(dst, ".recover.") as tmp:
-        with BagWriter(tmp, storage, topics or LFL_TOPICS) as w:
-            for topic, _, ts, raw in msgs:
-                w.write(topic, ts, raw)
-    return len(msgs)
 
 
 @contextmanager

@@ -23,7 +23,8 @@ from rclpy.node import Node
 
 import lfl_msgs.msg
 from lfl_nodes.core.config_help import check_range
-from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, decoded_messages, recover_bag
+from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, decoded_messages
+from lfl_nodes.nodes.bag_recovery import recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     PROGRESS_QOS,
