@@ -78,6 +78,17 @@ def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
     none = fit_reward(trajs, replace(cfg, residual=True, consistency_steps=0))
     f_none = RewardFunction(none.reward_state, none.architecture, none.norm)
     np.testing.assert_allclose(f_none(t.observations, t.actions), 0.0, atol=1e-6)
+    # At residual_scale alpha_m: lfl's reward less clone_reward's (alpha_m ln pi_phi), what the
+    # inversion adds beyond step 3.
+    scaled = fit_reward(trajs, replace(cfg, residual=True, residual_scale=cfg.alpha_m))
+    assert scaled.architecture["residual_scale"] == cfg.alpha_m and "residual_scale" not in paper.architecture
+    f_scaled = RewardFunction(scaled.reward_state, scaled.architecture, scaled.norm)
+    want = f_paper(t.observations, t.actions) - f_clone(t.observations, t.actions)
+    np.testing.assert_allclose(f_scaled(t.observations, t.actions), want, rtol=1e-4, atol=1e-4)
+    with pytest.raises(ValueError, match="residual_scale must be"):
+        reward_net({**scaled.architecture, "residual_scale": 0})
+    with pytest.raises(ValueError, match="residual_scale must be"):
+        replace(cfg, residual_scale=-1.0)
     with pytest.raises(ValueError, match="residual must be true or false"):
         reward_net({**residual.architecture, "residual": "yes"})
     assert isinstance(reward_net(residual.architecture).base.mean.W[0], torch.Tensor)

@@ -27,3 +27,8 @@ variants:
     set: {learner.publish_from: 20}
     arms: [lfl, clone_reward]
     why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
+  residual_alpha:
+    set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
+    arms: [lfl]
+    why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's, so that the
+      observer follows only what inverting the improvements added to step 3

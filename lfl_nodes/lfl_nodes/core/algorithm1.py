@@ -97,6 +97,9 @@ class Algorithm1Config:
     # improvements) changed, without the clone's log-density, whose maximiser is the clone's mean.
     # Off: the paper's reward.
     residual: bool = False
+    # With residual: subtract this times ln pi_phi (1: what step 4 changed; alpha_m: r_phi less the
+    # soft policy alpha_m ln pi_phi that the inversion assumes, what it adds beyond step 3).
+    residual_scale: float = 1.0
     # Episodic tasks (Hopper): termination leads to an absorbing state whose reward the paper fixes
     # at 0, while the recovered reward's level is arbitrary (a constant moves into the shaping),
     # so a negative level makes falling the best plan. With q in [0, 1], the absorbing state's
@@ -131,6 +134,7 @@ class Algorithm1Config:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
         check_range(self, "entropy_coef clone_window seed", 0)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
+        check_range(self, "residual_scale", high=10, above=0)
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
         # not after it has waited for K + 1 policies.
         if self.kl_target not in ("closed_form", "one_sample"):
@@ -203,7 +207,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     final = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
     if cfg.residual:
         fitted = reward
-        reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, residual=True).to(device)
+        reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, residual=True, residual_scale=cfg.residual_scale)
+        reward = reward.to(device)
         reward.load_state_dict({**fitted.state_dict(), **{f"base.{k}": v for k, v in init_density.items()}})
     phase_done("consistency", t0)
     K, mk = obs.K, obs.mask[: obs.K]
@@ -215,7 +220,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": hidden,
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": cfg.clip_obs, "improvements": K,
             "kl_target": cfg.kl_target, "policy_model": "given" if policies is not None else cfg.policy_model,
-            "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing}  # fmt: skip
+            "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing,
+            **({"residual_scale": cfg.residual_scale} if cfg.residual else {})}  # fmt: skip
     last = obs.norms[-1]
     return RewardModelResult(
         reward_state={k: v.detach().cpu().clone() for k, v in reward.state_dict().items()},

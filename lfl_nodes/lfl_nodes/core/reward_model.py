@@ -16,20 +16,24 @@ from lfl_nodes.core.policy_fits import BatchedGaussian, BatchedMLP
 
 class RewardNet(nn.Module):
     """r(s, a) = ln pi_phi(a|s) [+ c(s)]: the reward model of steps 3-4, n members.
-    ``residual``: minus a second, fixed log-density ``base`` (the initialisation's pi_phi), so that
-    r is what step 4 changed."""
+    ``residual``: minus ``residual_scale`` times a second, fixed log-density ``base`` (the
+    initialisation's pi_phi): at 1, what step 4 changed; at alpha_m, what is left of r_phi beyond
+    alpha_m ln pi_phi, the soft policy the inversion assumes."""
 
     def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, state_head: int = 0,
-                 density: BatchedGaussian | None = None, residual: bool = False):  # fmt: skip
+                 density: BatchedGaussian | None = None, residual: bool = False,
+                 residual_scale: float = 1.0):  # fmt: skip
         super().__init__()
         self.density = density if density is not None else BatchedGaussian(n, obs_dim, act_dim, hidden)
         self.state = BatchedMLP(n, [obs_dim, state_head, 1], out_std=0.0) if state_head else None
         self.base = BatchedGaussian(n, obs_dim, act_dim, hidden).requires_grad_(False) if residual else None
+        self.residual_scale = residual_scale
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         r = self.density.log_prob(obs, act)
         if self.base is not None:
-            r = r - self.base.log_prob(obs, act)
+            lp = self.base.log_prob(obs, act)
+            r = r - (lp if self.residual_scale == 1.0 else self.residual_scale * lp)
         return r if self.state is None else r + self.state(obs)[..., 0]
 
 
@@ -74,7 +78,11 @@ def reward_net(a: dict) -> nn.Module:
         residual = a.get("residual", False)
         if not isinstance(residual, bool):
             raise ValueError(f"architecture residual must be true or false, got {residual!r}")
-        return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)), residual=residual)
+        scale = a.get("residual_scale", 1.0)
+        if isinstance(scale, bool) or not isinstance(scale, int | float) or not 0 < scale <= 10:
+            raise ValueError(f"architecture residual_scale must be a number in (0, 10], got {scale!r}")
+        return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)), residual=residual,
+                         residual_scale=float(scale))  # fmt: skip
     if a.get("kind") == "trex_state":
         return TrexNet(int(a["ensemble"]), a["obs_dim"], a["hidden"])
     raise ValueError(f"unsupported reward architecture {a.get('kind')!r} (known: {', '.join(REWARD_KINDS)})")
