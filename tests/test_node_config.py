@@ -187,7 +187,13 @@ def test_bag_observer_flags_are_spelt_like_the_parameters_with_their_help():
                        capture_output=True, text=True, timeout=60)  # fmt: skip
     assert r.returncode == 0
     assert "--neural-policy-steps" in r.stdout and "--neural_policy" not in r.stdout
-    assert "the paper's text (its code: 3000)" in " ".join(r.stdout.split())
+    text = " ".join(r.stdout.split())
+    assert "the paper's text (its code: 3000)" in text
+    from lfl_nodes.core.config_help import field_help
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+
+    node_help = field_help(ObserverNodeConfig)  # the node's flags take their help from its config's fields
+    assert all(" ".join(node_help[k].split()) in text for k in ("window", "min_policies", "env_id", "algorithm"))
 
 
 def test_bag_tools_fail_with_a_message(tmp_path):

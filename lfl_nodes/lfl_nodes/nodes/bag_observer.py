@@ -110,13 +110,11 @@ def main(args=None):
     node_help = field_help(ObserverNodeConfig)
     ap.add_argument("--run-id", default="", help=node_help["run_id"])
     ap.add_argument("--env-index", type=int, default=-1, help=node_help["env_index"])
-    ap.add_argument("--window", type=int, default=0, help="last W complete policies (0 = all)")
-    ap.add_argument("--min-policies", type=int, default=2, help="refuse to fit on fewer complete policies")
+    ap.add_argument("--window", type=int, default=0, help=node_help["window"])
+    ap.add_argument("--min-policies", type=int, default=2, help=node_help["min_policies"])
     ap.add_argument("--env-id", default="",
-                    help="the learner's env (default: the one the bag's learner_progress names)")  # fmt: skip
-    ap.add_argument("--algorithm", default="lfl", choices=ALGORITHMS,
-                    help="continuous reward learner: lfl (Algorithm 1) or trex_time (T-REX, time-order "
-                         "preferences)")  # fmt: skip
+                    help=f"{node_help['env_id']} (default: the one the bag's learner_progress names)")  # fmt: skip
+    ap.add_argument("--algorithm", default="lfl", choices=ALGORITHMS, help=node_help["algorithm"])
     _add_dataclass_args(ap, TabularAlgorithm1Config)
     _add_dataclass_args(ap, Algorithm1Config, prefix="neural_")
     _add_dataclass_args(ap, TrexConfig, prefix="trex_")

@@ -55,7 +55,7 @@ from lfl_nodes.nodes.conversions import chunk_to_trajectory, reward_model_to_msg
 class ObserverNodeConfig:
     """Observer node settings (Algorithm 1's own settings come from its config dataclass)."""
 
-    env_id: str = "gridworld"  # recorded in the RewardModel
+    env_id: str = "gridworld"  # the learner's env, recorded in the RewardModel
     run_id: str = ""  # follow this learner run; "" = the first run seen (or the stored one)
     env_index: int = -1  # observe only this env index; -1 = every env
     output_dir: str = "out/observer"  # chunks/ and checkpoints/ live here
