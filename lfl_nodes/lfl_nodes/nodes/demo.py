@@ -228,7 +228,7 @@ def main(argv=None) -> int:
             print(f"started {name:16s} pid {procs[name].pid:6d}  log {out / (name + '.log')}", flush=True)
         if not grid:
             obs = run["observed"]
-            print(f"{run['env']}: the learner trains policies 0..{obs[0] - 1} unobserved (progress in its log), "
+            print(f"{run['env']}: the learner trains policies 0..{obs[0] - 1} unobserved (each update echoed below), "
                   f"then publishes {len(obs)} ({obs[0]}..{obs[-1]}); the observer fits when its params file says "
                   f"(fit_every), the observer policy trains {run['observer_updates']} updates on each model",
                   flush=True)  # fmt: skip
