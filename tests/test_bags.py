@@ -656,8 +656,8 @@ def test_a_learner_killed_mid_publish_loses_only_what_was_never_acknowledged(gra
 
 
 def test_a_continuous_learners_arrays_and_float64_statistics_round_trip_bit_identical(tmp_path):
-    """The chunks carry a learner's normalisation statistics as float64: an import must not round
-    them (it once read them as float32)."""
+    """The chunks carry a learner's normalisation statistics as float64: an import reads them as
+    float64, not rounded to float32."""
     from lfl_nodes.nodes.bag_convert import export_bag, import_arrays
 
     rng = np.random.default_rng(0)

@@ -42,7 +42,7 @@ def test_any_python_learner_publishes_its_policies_with_the_api(graph, tmp_path)
 def test_the_api_sends_the_learner_nodes_chunks_for_the_same_steps(graph):
     """The project's learner node publishes through TrajectoryPublisher: the same steps given to
     the API by hand (the same run id and chunk size) give the same messages, field for field (the
-    API once sent the normalisation statistics rounded to float32)."""
+    normalisation statistics among them, as float64: not rounded to float32)."""
     import rclpy
 
     from lfl_msgs.msg import TrajectoryChunk

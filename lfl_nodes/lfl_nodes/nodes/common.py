@@ -223,7 +223,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # Each step is logged so that a shutdown that hangs shows where (seen once under CI load).
+        # Each step is logged so that a shutdown that hangs shows where.
         # (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)
         # Whatever hangs from here on (close, DDS teardown, atexit), the process leaves after
         # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1. The nodes' files are
@@ -238,7 +238,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
             if close is not None:
                 close()
             print(f"[lfl] {name}: closed; destroying the node", flush=True)
-            # In CI the observer once blocked forever in destroy_node (DDS teardown, deaf to SIGTERM).
+            # destroy_node can block forever in DDS teardown, deaf to SIGTERM (a loaded CI host).
             # Everything it owns is already persisted (atomic files), so bound the wait and leave.
             t = threading.Thread(target=node.destroy_node, daemon=True)
             t.start()
