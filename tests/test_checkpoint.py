@@ -171,3 +171,21 @@ def test_a_quarantined_checkpoints_number_is_never_reused(tmp_path):
     (tmp_path / "notes.txt").write_text("reward_v9999 is not a checkpoint file name")
     assert highest_version(tmp_path) == 3
     assert highest_version(tmp_path / "missing") == 0
+
+
+def test_a_header_records_the_commit_and_one_without_it_still_loads(tmp_path):
+    from lfl_nodes.core.checkpoint import header_digest
+
+    h = header()
+    h.commit = "abc1234-dirty"
+    path = save_checkpoint(tmp_path, h, encode_tensors(tensors()))
+    assert json.loads(path.read_text())["commit"] == "abc1234-dirty" and load_checkpoint(path)[0].commit == h.commit
+    fields = json.loads(path.read_text())
+    fields.pop("header_sha256")
+    for edit, ok in (({k: v for k, v in fields.items() if k != "commit"}, True), ({**fields, "commit": 7}, False)):
+        path.write_text(json.dumps({**edit, "header_sha256": header_digest(edit)}))  # re-signed: a valid header
+        if ok:  # written without the field: the commit is not known
+            assert load_checkpoint(path)[0].commit == ""
+        else:
+            with pytest.raises(CheckpointError, match="commit has type int"):
+                load_checkpoint(path)

@@ -570,6 +570,7 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     from safetensors.numpy import load_file
 
     from lfl_nodes.core.checkpoint import save_checkpoint, sha256
+    from lfl_nodes.core.provenance import git_commit
     from lfl_nodes.core.reward_fitting import fit_reward_model
     from lfl_nodes.nodes.observer_train import main
 
@@ -577,6 +578,7 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     trajs = [u.trajectory for u in train(cfg)]
     tiny = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20)
     header, weights, policy = fit_reward_model(trajs, "run", cfg.env_id, neural=tiny)
+    assert header.commit == git_commit() and header.commit not in ("", "unknown")  # the code that fitted it
     header.version = 1
     ckpt = save_checkpoint(tmp_path / "ckpt", header, weights, policy)
     sets = ["num_updates=2", "num_envs=2", "num_steps=128", "num_minibatches=2", "eval_every=1", "eval_episodes=2"]
@@ -585,6 +587,7 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     assert [r["update"] for r in rows] == ["0", "1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
     meta = json.loads((tmp_path / "p" / "policy.json").read_text())
     assert meta["sha256"] == sha256((tmp_path / "p" / "policy.safetensors").read_bytes())
+    assert meta["commit"] == git_commit() and meta["reward_commit"] == header.commit
     actor = GaussianActor(4, 1, 64)
     actor.load_state_dict({k: torch.as_tensor(v) for k, v in load_file(tmp_path / "p" / "policy.safetensors").items()})
     assert meta["env_id"] == "InvertedPendulum-v5" and (tmp_path / "p" / "curve.png").stat().st_size > 1000

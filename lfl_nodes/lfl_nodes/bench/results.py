@@ -6,29 +6,11 @@ import datetime
 import json
 import os
 import platform
-import subprocess
 from pathlib import Path
 
+from lfl_nodes.core.provenance import git_commit, repo_root
 
-def repo_root() -> Path:
-    env = os.environ.get("LFL_ROOT")
-    if env:
-        return Path(env)
-    out = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True)
-    return Path(out.stdout.strip() or ".")
-
-
-def git_commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=repo_root())
-    # Committed results (docs/results) do not change the code that writes them: a bench that
-    # resumes rewrites its own per-seed files and must not call its next seed -dirty.
-    dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs/results"],
-        capture_output=True,
-        text=True,
-        cwd=repo_root(),
-    ).stdout.strip()
-    return (out.stdout.strip() or "unknown") + ("-dirty" if dirty else "")
+__all__ = ["git_commit", "markdown_table", "repo_root", "stamp", "write_results"]
 
 
 def machine() -> str:

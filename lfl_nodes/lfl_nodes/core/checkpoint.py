@@ -48,6 +48,7 @@ class RewardHeader:
     sha256: str = ""
     policy_architecture: dict = field(default_factory=dict)
     policy_sha256: str = ""
+    commit: str = ""  # the code that fitted it (core.provenance.git_commit; "" = not recorded)
 
     @property
     def norm(self) -> RunningMeanStd:
@@ -123,7 +124,7 @@ def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, polic
 # The JSON types of a header's fields: a header that parses is still checked field by field.
 _HEADER_TYPES = {"run_id": str, "env_id": str, "version": int, "policy_indices": list, "architecture": dict,
                  "losses": dict, "obs_mean": list, "obs_var": list, "obs_count": (int, float), "sha256": str,
-                 "policy_architecture": dict, "policy_sha256": str}  # fmt: skip
+                 "policy_architecture": dict, "policy_sha256": str, "commit": str}  # fmt: skip
 
 
 def _parse_header(path: Path, fields) -> RewardHeader:

@@ -11,6 +11,7 @@ from lfl_nodes.core.algorithm1 import fit_reward as fit_neural
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, model_tensors
 from lfl_nodes.core.algorithm1_tabular import fit_reward as fit_tabular
 from lfl_nodes.core.checkpoint import RewardHeader, encode_tensors
+from lfl_nodes.core.provenance import git_commit
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig, fit_trex
 
@@ -32,7 +33,8 @@ def fit_reward_model(
     Discrete trajectories use the tabular Algorithm 1; continuous ones the neural one
     (``algorithm="lfl"``) or T-REX with time-order preferences (``"trex_time"``, its clone fitted
     as Algorithm 1 fits it, with ``neural``). The header's architecture records the settings that
-    produced the model (``algorithm1``, ``trex``). ``progress``: see algorithm1.fit_reward (neural only)."""
+    produced the model (``algorithm1``, ``trex``), its ``commit`` the code's (core.provenance).
+    ``progress``: see algorithm1.fit_reward (neural only)."""
     if algorithm not in ALGORITHMS:
         raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {algorithm!r}")
     if trajectories and trajectories[0].num_states > 0:
@@ -41,7 +43,8 @@ def fit_reward_model(
         reward, arch, policy, policy_arch, losses = model_tensors(model, cfg)
         arch = {**arch, "algorithm1": asdict(cfg)}
         header = RewardHeader(run_id=run_id, env_id=env_id, version=0, policy_indices=model.policy_indices,
-                              architecture=arch, losses=losses, policy_architecture=policy_arch)  # fmt: skip
+                              architecture=arch, losses=losses, policy_architecture=policy_arch,
+                              commit=git_commit())  # fmt: skip
         return header, encode_tensors(reward), encode_tensors(policy)
     cfg = neural or Algorithm1Config()
     if algorithm == "trex_time":
@@ -57,6 +60,7 @@ def fit_reward_model(
         losses=m.losses, obs_mean=m.obs_mean.tolist(), obs_var=m.obs_var.tolist(), obs_count=m.obs_count,
         policy_architecture={"kind": "gaussian_actor", "obs_dim": m.architecture["obs_dim"],
                              "act_dim": m.architecture["act_dim"], "hidden": m.architecture["hidden"]},
+        commit=git_commit(),
     )  # fmt: skip
     to_np = lambda d: {k: v.numpy() for k, v in d.items()}  # noqa: E731
     return header, encode_tensors(to_np(m.reward_state)), encode_tensors(to_np(m.cloned_policy))

@@ -23,6 +23,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from lfl_msgs.msg import LearnerProgress, ObserverProgress, RewardModel
 from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.core.provenance import git_commit
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     LEARNER_PROGRESS_TOPIC,
@@ -44,14 +45,6 @@ def executable(name: str) -> str:
         if p.exists():
             return str(p)
     raise FileNotFoundError(f"executable {name} not found: source scripts/env.sh first")
-
-
-def _commit() -> str:
-    """The checkout's commit, -dirty with uncommitted changes ("unknown" outside a git clone)."""
-    root = Path(__file__).resolve().parents[2]
-    run = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, cwd=root).stdout.strip()  # noqa: E731
-    head = run("rev-parse", "--short", "HEAD")
-    return (head + ("-dirty" if run("status", "--porcelain", "--untracked-files=no") else "")) if head else "unknown"
 
 
 def _shown(path: Path) -> str:
@@ -323,7 +316,7 @@ def main(argv=None) -> int:
         "params_file": _shown(Path(args.params_file)),
         "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
         "run_params": demo_params,  # what of config the demo set for this run (paths, waits)
-        "commit": _commit(),
+        "commit": git_commit(),
     }
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     fits = out / "observer" / "metrics" / "algorithm1.csv"

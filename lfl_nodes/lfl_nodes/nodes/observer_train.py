@@ -7,8 +7,9 @@ or on a live observer's checkpoints/).
 PPO from the checkpoint's cloned policy on its recovered reward, with the observer_policy
 section's settings. Every eval_every updates (and after the last) the policy is scored on the true
 return, sampled AND on its mean action. Writes DIR/policy.safetensors (a ppo.GaussianActor state
-dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256), DIR/curve.csv
-and DIR/curve.png. The checkpoint is verified before anything is trained.
+dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256, the commit that
+trained it and the one that fitted the reward), DIR/curve.csv and DIR/curve.png. The checkpoint is
+verified before anything is trained.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig
+from lfl_nodes.core.provenance import git_commit
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import apply_network_rule
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
@@ -94,7 +96,7 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
     meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
             "trained_on": "checkpoint" if reward_fn is None else "reward_fn",
             "obs_mean": stats.mean.tolist(), "obs_var": stats.var.tolist(), "obs_count": stats.count,
-            "ppo": asdict(cfg), "curve": curve}  # fmt: skip
+            "ppo": asdict(cfg), "curve": curve, "commit": git_commit(), "reward_commit": header.commit}  # fmt: skip
     atomic_write(out / "policy.json", json.dumps(meta, indent=1).encode())
     _plot(curve, out / "curve.png", env_id)
     return curve

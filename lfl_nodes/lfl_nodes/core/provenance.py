@@ -1,0 +1,39 @@
+"""Which code produced a result: the repository's commit, for results files and checkpoint headers.
+ROS-free (core/ and bench/ both use it)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+
+
+def _git(*args: str, cwd: Path) -> str:
+    try:
+        out = subprocess.run(["git", *args], capture_output=True, text=True, cwd=cwd, timeout=30)
+    except (OSError, subprocess.TimeoutExpired):  # no git, or a directory that is gone
+        return ""
+    return out.stdout.strip() if out.returncode == 0 else ""
+
+
+def repo_root() -> Path:
+    """$LFL_ROOT, else the git work tree this package lives in, else the current directory."""
+    env = os.environ.get("LFL_ROOT")
+    if env:
+        return Path(env)
+    return Path(_git("rev-parse", "--show-toplevel", cwd=_HERE) or ".")
+
+
+def git_commit() -> str:
+    """The short commit of HEAD, with "-dirty" when tracked code differs from it; "unknown"
+    outside a git work tree. Committed results (docs/results) do not change the code that writes
+    them: a bench that resumes rewrites its own per-seed files and must not call its next seed
+    -dirty."""
+    root = repo_root()
+    head = _git("rev-parse", "--short", "HEAD", cwd=root)
+    if not head:
+        return "unknown"
+    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs/results", cwd=root)
+    return head + ("-dirty" if dirty else "")
