@@ -356,7 +356,9 @@ def test_drift_members_are_the_drift_model_at_their_times():
         fit_reward(drifting_policies(), Algorithm1Config(policy_model="linear"))
 
 
-def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
+def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes(tmp_path):
+    import csv
+
     cfg = ExperimentConfig(
         learner=PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=128, num_minibatches=2, update_epochs=2, seed=0),
         observed=[1, 2, 3], learner_run_updates=8, observer_updates=1, eval_episodes=1,
@@ -387,13 +389,34 @@ def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
     assert {"learner", "evaluation", "algorithm1", "trex", "correlation", *PPO_ARMS} == set(r["phase_seconds"])
     # Observer-only PPO settings leave the learner (and so the observed data) alone; a subset of arms
     # runs only those.
-    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward")),
-                            progress=lambda m: None)  # fmt: skip
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward"),
+                                    observer_updates=2), progress=lambda m: None, metrics_dir=tmp_path)  # fmt: skip
     for arm in ("learner_first", "learner_last", "bc"):
         assert frozen["scores"][arm] == s[arm]
     assert set(frozen["curves"]) == {"lfl", "zero_reward"} and "trex_time" not in frozen["reward_corr"]
     assert frozen["curves"]["lfl"][-1]["ln_std"] != r["curves"]["lfl"][-1]["ln_std"]
     assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
+    # The run's metrics: a row per PPO update of the learner and of each arm run, a row per fit.
+    read = lambda name: list(csv.DictReader((tmp_path / f"{name}.csv").open()))  # noqa: E731
+    assert sorted(p.name for p in tmp_path.glob("*.csv")) == ["algorithm1.csv", "learner.csv", "lfl.csv",
+                                                              "zero_reward.csv"]  # fmt: skip
+    ppo_columns = {"update", "env_steps", "steps_per_second", "loss_policy_loss", "loss_value_loss",
+                   "loss_approx_kl", "loss_clip_fraction", "loss_entropy", "seconds_env", "seconds_update"}  # fmt: skip
+    learner = read("learner")
+    assert [r["update"] for r in learner] == ["1", "2", "3", "4"] and ppo_columns | {"train_return"} <= set(learner[0])
+    for arm in ("lfl", "zero_reward"):
+        rows = read(arm)
+        assert [r["update"] for r in rows] == ["1", "2"] and ppo_columns <= set(rows[0])
+        assert rows[0]["return_mean"] == "nan"  # scored at the last update only (and every 10th)
+        curve = frozen["curves"][arm][-1]
+        assert float(rows[1]["return_mean"]) == pytest.approx(curve["return"], rel=1e-5)
+        assert float(rows[1]["mean_action_return"]) == pytest.approx(curve["mean_action_return"], rel=1e-5)
+        assert all(float(r["loss_entropy"]) == float(r["loss_entropy"]) for r in rows)  # finite, not empty
+    (fit,) = read("algorithm1")
+    assert fit["policies"] == "1..3" and fit["num_policies"] == "3" and float(fit["seconds"]) > 0
+    phases = ("policies", "divergences", "reward_init", "consistency")
+    columns = {"loss_consistency", "loss_policies_holdout_nll", "loss_clone_holdout_nll", "kl_mean"}
+    assert columns | {f"phase_seconds_{p}" for p in phases} <= set(fit)
     # The oracle: Algorithm 1 on the real policies measures the learner's own KL (the harness
     # computes it apart, with torch.distributions), is scored like the observer and runs after it.
     o = run_experiment(replace(cfg, oracle=True, arms=("lfl",)), progress=lambda m: None)

@@ -51,8 +51,11 @@ def test_bad_params_files_are_refused_with_the_files_name(tmp_path):
 def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
     calls = []
 
-    def fake_run(cfg, progress, learner=None):  # the harness is tested in test_continuous; this is the resume
+    def fake_run(cfg, progress, learner=None, metrics_dir=None):  # the harness is tested in test_continuous
         calls.append(cfg.learner.seed)
+        assert not metrics_dir.exists()  # a seed that runs again starts its metrics afresh
+        metrics_dir.mkdir(parents=True)
+        (metrics_dir / "lfl.csv").write_text("update\n1\n")
         return {"seed": cfg.learner.seed, "normalized": {"lfl": {"sampled": 1.0, "mean_action": 0.5}}}
 
     monkeypatch.setattr(lfl_mujoco, "run_experiment", fake_run)
@@ -61,6 +64,7 @@ def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert calls == [0, 1] and [r["seed"] for r in first] == [0, 1]
     saved = json.loads((tmp_path / "seed_1.json").read_text())
     assert saved["result"]["seed"] == 1 and {"date", "machine", "commit"} <= set(saved)
+    assert (tmp_path / "metrics" / "seed_1" / "lfl.csv").exists()  # each seed's metrics beside its result
     again = lfl_mujoco.run_seeds(cfgs, tmp_path)
     assert calls == [0, 1] and [r["seed"] for r in again] == [0, 1]  # loaded, not rerun
     changed = [experiment_from_params(CONFIG / "mujoco_reacher.yaml", s, {"observer_policy.num_updates": 3})

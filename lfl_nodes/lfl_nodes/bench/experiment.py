@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -25,6 +26,7 @@ import torch
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
 from lfl_nodes.core.observer import reward_function, train_from_clone
 from lfl_nodes.core.policy import evaluate_both, run_episodes
 from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, train
@@ -101,6 +103,7 @@ class LearnerRun:
     trajectories: dict[int, Trajectory]
     snaps: dict[int, PolicySnapshot]
     seconds: float
+    metrics: list[dict] = field(default_factory=list)  # a metrics row per update (core.metrics.ppo_row)
 
 
 def learner_config(cfg: ExperimentConfig) -> PPOConfig:
@@ -122,22 +125,40 @@ def run_learner(cfg: ExperimentConfig, progress=log.info, keep: set[int] | None 
     updates (and of ``keep``: other experiments' windows on the same run)."""
     lc = learner_config(cfg)
     wanted = set(cfg.observed) | set(heldout_policies(cfg)) | (keep or set())
-    trajs, snaps = {}, {}
+    trajs, snaps, rows = {}, {}, []
     t0 = time.perf_counter()
     for u in train(lc):
         if u.policy_index in wanted:
             trajs[u.policy_index] = Trajectory.concatenate(u.trajectories)
             snaps[u.policy_index] = u.policy
-        ret = sum(u.episode_returns) / max(len(u.episode_returns), 1)
-        progress(f"learner update {u.policy_index + 1}/{lc.num_updates}: train return {ret:.1f}, "
-                 f"{u.steps_per_second:.0f} steps/s")  # fmt: skip
-    return LearnerRun(learner_key(cfg), trajs, snaps, time.perf_counter() - t0)
+        ret = sum(u.episode_returns) / len(u.episode_returns) if u.episode_returns else math.nan
+        rows.append(ppo_row(u, train_return=ret))
+        k = u.policy_index + 1
+        progress(f"learner update {k}/{lc.num_updates}: train return {ret:.1f}, {u.steps_per_second:.0f} steps/s, "
+                 f"ETA {eta_s(k, lc.num_updates, time.perf_counter() - t0):.0f} s")  # fmt: skip
+    return LearnerRun(learner_key(cfg), trajs, snaps, time.perf_counter() - t0, rows)
 
 
-def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None) -> dict:
+def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None,
+                   metrics_dir: Path | None = None) -> dict:  # fmt: skip
     """One seed: every arm's true return in both modes, normalised against the learner's first and
     last observed policies in the same mode, the learned rewards' correlations and wall time per phase.
-    ``learner``: a finished run of this experiment's learner (else it is run here)."""
+    ``learner``: a finished run of this experiment's learner (else it is run here).
+    ``metrics_dir``: where the run's metrics go as CSV (core.metrics; appended to): learner.csv and
+    one <arm>.csv per PPO arm (a row per update: losses, KL, entropy, rate, the true returns where
+    scored), algorithm1.csv (a row per fit: each phase's losses and seconds, the held-out NLL of the
+    policy and clone fits), trex.csv, and with ``oracle`` algorithm1_oracle.csv and oracle.csv."""
+
+    def metrics(name: str) -> MetricsLog:
+        return MetricsLog(Path(metrics_dir) / f"{name}.csv" if metrics_dir is not None else None)
+
+    def fit_row(name: str, m, seconds: float) -> None:
+        out = metrics(name)
+        kl = float(np.mean(m.kl_per_update)) if m.kl_per_update else math.nan  # the fitted policies' KL per update
+        out.write(policies=f"{min(cfg.observed)}..{max(cfg.observed)}", num_policies=len(cfg.observed),
+                  seconds=seconds, kl_mean=kl, loss=m.losses, phase_seconds=m.seconds)  # fmt: skip
+        out.close()
+
     if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
         raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
                          f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
@@ -152,6 +173,10 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     if missing:
         raise ValueError(f"the learner run given did not keep updates {missing}")
     phases = {"learner": learner.seconds}
+    learner_log = metrics("learner")
+    for row in learner.metrics:
+        learner_log.write(**row)
+    learner_log.close()
     observed = [learner.trajectories[k] for k in cfg.observed]
     snaps = learner.snaps
 
@@ -173,6 +198,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     t0 = time.perf_counter()
     model = fit_reward(observed, cfg.algorithm1)
     phases["algorithm1"] = time.perf_counter() - t0
+    fit_row("algorithm1", model, phases["algorithm1"])
     clone_snap = PolicySnapshot(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
     scores["bc"] = score(clone_snap)
     progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {scores['learner_first']['sampled']:.1f}, "
@@ -186,6 +212,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         t0 = time.perf_counter()
         models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm))
         phases["trex"] = time.perf_counter() - t0
+        fit_row("trex", models["trex_time"], phases["trex"])
         trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
         progress(f"T-REX in {phases['trex']:.1f} s: held-out preference accuracy "
                  f"{models['trex_time'].losses['held_out_accuracy']:.3f}")  # fmt: skip
@@ -198,19 +225,23 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
                      **cfg.observer_ppo)  # fmt: skip
 
-    def observe(start, reward_fn, name):
+    def observe(start, reward_fn, name, log_name=None):
         """PPO from ``start``'s clone on ``reward_fn``: (curve, final policy on the clone's normalisation)."""
-        curve, final = [], None
+        curve, final, out, t0 = [], None, metrics(log_name or name), time.perf_counter()
         for u in train_from_clone(start, oc, reward_fn):
             k = u.policy_index + 1
             final = PolicySnapshot(u.after.actor, start.obs_mean, start.obs_var, start.obs_count)
+            s = {"sampled": math.nan, "mean_action": math.nan}
             if k % 10 == 0 or k == oc.num_updates:
                 # Both returns with the std: tells narrowing onto the clone's mean apart from a mean
                 # action that gets better.
                 s = score(final)
                 curve.append({"update": k, "return": s["sampled"], "mean_action_return": s["mean_action"],
                               "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
-            progress(f"{name} update {k}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s")
+            out.write(**ppo_row(u, return_mean=s["sampled"], mean_action_return=s["mean_action"]))
+            progress(f"{name} update {k}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s, "
+                     f"ETA {eta_s(k, oc.num_updates, time.perf_counter() - t0):.0f} s")  # fmt: skip
+        out.close()
         return curve, final
 
     curves, finals = {}, {}
@@ -234,7 +265,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     if cfg.oracle:
         t0 = time.perf_counter()
         true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()})
-        o_curve, _ = observe(true_model, reward_function(true_model), "oracle observer")
+        fit_row("algorithm1_oracle", true_model, time.perf_counter() - t0)
+        o_curve, _ = observe(true_model, reward_function(true_model), "oracle observer", "oracle")
         phases["oracle"] = time.perf_counter() - t0
         o = {"sampled": o_curve[-1]["return"], "mean_action": o_curve[-1]["mean_action_return"]}
         oracle = {"oracle": {"scores": o, "curve": o_curve, "alg1_seconds": sum(true_model.seconds.values()),

@@ -4,8 +4,10 @@ The experiment is the params file's, the one the three nodes run with
 (``--params-file lfl_nodes/config/mujoco_halfcheetah.yaml``): the learner's PPO and observed
 window, Algorithm 1's and T-REX's settings, the observer's PPO. ``--set observer.neural_state_head=128``
 changes one parameter as if it were written in the file. Each seed's result is saved as it
-finishes (``<results-dir>/table3_seeds/<env>/seed_<n>.json``); a rerun with the same experiment
-resumes. At the end table3.{md,json,png} is rebuilt from every env's saved seeds.
+finishes (``<results-dir>/table3_seeds/<env>/seed_<n>.json``), its metrics as CSV beside it
+(``metrics/seed_<n>/``: a row per PPO update of the learner and of each arm, a row per reward fit;
+bench/experiment.py's run_experiment); a rerun with the same experiment resumes. At the end
+table3.{md,json,png} is rebuilt from every env's saved seeds.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import MISSING, asdict, fields, is_dataclass
@@ -59,7 +62,8 @@ _MISSING = object()
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
               learner_for: Callable[[ExperimentConfig], LearnerRun] | None = None) -> list[dict]:  # fmt: skip
     """Run (or load, when saved for the same config) one experiment per seed, saving each as it ends
-    with ``meta`` (params file, overrides) and the date, machine and commit it ran at.
+    with ``meta`` (params file, overrides) and the date, machine and commit it ran at, and its
+    metrics in seed_dir/metrics/seed_<n>/ (rewritten when the seed runs again).
     ``learner_for(cfg)``: a finished learner run for cfg (shared between experiments), else each runs its own."""
     seed_dir.mkdir(parents=True, exist_ok=True)
     results, t_run, ran = [], time.perf_counter(), 0
@@ -76,7 +80,10 @@ def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = 
             logging.info(f"[seed {seed}] {path} is from another experiment: rerunning")
         t0 = time.perf_counter()
         learner = learner_for(cfg) if learner_for is not None else None
-        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"), learner=learner)
+        metrics_dir = seed_dir / "metrics" / f"seed_{seed}"
+        shutil.rmtree(metrics_dir, ignore_errors=True)  # another experiment's, or a run cut short
+        r = run_experiment(cfg, progress=lambda m, s=seed: logging.info(f"[seed {s}] {m}"), learner=learner,
+                           metrics_dir=metrics_dir)  # fmt: skip
         r["wall_seconds"] = time.perf_counter() - t0
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"config": config, "result": r, **(meta or {}), **stamp()}))

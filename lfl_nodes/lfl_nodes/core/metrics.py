@@ -1,6 +1,6 @@
 """Per-run metrics as CSV: one row of scalars per event (a PPO update, an Algorithm 1 fit), flushed
 as written so that a run cut short keeps what it measured. CSV, not TensorBoard event files: it
-needs no extra dependency and every plotting tool reads it."""
+needs no extra dependency and every plotting tool reads it. Also the ETA that progress lines give."""
 
 from __future__ import annotations
 
@@ -16,6 +16,19 @@ def flatten(prefix: str, values: dict) -> dict:
         key = f"{prefix}_{k}" if prefix else str(k)
         out.update(flatten(key, v) if isinstance(v, dict) else {key: v})
     return out
+
+
+def ppo_row(u, **extra) -> dict:
+    """The row of one PPO update (a ppo.UpdateResult): its number (1-based), env steps and rate,
+    ``extra``, then its losses (loss_policy_loss, loss_value_loss, loss_approx_kl,
+    loss_clip_fraction, loss_entropy) and seconds by phase (seconds_env, ...)."""
+    return {"update": u.policy_index + 1, "env_steps": u.env_steps, "steps_per_second": u.steps_per_second,
+            **extra, "loss": u.losses, "seconds": u.timings}  # fmt: skip
+
+
+def eta_s(done: int, total: int, elapsed: float) -> float:
+    """Seconds left of ``total`` steps at the mean pace of the ``done`` so far (nan before the first)."""
+    return (total - done) * elapsed / done if done > 0 else math.nan
 
 
 class MetricsLog:
