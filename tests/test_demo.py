@@ -158,6 +158,10 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
         assert c["sampled"] > 0 and c["normalized_mean_action"] == pytest.approx((c["mean_action"] - lo) / (hi - lo))
         assert (tmp_path / "work" / "InvertedPendulum-v5" / "seed_0" / arm / "policy.safetensors").is_file()
     assert (tmp_path / "results" / "sb3_learner.png").stat().st_size > 10_000
+    kept = tmp_path / "results" / "sb3_learner" / "InvertedPendulum-v5" / "metrics" / "seed_0"
+    names = sorted(f.name for f in kept.glob("*.csv"))  # the run's metrics beside its result
+    assert names[:2] == ["algorithm1.csv", "clone_reward.csv"] and names[2].startswith("learner_")
+    assert names[3:] == ["observer_policy.csv", "zero_reward.csv"]
     # The same experiment again: loaded, not rerun.
     p = processes.start(argv, "bench_again")
     assert processes.wait(p, timeout=120) == 0, processes.log(p)

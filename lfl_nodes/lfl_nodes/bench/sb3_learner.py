@@ -10,7 +10,9 @@ and last observed policies in the same mode. After each live run, the controls o
 offline from the observer's checkpoint (observer_train, the observer_policy section's PPO, seed
 and evaluation): ``clone_reward`` (alpha_m ln pi_phi of the checkpoint's clone, no consistency
 step) and ``zero_reward`` (r = 0). Each run's result is saved as it finishes
-(``<results-dir>/sb3_learner/<env>/seed_<n>.json``); a rerun with the same experiment resumes.
+(``<results-dir>/sb3_learner/<env>/seed_<n>.json``), its metrics as CSV beside it (``metrics/seed_<n>/``:
+the live run's learner, algorithm1 and observer_policy files, a file per control with a row per PPO
+update); a rerun with the same experiment resumes.
 """
 
 from __future__ import annotations
@@ -120,6 +122,18 @@ def control_arms(run_dir: Path, params_file: str, seed: int, result: dict) -> di
     return out
 
 
+def keep_metrics(run_dir: Path, dest: Path) -> None:
+    """A run's metrics beside its saved result: the demo's metrics/*.csv and each control's
+    PPO updates (observer_train's metrics.csv) as <control>.csv."""
+    shutil.rmtree(dest, ignore_errors=True)
+    dest.mkdir(parents=True)
+    files = {f.name: f for f in sorted((run_dir / "metrics").glob("*.csv"))}
+    controls = {f"{arm}.csv": run_dir / arm / "metrics.csv" for arm in CONTROLS}
+    files |= {name: f for name, f in controls.items() if f.exists()}
+    for name, f in files.items():
+        shutil.copy(f, dest / name)
+
+
 def _save(path: Path, record: dict) -> None:
     atomic_write(path, json.dumps(record, indent=2).encode())
 
@@ -154,6 +168,7 @@ def run_all(params_files: list[str], seeds: int, seed_dir: Path, work: Path, tim
             logging.info(f"[{env} seed {s}] the controls {', '.join(CONTROLS)} from {out / 'observer'}")
             record["arms"] = control_arms(out, f, s, record["result"])
             record["arms_stamp"] = stamp()
+            keep_metrics(out, seed_dir / env / "metrics" / f"seed_{s}")
             _save(path, record)
         else:
             records.append(record)

@@ -8,7 +8,8 @@ PPO from the checkpoint's cloned policy on its recovered reward, with the observ
 section's settings. Every eval_every updates (and after the last) the policy is scored on the true
 return, sampled AND on its mean action. Writes DIR/policy.safetensors (a ppo.GaussianActor state
 dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256, the commit that
-trained it and the one that fitted the reward), DIR/curve.csv and DIR/curve.png. The checkpoint is
+trained it and the one that fitted the reward), DIR/curve.csv and DIR/curve.png, and DIR/metrics.csv
+(a row per PPO update: losses, KL, entropy, rate, the true returns where scored). The checkpoint is
 verified before anything is trained.
 """
 
@@ -16,7 +17,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
+import time
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
@@ -30,7 +33,7 @@ from lfl_nodes.core.checkpoint import (
     load_checkpoint,
     sha256,
 )
-from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig
@@ -76,21 +79,26 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
         return {"return": s.sampled, "mean_action_return": s.mean_action}
 
     out.mkdir(parents=True)
-    metrics = MetricsLog(out / "curve.csv")
+    metrics, updates, t0 = MetricsLog(out / "curve.csv"), MetricsLog(out / "metrics.csv"), time.perf_counter()
     curve = [{"update": 0, **score(actor)}]  # the clone
     metrics.write(**curve[0])
     progress(f"clone: true return {curve[0]['return']:.1f}, on the mean action {curve[0]['mean_action_return']:.1f}")
     last = actor
     for u in observer_ppo(cfg, actor, stats, SwappableReward(reward_fn or reward, header.version)):
         k, last = u.policy_index + 1, u.after.actor
+        pace = f"{u.steps_per_second:.0f} steps/s, ETA {eta_s(k, cfg.num_updates, time.perf_counter() - t0):.0f} s"
         if k == cfg.num_updates or (node_cfg.eval_every > 0 and k % node_cfg.eval_every == 0):
             curve.append({"update": k, **score(last)})
             metrics.write(**curve[-1])
+            updates.write(**ppo_row(u, return_mean=curve[-1]["return"],
+                                    mean_action_return=curve[-1]["mean_action_return"]))  # fmt: skip
             progress(f"update {k}/{cfg.num_updates}: true return {curve[-1]['return']:.1f}, on the mean action "
-                     f"{curve[-1]['mean_action_return']:.1f} ({u.steps_per_second:.0f} steps/s)")  # fmt: skip
+                     f"{curve[-1]['mean_action_return']:.1f} ({pace})")  # fmt: skip
         else:
-            progress(f"update {k}/{cfg.num_updates} ({u.steps_per_second:.0f} steps/s)")
+            updates.write(**ppo_row(u, return_mean=math.nan, mean_action_return=math.nan))
+            progress(f"update {k}/{cfg.num_updates} ({pace})")
     metrics.close()
+    updates.close()
     data = encode_tensors({k: v.detach().cpu().numpy() for k, v in last.items()})
     atomic_write(out / "policy.safetensors", data)
     meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
