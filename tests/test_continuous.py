@@ -1,5 +1,7 @@
 """Continuous-control core on small configs: PPO, recording, neural Algorithm 1, reward model I/O."""
 
+import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -579,10 +581,22 @@ def test_a_fit_reports_each_phase_and_its_progress_while_it_runs(monkeypatch):
     calls = []
     cfg = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100, patience=0)
     quiet = fit_reward(trajs, cfg)
-    model = fit_reward(trajs, cfg, progress=lambda phase, s, done: calls.append((phase, done)))
-    assert [p for p, done in calls if done] == ["policies", "divergences", "reward_init", "consistency"]
-    running = [p for p, done in calls if not done]
+    model = fit_reward(trajs, cfg, progress=lambda phase, s, done, at: calls.append((phase, done, at)))
+    assert [p for p, done, _ in calls if done] == ["policies", "divergences", "reward_init", "consistency"]
+    assert all(at is None for _, done, at in calls if done)
+    running = [p for p, done, _ in calls if not done]
     assert running.count("consistency") == 4 and running.count("policies") >= 4 and "reward_init" in running
+    # A running phase says where its fit is: step of steps and, from the second report, an ETA
+    # (not a bound here: patience 0 never stops a fit early).
+    at = [a for p, done, a in calls if p == "consistency" and not done]
+    assert [(a.step, a.steps) for a in at] == [(0, 100), (25, 100), (50, 100), (75, 100)]
+    assert math.isnan(at[0].eta_s) and all(a.eta_s >= 0 and not a.bound for a in at[1:])
+    assert str(at[0]) == "step 0/100" and re.fullmatch(r"step 25/100, ETA \d+ s", str(at[1]))
+    bounded = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100)
+    calls.clear()
+    fit_reward(trajs, bounded, progress=lambda phase, s, done, at: calls.append((phase, done, at)))
+    at = [a for p, done, a in calls if p == "policies" and not done and a is not None and a.step > 0]
+    assert at and all(a.bound and str(a).startswith(f"step {a.step}/100, ETA <= ") for a in at)  # may stop early
     assert all(torch.equal(quiet.reward_state[k], model.reward_state[k]) for k in quiet.reward_state)  # same fit
 
 

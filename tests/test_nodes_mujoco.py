@@ -1,6 +1,7 @@
 """MuJoCo pipeline across three OS processes on a tiny config: chunks flow, a RewardModel arrives,
 the observer policy trains PPO on it and publishes progress, and every process exits 0."""
 
+import re
 import signal
 import threading
 
@@ -145,6 +146,10 @@ def test_observer_policy_swaps_in_a_newer_model_while_training(graph, capfd):
     assert all(p.reward_model_version == 2 for p in policy.history) and policy.version == 2
     err = capfd.readouterr().err
     assert "switched to reward model v2" in err and "observer update 1/4" in err
+    # Each update's line gives its rate and the seconds left at the pace so far; none after the last.
+    lines = {k: next(x for x in err.splitlines() if f"observer update {k}/4" in x) for k in (1, 4)}
+    assert re.search(r"observer update 1/4: \d+ steps/s, ETA \d+ s$", lines[1]), lines[1]
+    assert lines[4].endswith("steps/s, ETA 0 s") and "true return" in lines[4], lines[4]
 
 
 def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_checkpoint(graph, tmp_path):

@@ -24,7 +24,6 @@ core.reward_model.RewardNet.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -37,6 +36,9 @@ from lfl_nodes.core.policy_fits import (
     BatchedGaussian,
     DriftGaussian,
     FitCancelled,
+    FitStep,
+    Progress,
+    StepTracker,
     StopCheck,
     fit_policies,
 )
@@ -47,9 +49,10 @@ from lfl_nodes.core.trajectory import Trajectory
 PROGRESS_S = 5.0  # seconds between progress reports while a phase runs
 _NEXT = {"policies": "divergences", "divergences": "reward_init", "reward_init": "consistency"}
 
-# Importers of the fit's results and networks find them here as before.
-__all__ = ["Algorithm1Config", "BatchedGaussian", "DriftGaussian", "FitCancelled", "RewardFunction",
-           "RewardModelResult", "StopCheck", "clone_policy", "fit_policies", "fit_reward"]  # fmt: skip
+# The fit's results, networks and progress types, importable from here too.
+__all__ = ["Algorithm1Config", "BatchedGaussian", "DriftGaussian", "FitCancelled", "FitStep", "Progress",
+           "RewardFunction", "RewardModelResult", "StopCheck", "clone_policy", "fit_policies",
+           "fit_reward"]  # fmt: skip
 
 
 @dataclass
@@ -141,7 +144,7 @@ class Algorithm1Config:
 
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
                policies: dict[int, dict[str, torch.Tensor]] | None = None,
-               progress: Callable[[str, float, bool], None] | None = None) -> RewardModelResult:  # fmt: skip
+               progress: Progress = None) -> RewardModelResult:  # fmt: skip
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories (continuous actions).
     ``should_stop`` is polled every 25 steps of the policy, reward-initialisation and consistency
     fits (not the short one-sample KL regression); True raises FitCancelled.
@@ -149,8 +152,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     per trajectory) in place of step 1's fits, and the last of them as pi_phi: a reference that says
     what estimating both from one trajectory per policy costs. No observer has them. They must have
     run on observations clipped at ``cfg.clip_obs``, as the trajectories' statistics are applied here.
-    ``progress(phase, seconds, done)`` is called as each of the four phases ends (done True) and
-    about every PROGRESS_S seconds while one runs (done False, seconds so far)."""
+    ``progress(phase, seconds, done, at)`` is called as each of the four phases ends (done True, at
+    None) and about every PROGRESS_S seconds while one runs (done False, seconds so far, ``at`` the
+    running fit's step of its total and ETA: a policy_fits.FitStep)."""
     if len(trajectories) < 2:
         raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
     trajectories = sorted(trajectories, key=lambda t: t.policy_index)
@@ -163,12 +167,14 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     device = resolve_device(cfg.device)
     seconds: dict[str, float] = {}
     running = {"phase": "policies", "t0": time.perf_counter(), "told": time.perf_counter()}
+    tracker = StepTracker()  # told by every fit loop where it is (policy_fits.check_stop)
 
     def phase_done(name: str, t0: float) -> None:
         seconds[name] = time.perf_counter() - t0
         if progress is not None:
-            progress(name, seconds[name], True)
+            progress(name, seconds[name], True, None)
         running.update(t0=time.perf_counter(), phase=_NEXT.get(name, ""))
+        tracker.at = None
 
     caller_stop = should_stop
 
@@ -176,9 +182,10 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         now = time.perf_counter()
         if progress is not None and now - running["told"] >= PROGRESS_S:
             running["told"] = now
-            progress(running["phase"], now - running["t0"], False)
+            progress(running["phase"], now - running["t0"], False, tracker.now())
         return bool(caller_stop is not None and caller_stop())
 
+    poll.at_step = tracker
     should_stop = poll
     t0 = time.perf_counter()
     obs = observe(trajectories, cfg, device, given=policies is not None)

@@ -5,7 +5,9 @@ the drift model is one network pi(a | s, t) whose members are its values at the 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
@@ -131,8 +133,56 @@ class FitCancelled(Exception):
 StopCheck = Callable[[], bool] | None
 
 
-def check_stop(should_stop: StopCheck, step: int) -> None:
-    if should_stop is not None and step % 25 == 0 and should_stop():
+@dataclass(frozen=True)
+class FitStep:
+    """Where a running fit is: ``step`` of ``steps`` and the seconds left at its pace so far
+    (``bound``: at most that, as held-out early stopping can end the fit sooner)."""
+
+    step: int
+    steps: int
+    eta_s: float
+    bound: bool = False
+
+    def __str__(self) -> str:
+        eta = f", ETA {'<= ' if self.bound else ''}{self.eta_s:.0f} s" if math.isfinite(self.eta_s) else ""
+        return f"step {self.step}/{self.steps}{eta}"
+
+
+class StepTracker:
+    """What a fit's stop check is told every 25 steps (``check_stop``'s ``at_step``): the running
+    fit's step, its total and when it started, so that a progress report can say how far it is."""
+
+    def __init__(self):
+        self.at: tuple[int, int, bool] | None = None
+        self.t0 = time.perf_counter()
+
+    def __call__(self, step: int, steps: int, bound: bool = False) -> None:
+        if step == 0:  # a new fit (a phase can run two: the clone's prior, then its fine-tune)
+            self.t0 = time.perf_counter()
+        self.at = (step, steps, bound)
+
+    def now(self) -> FitStep | None:
+        if self.at is None:
+            return None
+        step, steps, bound = self.at
+        eta = (steps - step) * (time.perf_counter() - self.t0) / step if step > 0 else math.nan
+        return FitStep(step, steps, eta, bound)
+
+
+# progress(phase, seconds, done, at): a phase ended (done, its seconds) or is running (seconds so
+# far, ``at`` where its running fit is, None where it has no steps to count).
+Progress = Callable[[str, float, bool, FitStep | None], None] | None
+
+
+def check_stop(should_stop: StopCheck, step: int, steps: int = 0, bound: bool = False) -> None:
+    """Every 25 steps: tell ``should_stop``'s ``at_step`` (if it has one, e.g. a StepTracker) where
+    the fit is, then poll it; True raises FitCancelled."""
+    if should_stop is None or step % 25:
+        return
+    at_step = getattr(should_stop, "at_step", None)
+    if at_step is not None:
+        at_step(step, steps, bound)
+    if should_stop():
         raise FitCancelled("Algorithm 1 cancelled")
 
 
@@ -141,7 +191,7 @@ def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = No
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
     for step in range(steps):
-        check_stop(should_stop, step)
+        check_stop(should_stop, step, steps)
         loss = loss_fn()
         opt.zero_grad()
         loss.backward()
@@ -195,7 +245,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     sample = Sampler(B, batch, cfg.seed, dev)
     for step in range(steps + 1):
-        check_stop(should_stop, step)
+        check_stop(should_stop, step, steps, bound=cfg.holdout > 0 and cfg.patience > 0)
         check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
         lp = pol.log_prob(obs, act) if sample.full else None
         if check:

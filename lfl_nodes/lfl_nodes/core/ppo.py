@@ -33,7 +33,7 @@ from lfl_nodes.core.policy import Agent, GaussianActor, PolicySnapshot, evaluate
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.vector_env import ParallelVectorEnv, auto_workers, make_envs
 
-# Importers find the policy class and its evaluation here as before (they live in core/policy.py).
+# The policy class and its evaluation (they live in core/policy.py), importable from here too.
 __all__ = ["Agent", "GaussianActor", "PPOConfig", "PolicySnapshot", "UpdateResult", "evaluate", "layer",
            "recorded_envs", "resolve_device", "train"]  # fmt: skip
 

@@ -3,10 +3,9 @@ node and the offline (bag) observer, so both produce the same bytes from the sam
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import asdict
 
-from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck
+from lfl_nodes.core.algorithm1 import Algorithm1Config, Progress, StopCheck
 from lfl_nodes.core.algorithm1 import fit_reward as fit_neural
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config, model_tensors
 from lfl_nodes.core.algorithm1_tabular import fit_reward as fit_tabular
@@ -25,7 +24,7 @@ def fit_reward_model(
     tabular: TabularAlgorithm1Config | None = None,
     neural: Algorithm1Config | None = None,
     should_stop: StopCheck = None,
-    progress: Callable[[str, float, bool], None] | None = None,
+    progress: Progress = None,
     algorithm: str = "lfl",
     trex: TrexConfig | None = None,
 ) -> tuple[RewardHeader, bytes, bytes]:

@@ -17,14 +17,13 @@ the same place.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
-from lfl_nodes.core.policy_fits import check_stop
+from lfl_nodes.core.policy_fits import FitStep, Progress, check_stop
 from lfl_nodes.core.reward_model import RewardModelResult, TrexNet
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -132,7 +131,7 @@ def preference_pairs(trajectories: list[Trajectory], n: int, snippet_steps: int,
 
 def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorithm1Config | None = None,
              should_stop: StopCheck = None, clone: tuple | None = None,
-             progress: Callable[[str, float, bool], None] | None = None) -> RewardModelResult:  # fmt: skip
+             progress: Progress = None) -> RewardModelResult:  # fmt: skip
     """T-REX on K + 1 >= 2 observed policies' trajectories. ``clone``: (cloned-policy state, its
     RunningMeanStd) to reuse (e.g. an Algorithm 1 fit's on the same data); otherwise it is fitted
     with ``clone_cfg`` as Algorithm 1 fits it. States are normalised with the last policy's
@@ -147,7 +146,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
     cloned, norm = clone
     seconds["clone"] = time.perf_counter() - t0
     if progress is not None:
-        progress("clone", seconds["clone"], True)
+        progress("clone", seconds["clone"], True, None)
     t0 = time.perf_counter()
     d = trajectories[0].obs_dim
     states = torch.as_tensor(
@@ -172,7 +171,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
 
     last_report = time.perf_counter()
     for step in range(cfg.steps):
-        check_stop(should_stop, step)
+        check_stop(should_stop, step, cfg.steps)
         b = torch.randint(n_held, P, (E, cfg.batch_pairs), generator=g)
         z = logits(idx[members, b], mask[members, b])
         loss = torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()  # -ln P(later preferred)
@@ -181,7 +180,9 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
         opt.step()
         if progress is not None and time.perf_counter() - last_report >= 5.0:
             last_report = time.perf_counter()
-            progress("preferences", last_report - t0, False)
+            done = step + 1
+            eta = (cfg.steps - done) * (last_report - t0) / done
+            progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta))
     with torch.no_grad():
         z = logits(idx[:, :n_held], mask[:, :n_held]) if n_held else None
         held_acc = float((z[..., 1] > z[..., 0]).float().mean()) if n_held else float("nan")
@@ -195,7 +196,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
             absorbing = float(torch.quantile((r_all - offset) / scale, cfg.absorbing_quantile))
     seconds["preferences"] = time.perf_counter() - t0
     if progress is not None:
-        progress("preferences", seconds["preferences"], True)
+        progress("preferences", seconds["preferences"], True, None)
     arch = {"kind": "trex_state", "obs_dim": d, "act_dim": trajectories[0].act_dim, "hidden": cfg.hidden,
             "ensemble": E, "clip_obs": cfg.clip_obs, "reward_offset": offset, "reward_scale": 1.0 / scale,
             "absorbing_reward": absorbing, "improvements": len({t.policy_index for t in trajectories}) - 1}  # fmt: skip

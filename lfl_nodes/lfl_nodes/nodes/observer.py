@@ -240,11 +240,12 @@ class ObserverNode(Node):
     def _fit(self, trajectories, cfg, run_id):
         self.fit_seconds = {}
 
-        def progress(phase: str, seconds: float, done: bool) -> None:  # on the worker thread (the logger is safe)
+        def progress(phase: str, seconds: float, done: bool, at) -> None:  # on the worker thread (its logger is safe)
             if done:
                 self.fit_seconds[phase] = seconds
             what = "done in" if done else "running,"
-            self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s")
+            where = f" ({at})" if at is not None else ""  # the running fit's step and ETA
+            self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s{where}")
 
         name = "Algorithm 1" if self.cfg.algorithm == "lfl" else "T-REX"
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,

@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import multiprocessing
 import queue
+import time
 from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,7 +35,7 @@ from lfl_msgs.srv import ObserverPolicyStatus
 from lfl_nodes.core.checkpoint import CheckpointError, ChecksumMismatch
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
-from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.metrics import MetricsLog, eta_s
 from lfl_nodes.core.observer import REFUSE_REASONS, ObserverUpdate, Switched, WorkerModel, observer_ppo_worker
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS
@@ -159,6 +160,7 @@ class PPOPolicy:
         args = (cfg, policy, stats, model, node.cfg, self.updates, self.models, self.stop)
         self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
         self.proc.start()
+        self.t0 = time.monotonic()  # the ETA is at the pace since (its start and each evaluation included)
         node.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
         return None
 
@@ -187,15 +189,16 @@ class PPOPolicy:
                            steps_per_second=u.steps_per_second, return_mean=ev.sampled if ev else math.nan,
                            mean_action_return=ev.mean_action if ev else math.nan, loss=u.losses,
                            seconds=u.timings)  # fmt: skip
+        pace = f"{u.steps_per_second:.0f} steps/s, ETA {eta_s(u.index, n, time.monotonic() - self.t0):.0f} s"
         if ev is None:
-            node.get_logger().info(f"observer update {u.index}/{n}: {u.steps_per_second:.0f} steps/s")
+            node.get_logger().info(f"observer update {u.index}/{n}: {pace}")
             return
         node.publish_progress(self.run_id, u.version, self.num_policies, u.index, u.env_steps,
                               (ev.sampled, ev.sampled_std), node.cfg.eval_episodes, u.bc.sampled, ev.mean_action,
                               u.bc.mean_action)  # fmt: skip
         node.get_logger().info(f"observer update {u.index}/{n}: true return {ev.sampled:.1f} +- {ev.sampled_std:.1f}, "
                                f"on the mean action {ev.mean_action:.1f} (BC {u.bc.sampled:.1f}, mean action "
-                               f"{u.bc.mean_action:.1f}); {u.steps_per_second:.0f} steps/s")  # fmt: skip
+                               f"{u.bc.mean_action:.1f}); {pace}")  # fmt: skip
 
     def close(self) -> None:
         if self.proc is not None:
