@@ -391,8 +391,13 @@ def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes(tmp_
     assert {"learner", "evaluation", "algorithm1", "trex", "correlation", *PPO_ARMS} == set(r["phase_seconds"])
     # Observer-only PPO settings leave the learner (and so the observed data) alone; a subset of arms
     # runs only those.
+    lines = []
     frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward"),
-                                    observer_updates=2), progress=lambda m: None, metrics_dir=tmp_path)  # fmt: skip
+                                    observer_updates=2), progress=lines.append, metrics_dir=tmp_path)  # fmt: skip
+    # Progress: every update with its rate and the seconds left, each Algorithm 1 phase as it ends.
+    assert re.fullmatch(r"learner update 1/4: train return \S+, \d+ steps/s, ETA \d+ s", lines[0]), lines[0]
+    assert any(re.fullmatch(r"zero_reward update 2/2: \d+ steps/s, ETA 0 s", x) for x in lines), lines
+    assert any(x.startswith("Algorithm 1: consistency done in ") for x in lines)
     for arm in ("learner_first", "learner_last", "bc"):
         assert frozen["scores"][arm] == s[arm]
     assert set(frozen["curves"]) == {"lfl", "zero_reward"} and "trex_time" not in frozen["reward_corr"]

@@ -152,6 +152,15 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     def metrics(name: str) -> MetricsLog:
         return MetricsLog(Path(metrics_dir) / f"{name}.csv" if metrics_dir is not None else None)
 
+    def fit_progress(name: str):
+        """Algorithm 1's (T-REX's) phases as progress lines: each as it ends, the running one with its step and ETA."""
+
+        def report(phase: str, seconds: float, done: bool, at) -> None:
+            where = f" ({at})" if at is not None else ""
+            progress(f"{name}: {phase} {'done in' if done else 'running,'} {seconds:.1f} s{where}")
+
+        return report
+
     def fit_row(name: str, m, seconds: float) -> None:
         out = metrics(name)
         kl = float(np.mean(m.kl_per_update)) if m.kl_per_update else math.nan  # the fitted policies' KL per update
@@ -196,7 +205,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
                for p, q, t in zip(obs_snaps[:-1], obs_snaps[1:], observed[:-1], strict=True)]  # fmt: skip
 
     t0 = time.perf_counter()
-    model = fit_reward(observed, cfg.algorithm1)
+    model = fit_reward(observed, cfg.algorithm1, progress=fit_progress("Algorithm 1"))
     phases["algorithm1"] = time.perf_counter() - t0
     fit_row("algorithm1", model, phases["algorithm1"])
     clone_snap = PolicySnapshot(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
@@ -210,7 +219,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     trex_info = {}
     if "trex_time" in cfg.arms:
         t0 = time.perf_counter()
-        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm))
+        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm),
+                                       progress=fit_progress("T-REX"))  # fmt: skip
         phases["trex"] = time.perf_counter() - t0
         fit_row("trex", models["trex_time"], phases["trex"])
         trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
@@ -264,7 +274,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     oracle = {}
     if cfg.oracle:
         t0 = time.perf_counter()
-        true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()})
+        true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()},
+                                progress=fit_progress("oracle Algorithm 1"))  # fmt: skip
         fit_row("algorithm1_oracle", true_model, time.perf_counter() - t0)
         o_curve, _ = observe(true_model, reward_function(true_model), "oracle observer", "oracle")
         phases["oracle"] = time.perf_counter() - t0

@@ -73,13 +73,20 @@ def _path(params_file: str) -> Path:
 
 
 def run_one(params_file: str, seed: int, out: Path, timeout_s: float) -> dict:
-    """One live run of the three nodes (the demo), its results.json."""
+    """One live run of the three nodes (the demo), its results.json. The demo's console goes to
+    <out>.console.log; its progress lines (every learner and observer update, each Algorithm 1
+    phase, with rates and ETAs) are logged here too."""
     cmd = [sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", str(_path(params_file)), "--seed", str(seed),
            "--out", str(out), "--timeout", str(timeout_s)]  # fmt: skip
     with open(out.parent / f"{out.name}.console.log", "w") as log:
-        r = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT)
-    if r.returncode != 0:
-        raise RuntimeError(f"demo exited {r.returncode}: see {out.parent / (out.name + '.console.log')} and {out}")
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, errors="replace")
+        for line in p.stdout:
+            log.write(line)
+            if line.startswith("  ["):  # the demo's echo of a node's progress line
+                logging.info(f"[{out.name}] {line.strip()}")
+        returncode = p.wait()
+    if returncode != 0:
+        raise RuntimeError(f"demo exited {returncode}: see {out.parent / (out.name + '.console.log')} and {out}")
     return json.loads((out / "results.json").read_text())
 
 
