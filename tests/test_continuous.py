@@ -1,5 +1,7 @@
 """Continuous-control core on small configs: PPO, recording, neural Algorithm 1, reward model I/O."""
 
+import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -356,7 +358,9 @@ def test_drift_members_are_the_drift_model_at_their_times():
         fit_reward(drifting_policies(), Algorithm1Config(policy_model="linear"))
 
 
-def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
+def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes(tmp_path):
+    import csv
+
     cfg = ExperimentConfig(
         learner=PPOConfig(env_id="Pendulum-v1", num_envs=2, num_steps=128, num_minibatches=2, update_epochs=2, seed=0),
         observed=[1, 2, 3], learner_run_updates=8, observer_updates=1, eval_episodes=1,
@@ -387,13 +391,39 @@ def test_table3_harness_runs_every_arm_from_one_clone_and_scores_both_modes():
     assert {"learner", "evaluation", "algorithm1", "trex", "correlation", *PPO_ARMS} == set(r["phase_seconds"])
     # Observer-only PPO settings leave the learner (and so the observed data) alone; a subset of arms
     # runs only those.
-    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward")),
-                            progress=lambda m: None)  # fmt: skip
+    lines = []
+    frozen = run_experiment(replace(cfg, observer_ppo={"learn_std": False}, arms=("lfl", "zero_reward"),
+                                    observer_updates=2), progress=lines.append, metrics_dir=tmp_path)  # fmt: skip
+    # Progress: every update with its rate and the seconds left, each Algorithm 1 phase as it ends.
+    assert re.fullmatch(r"learner update 1/4: train return \S+, \d+ steps/s, ETA \d+ s", lines[0]), lines[0]
+    assert any(re.fullmatch(r"zero_reward update 2/2: \d+ steps/s, ETA 0 s", x) for x in lines), lines
+    assert any(x.startswith("Algorithm 1: consistency done in ") for x in lines)
     for arm in ("learner_first", "learner_last", "bc"):
         assert frozen["scores"][arm] == s[arm]
     assert set(frozen["curves"]) == {"lfl", "zero_reward"} and "trex_time" not in frozen["reward_corr"]
     assert frozen["curves"]["lfl"][-1]["ln_std"] != r["curves"]["lfl"][-1]["ln_std"]
     assert frozen["observer_ppo"]["learn_std"] is False and frozen["learner_ppo"]["learn_std"] is True
+    # The run's metrics: a row per PPO update of the learner and of each arm run, a row per fit.
+    read = lambda name: list(csv.DictReader((tmp_path / f"{name}.csv").open()))  # noqa: E731
+    assert sorted(p.name for p in tmp_path.glob("*.csv")) == ["algorithm1.csv", "learner.csv", "lfl.csv",
+                                                              "zero_reward.csv"]  # fmt: skip
+    ppo_columns = {"update", "env_steps", "steps_per_second", "loss_policy_loss", "loss_value_loss",
+                   "loss_approx_kl", "loss_clip_fraction", "loss_entropy", "seconds_env", "seconds_update"}  # fmt: skip
+    learner = read("learner")
+    assert [r["update"] for r in learner] == ["1", "2", "3", "4"] and ppo_columns | {"train_return"} <= set(learner[0])
+    for arm in ("lfl", "zero_reward"):
+        rows = read(arm)
+        assert [r["update"] for r in rows] == ["1", "2"] and ppo_columns <= set(rows[0])
+        assert rows[0]["return_mean"] == "nan"  # scored at the last update only (and every 10th)
+        curve = frozen["curves"][arm][-1]
+        assert float(rows[1]["return_mean"]) == pytest.approx(curve["return"], rel=1e-5)
+        assert float(rows[1]["mean_action_return"]) == pytest.approx(curve["mean_action_return"], rel=1e-5)
+        assert all(float(r["loss_entropy"]) == float(r["loss_entropy"]) for r in rows)  # finite, not empty
+    (fit,) = read("algorithm1")
+    assert fit["policies"] == "1..3" and fit["num_policies"] == "3" and float(fit["seconds"]) > 0
+    phases = ("policies", "divergences", "reward_init", "consistency")
+    columns = {"loss_consistency", "loss_policies_holdout_nll", "loss_clone_holdout_nll", "kl_mean"}
+    assert columns | {f"phase_seconds_{p}" for p in phases} <= set(fit)
     # The oracle: Algorithm 1 on the real policies measures the learner's own KL (the harness
     # computes it apart, with torch.distributions), is scored like the observer and runs after it.
     o = run_experiment(replace(cfg, oracle=True, arms=("lfl",)), progress=lambda m: None)
@@ -556,10 +586,22 @@ def test_a_fit_reports_each_phase_and_its_progress_while_it_runs(monkeypatch):
     calls = []
     cfg = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100, patience=0)
     quiet = fit_reward(trajs, cfg)
-    model = fit_reward(trajs, cfg, progress=lambda phase, s, done: calls.append((phase, done)))
-    assert [p for p, done in calls if done] == ["policies", "divergences", "reward_init", "consistency"]
-    running = [p for p, done in calls if not done]
+    model = fit_reward(trajs, cfg, progress=lambda phase, s, done, at: calls.append((phase, done, at)))
+    assert [p for p, done, _ in calls if done] == ["policies", "divergences", "reward_init", "consistency"]
+    assert all(at is None for _, done, at in calls if done)
+    running = [p for p, done, _ in calls if not done]
     assert running.count("consistency") == 4 and running.count("policies") >= 4 and "reward_init" in running
+    # A running phase says where its fit is: step of steps and, from the second report, an ETA
+    # (not a bound here: patience 0 never stops a fit early).
+    at = [a for p, done, a in calls if p == "consistency" and not done]
+    assert [(a.step, a.steps) for a in at] == [(0, 100), (25, 100), (50, 100), (75, 100)]
+    assert math.isnan(at[0].eta_s) and all(a.eta_s >= 0 and not a.bound for a in at[1:])
+    assert str(at[0]) == "step 0/100" and re.fullmatch(r"step 25/100, ETA \d+ s", str(at[1]))
+    bounded = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100)
+    calls.clear()
+    fit_reward(trajs, bounded, progress=lambda phase, s, done, at: calls.append((phase, done, at)))
+    at = [a for p, done, a in calls if p == "policies" and not done and a is not None and a.step > 0]
+    assert at and all(a.bound and str(a).startswith(f"step {a.step}/100, ETA <= ") for a in at)  # may stop early
     assert all(torch.equal(quiet.reward_state[k], model.reward_state[k]) for k in quiet.reward_state)  # same fit
 
 
@@ -570,6 +612,7 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     from safetensors.numpy import load_file
 
     from lfl_nodes.core.checkpoint import save_checkpoint, sha256
+    from lfl_nodes.core.provenance import git_commit
     from lfl_nodes.core.reward_fitting import fit_reward_model
     from lfl_nodes.nodes.observer_train import main
 
@@ -577,6 +620,7 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     trajs = [u.trajectory for u in train(cfg)]
     tiny = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20)
     header, weights, policy = fit_reward_model(trajs, "run", cfg.env_id, neural=tiny)
+    assert header.commit == git_commit() and header.commit not in ("", "unknown")  # the code that fitted it
     header.version = 1
     ckpt = save_checkpoint(tmp_path / "ckpt", header, weights, policy)
     sets = ["num_updates=2", "num_envs=2", "num_steps=128", "num_minibatches=2", "eval_every=1", "eval_episodes=2"]
@@ -585,6 +629,10 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     assert [r["update"] for r in rows] == ["0", "1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
     meta = json.loads((tmp_path / "p" / "policy.json").read_text())
     assert meta["sha256"] == sha256((tmp_path / "p" / "policy.safetensors").read_bytes())
+    assert meta["commit"] == git_commit() and meta["reward_commit"] == header.commit
+    updates = list(csv.DictReader((tmp_path / "p" / "metrics.csv").open()))  # a row per PPO update
+    assert [r["update"] for r in updates] == ["1", "2"]
+    assert {"loss_approx_kl", "loss_entropy", "loss_policy_loss", "steps_per_second", "return_mean"} <= set(updates[0])
     actor = GaussianActor(4, 1, 64)
     actor.load_state_dict({k: torch.as_tensor(v) for k, v in load_file(tmp_path / "p" / "policy.safetensors").items()})
     assert meta["env_id"] == "InvertedPendulum-v5" and (tmp_path / "p" / "curve.png").stat().st_size > 1000

@@ -57,7 +57,7 @@ from lfl_nodes.nodes.conversions import chunk_to_trajectory, reward_model_to_msg
 class ObserverNodeConfig:
     """Observer node settings (Algorithm 1's own settings come from its config dataclass)."""
 
-    env_id: str = "gridworld"  # recorded in the RewardModel
+    env_id: str = "gridworld"  # the learner's env, recorded in the RewardModel
     run_id: str = ""  # follow this learner run; "" = the first run seen (or the stored one)
     env_index: int = -1  # observe only this env index; -1 = every env
     output_dir: str = "out/observer"  # chunks/ and checkpoints/ live here
@@ -239,11 +239,12 @@ class ObserverNode(Node):
     def _fit(self, trajectories, cfg, run_id):
         self.fit_seconds = {}
 
-        def progress(phase: str, seconds: float, done: bool) -> None:  # on the worker thread (the logger is safe)
+        def progress(phase: str, seconds: float, done: bool, at) -> None:  # on the worker thread (its logger is safe)
             if done:
                 self.fit_seconds[phase] = seconds
             what = "done in" if done else "running,"
-            self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s")
+            where = f" ({at})" if at is not None else ""  # the running fit's step and ETA
+            self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s{where}")
 
         name = "Algorithm 1" if self.cfg.algorithm == "lfl" else "T-REX"
         return fit_reward_model(trajectories, run_id, self.cfg.env_id, tabular=cfg, neural=self.neural_cfg,
