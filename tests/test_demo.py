@@ -167,3 +167,17 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
     assert processes.wait(p, timeout=120) == 0, processes.log(p)
     assert "loaded from" in processes.log(p) and "running the three nodes" not in processes.log(p)
     assert "the controls" not in processes.log(p)
+
+
+def test_a_node_whose_dds_teardown_hung_after_it_closed_is_a_warning_not_a_failure():
+    """spin_node's watchdog ends a node whose destroy_node hangs in DDS teardown (a loaded host) with
+    exit code 1: after "closed" everything it owns is on disk, so the demo warns and goes on; a
+    watchdog exit before the node closed, or any other code, still fails the run."""
+    from lfl_nodes.nodes.demo_console import shutdown_verdict
+
+    closed = "[lfl] observer: shutting down\n[lfl] observer: closed; destroying the node\nTimeout (0:00:25)!\n"
+    assert shutdown_verdict(0, "") == shutdown_verdict(-2, "") == "ok"
+    assert shutdown_verdict(1, closed) == "teardown_hung"
+    assert shutdown_verdict(1, "[lfl] observer: shutting down\nTimeout (0:00:25)!\n") == "failed"  # close() hung
+    assert shutdown_verdict(1, "Traceback (most recent call last):\n") == "failed"
+    assert shutdown_verdict(2, closed) == "failed"

@@ -32,7 +32,7 @@ from lfl_nodes.nodes.common import (
     REWARD_MODEL_TOPIC,
     apply_network_rule,
 )
-from lfl_nodes.nodes.demo_console import LogEcho, plot_curves
+from lfl_nodes.nodes.demo_console import LogEcho, plot_curves, shutdown_verdict
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_PARAMS = CONFIG_DIR / "demo_halfcheetah.yaml"
@@ -284,9 +284,11 @@ def main(argv=None) -> int:
                 except subprocess.TimeoutExpired:
                     p.kill()
                     p.wait()
-            if p.returncode == 1 and "Timeout (" in (out / f"{name}.log").read_text():
-                print(f"warning: {name}'s shutdown hung; its watchdog ended it (stacks in {name}.log)", file=sys.stderr)
-            if code == 0 and p.returncode not in (0, -signal.SIGINT):
+            verdict = shutdown_verdict(p.returncode, (out / f"{name}.log").read_text())
+            if verdict == "teardown_hung":  # after close(): what it owns is on disk
+                print(f"warning: {name}'s DDS teardown hung after it closed; its watchdog ended it (stacks in "
+                      f"{name}.log): nothing lost", file=sys.stderr)  # fmt: skip
+            if code == 0 and verdict == "failed":
                 tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
                 print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
                 code = 1

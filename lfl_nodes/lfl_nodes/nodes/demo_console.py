@@ -35,6 +35,18 @@ class LogEcho:
                     print(f"  [{name}] {_PREFIX.sub('', line)}", flush=True)
 
 
+def shutdown_verdict(returncode: int, log: str) -> str:
+    """How a node ended after SIGINT: "ok"; "teardown_hung" when its watchdog (spin_node) ended it
+    after it had closed, i.e. with everything it owns persisted and only DDS teardown left: no
+    loss, a warning; "failed" otherwise."""
+    if returncode in (0, -2):  # 0, or killed by the SIGINT itself
+        return "ok"
+    before, timed_out, _ = log.partition("Timeout (")
+    if returncode == 1 and timed_out and "closed; destroying the node" in before:
+        return "teardown_hung"
+    return "failed"
+
+
 def plot_curves(w, path: Path, title: str, grid: bool = True) -> None:
     import matplotlib
 
