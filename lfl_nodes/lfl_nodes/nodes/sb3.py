@@ -41,7 +41,6 @@ class LfLCallback(BaseCallback):
     def __init__(self, publisher: TrajectoryPublisher, envs: list[int] | None = None, verbose: int = 0):
         super().__init__(verbose)
         self.publisher, self.envs = publisher, envs
-        self.rollouts = 0
 
     def _init_callback(self) -> None:
         if not isinstance(self.model, OnPolicyAlgorithm):
@@ -87,7 +86,6 @@ class LfLCallback(BaseCallback):
         for e in self.envs:
             self.publisher.publish(self.policy_index, obs[e], nxt[e], act[e], term[e], trunc[e], env_index=e,
                                    **self.stats)  # fmt: skip
-        self.rollouts += 1
 
 
 class _Collect:
