@@ -179,3 +179,15 @@ def test_a_saved_seed_matches_when_only_a_field_added_since_is_missing_at_its_de
     changed["algorithm1"]["alpha_m"] = 0.5
     assert not same_config(changed, config, cfg) and not same_config(None, config, cfg)
     assert not same_config({**config, "gone": 1}, config, cfg)  # a field the code no longer has
+
+
+def test_an_experiment_config_checks_its_own_ranges():
+    from dataclasses import replace
+
+    from lfl_nodes.bench.experiment import experiment_from_params
+
+    cfg = experiment_from_params(CONFIG / "mujoco_hopper.yaml", 0)
+    for bad in ({"observer_updates": 0}, {"eval_episodes": 0}, {"corr_max": cfg.corr_min - 1}, {"observed": []},
+                {"corr_heldout": -1}, {"observed": [-1, 0]}):  # fmt: skip
+        with pytest.raises(ValueError, match="must"):
+            replace(cfg, **bad)

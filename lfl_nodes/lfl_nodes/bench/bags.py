@@ -5,9 +5,9 @@ What recording costs: two learner nodes (the params file's learner; by default
 lfl_nodes/config/bench_halfcheetah_8envs.yaml: HalfCheetah-v5, 8 envs, one torch thread; own ROS
 domains) run at the same time; one publishes to a plain subscriber process, the other to a
 ``bag_record`` process writing every lfl topic to an MCAP bag (read back afterwards: nothing may
-be missing). Run one after the other, the arms of earlier versions of this bench differed by
-+-20 % from minute to minute on this VM whatever they did, far more than the 3 % in question;
-run side by side, both see the same machine, and the ratio of their rates cancels the drift.
+be missing). Run one after the other, two arms differ by +-20 % from minute to minute on this VM
+whatever they do, far more than the 3 % in question; run side by side, both see the same
+machine, and the ratio of their rates cancels the drift.
 Which learner starts first alternates between rounds. Each rate is an update's env steps over the
 median update time inside the window where both ran. Each learner's PPO process is pinned to its
 own core and the cores swap every round, as in bench_ros_overhead (``--no-pin`` turns it off).

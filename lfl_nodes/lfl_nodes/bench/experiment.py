@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
+from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
@@ -83,6 +84,11 @@ class ExperimentConfig:
         unknown = set(self.arms) - set(PPO_ARMS)
         if unknown:
             raise ValueError(f"unknown arms {sorted(unknown)}; the PPO arms are {', '.join(PPO_ARMS)}")
+        if not self.observed or min(self.observed) < 0:
+            raise ValueError(f"observed must name learner updates >= 0, got {self.observed}")
+        check_range(self, "observer_updates eval_episodes corr_min corr_episodes", 1)
+        check_range(self, "learner_run_updates eval_seed corr_segments corr_heldout corr_seed", 0)
+        check_range(self, "corr_max", self.corr_min)
 
 
 def heldout_policies(cfg: ExperimentConfig) -> list[int]:
