@@ -59,6 +59,26 @@ def test_rejects_are_counted_and_change_nothing(bad, reason):
     assert buf.complete_policies() == [0, 1]
 
 
+def test_on_accept_runs_for_an_accepted_chunk_only_and_before_anything_changes():
+    """The observer stores a chunk in ``on_accept``: a refused chunk is never stored, and one whose
+    storing fails is not taken (the buffer and its counters are as before)."""
+    buf, seen = TrajectoryBuffer(), []
+    buf.add("r", 0, True, traj(policy=0), on_accept=lambda: seen.append(buf.accepted_chunks))
+    assert seen == [0] and buf.accepted_chunks == 1  # called before the count moved
+    with pytest.raises(ChunkRejected):
+        buf.add("r", 0, True, traj(policy=0), on_accept=lambda: seen.append("stored a duplicate"))
+    assert seen == [0]
+
+    def disk_full():
+        raise OSError("No space left on device")
+
+    with pytest.raises(OSError):
+        buf.add("r", 0, True, traj(policy=1), on_accept=disk_full)
+    assert buf.complete_policies() == [0] and buf.accepted_chunks == 1 and buf.run_id == "r"
+    buf.add("r", 0, True, traj(policy=1))  # the same chunk again, once it can be stored
+    assert buf.complete_policies() == [0, 1]
+
+
 def test_duplicate_chunk_mid_trajectory():
     buf = TrajectoryBuffer()
     parts = traj(10, policy=2).split(4)

@@ -58,13 +58,17 @@ class TrajectoryBuffer:
         self.evicted: set[tuple[int, int]] = set()
         self.limits = limits or ChunkLimits()
 
-    def add(self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory) -> Trajectory | None:
+    def add(
+        self, run_id: str, chunk_index: int, last_chunk: bool, piece: Trajectory, on_accept=None
+    ) -> Trajectory | None:
         """Accept a validated chunk; return the whole trajectory when this chunk completes it.
 
         Raises ChunkRejected (and counts it) otherwise. Nothing is changed by a rejected chunk.
+        ``on_accept()`` runs once the chunk has passed every check and before the buffer or its
+        counters change (the observer stores the chunk there): if it raises, nothing is changed.
         """
         try:
-            done = self._add(run_id, chunk_index, last_chunk, piece)
+            done = self._add(run_id, chunk_index, last_chunk, piece, on_accept)
         except ChunkRejected as e:
             self.rejected[e.reason] += 1
             raise
@@ -76,7 +80,7 @@ class TrajectoryBuffer:
         self.rejected["malformed"] += 1
         return ChunkRejected("malformed", str(error))
 
-    def _add(self, run_id, chunk_index, last_chunk, piece):
+    def _add(self, run_id, chunk_index, last_chunk, piece, on_accept):
         try:  # before anything is bound to it: it names a directory
             check_run_id(run_id)
         except TrajectoryError as e:
@@ -103,6 +107,8 @@ class TrajectoryBuffer:
                 "out_of_order",
                 f"chunk {chunk_index} of policy {key[0]} env {key[1]}, expected {part.next_index}",
             )
+        if on_accept is not None:
+            on_accept()
         # Accepted from here on.
         self.run_id = self.run_id or run_id
         self.dims = dims

@@ -193,14 +193,16 @@ class ObserverNode(Node):
         kill_point("receive")
         try:
             piece = chunk_to_trajectory(msg)
-            done = self.buffer.add(msg.run_id, msg.chunk_index, msg.last_chunk, piece)
+            # Stored before the buffer takes it: whoever sees it counted (a status call, a test
+            # thread) finds it on disk, and a chunk that cannot be stored is not taken.
+            store = lambda: save_chunk(self.chunk_dir, msg.run_id, msg.chunk_index, msg.last_chunk, piece)  # noqa: E731
+            done = self.buffer.add(msg.run_id, msg.chunk_index, msg.last_chunk, piece, on_accept=store)
         except TrajectoryError as e:
             self.get_logger().warning(f"dropped chunk (policy {msg.policy_index}): {self.buffer.reject_malformed(e)}")
             return
         except ChunkRejected as e:
             self.get_logger().warning(f"dropped chunk (policy {msg.policy_index}): {e}")
             return
-        save_chunk(self.chunk_dir, msg.run_id, msg.chunk_index, msg.last_chunk, piece)
         if done is None:
             return
         self.new_complete += 1
