@@ -663,3 +663,44 @@ def test_a_learner_without_normalisation_is_standardised_by_its_data_not_clipped
     with torch.no_grad():
         mu = actor.mean(torch.as_tensor(s, dtype=torch.float32))[:, 0].numpy()
     assert mu[1] - mu[0] > 0.3  # the data's slope: 0.02 * 30 = 0.6
+
+
+def heteroscedastic_policies(n=1024, K=3):
+    """Consecutive policies whose std depends on the state (0.1 at s_0 = -1 up to 0.9 at s_0 = 1)
+    and whose mean drifts: a fixed-std policy class cannot say where the learner is sure."""
+    rng = np.random.default_rng(5)
+    stats = dict(obs_mean=np.zeros(2), obs_var=np.ones(2), obs_count=1.0)
+    out = []
+    for k in range(K):
+        s = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+        a = rng.normal(0.3 * k, 0.5 + 0.4 * s[:, :1]).astype(np.float32)
+        out.append(Trajectory(s, s, a, np.zeros(n, bool), np.zeros(n, bool), policy_index=k, **stats))
+    return out
+
+
+@pytest.mark.parametrize("policy_model", ["independent", "drift"])
+def test_a_state_dependent_std_in_step_1_changes_the_targets_alone(policy_model):
+    """policy_std=state: step 1's policies learn where the learner is sure (a better held-out
+    likelihood and std(s) that follows the data's), the targets change, and pi_phi is the fixed-std
+    fit's to the last bit (the clone and the rest of the fit's draws are the baseline's)."""
+    trajs = heteroscedastic_policies()
+    kw = dict(policy_model=policy_model, policy_steps=400, reward_init_steps=200, consistency_steps=20, seed=0)
+    fixed, state = (fit_reward(trajs, Algorithm1Config(**kw, policy_std=s)) for s in ("fixed", "state"))
+    assert all(torch.equal(fixed.cloned_policy[k], state.cloned_policy[k]) for k in fixed.cloned_policy)
+    assert state.losses["policies_state_std_holdout_nll"] < fixed.losses["policies_holdout_nll"] - 0.1, state.losses
+    assert not np.allclose(fixed.kl_per_update, state.kl_per_update)
+    assert any(not torch.equal(fixed.reward_state[k], state.reward_state[k]) for k in fixed.reward_state)
+    # The fitted std(s) itself: fit_policies with a state-std model on the last trajectory.
+    from lfl_nodes.core.policy_fits import BatchedGaussian
+
+    t = trajs[-1]
+    o, a = torch.as_tensor(t.observations)[None], torch.as_tensor(t.actions)[None]
+    pol = fit_policies(o, a, torch.ones(1, o.shape[1]), Algorithm1Config(policy_steps=400),
+                       model=BatchedGaussian(1, 2, 1, 64, state_std=True))  # fmt: skip
+    with torch.no_grad():
+        _, std = pol.mean_std(torch.tensor([[[-0.8, 0.0], [0.0, 0.0], [0.8, 0.0]]]))
+    assert std[0, :, 0].tolist() == pytest.approx([0.18, 0.5, 0.82], rel=0.15), std  # 1024 pairs
+    with pytest.raises(ValueError, match="state-dependent std"):
+        pol.member_state(0)
+    with pytest.raises(ValueError, match="policy_std"):
+        Algorithm1Config(policy_std="learned")

@@ -32,3 +32,8 @@ variants:
     arms: [lfl]
     why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's, so that the
       observer follows only what inverting the improvements added to step 3
+  state_std:
+    set: {observer.neural_policy_std: state}
+    arms: [lfl]
+    why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
+      targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer

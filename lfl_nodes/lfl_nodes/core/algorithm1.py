@@ -73,6 +73,12 @@ class Algorithm1Config:
     # 0.18). The clone (pi_phi) is then the drift model at t_K: step 3's separate fit is skipped,
     # so clone_window, clone_pool_init and reward_init_steps do not apply.
     policy_model: str = "independent"
+    # Step 1's std: "fixed" (state-independent, the PPO actor's class) or "state" (ln std(s) from a
+    # second head of the mean network), so that the improvement targets ln pi_{k+1}(a|s) and rho_k(s')
+    # can say where the learner grew surer. pi_phi (the reward's initialisation and the clone) stays
+    # fixed-std: with drift it is the fixed-std drift fit's last policy, fitted first from the same
+    # seed, so that only the targets change.
+    policy_std: str = "fixed"
     holdout: float = 0.1  # fraction of each D_k held out to stop the policy fits early (0 = off)
     eval_every: int = 25  # steps between held-out checks
     patience: int = 10  # stop a fit after this many checks without a better held-out likelihood (0 = never)
@@ -142,6 +148,8 @@ class Algorithm1Config:
         # not after it has waited for K + 1 policies.
         if self.kl_target not in ("closed_form", "one_sample"):
             raise ValueError(f"kl_target must be closed_form or one_sample, got {self.kl_target!r}")
+        if self.policy_std not in ("fixed", "state"):
+            raise ValueError(f"policy_std must be fixed or state, got {self.policy_std!r}")
         if self.policy_model not in ("independent", "drift"):
             raise ValueError(f"policy_model must be independent or drift, got {self.policy_model!r}")
         if self.policy_model == "drift" and self.clone_pool_init:
@@ -196,14 +204,23 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     should_stop = poll
     t0 = time.perf_counter()
     obs = observe(trajectories, cfg, device, given=policies is not None)
-    pols, hidden, from_step1, info = _step1_policies(obs, cfg, should_stop, policies)
+    pols, hidden, from_step1, info = _step1_policies(obs, _fixed_std(cfg), should_stop, policies)
     fit_losses = {f"policies_{k}": v for k, v in info.items()}
+    clone_source = pols
+    if cfg.policy_std == "state" and policies is None:
+        # The targets' policies, fitted after the fixed-std ones (the clone's source) and with the
+        # global RNG put back after them, so that the rest of the fit draws what it would draw
+        # without them: the variant differs from the fixed-std fit in its targets alone.
+        rng = torch.get_rng_state()
+        pols, _, _, info = _step1_policies(obs, cfg, should_stop, None)
+        torch.set_rng_state(rng)
+        fit_losses.update({f"policies_state_std_{k}": v for k, v in info.items()})
     phase_done("policies", t0)
     t0 = time.perf_counter()
     target, rho_next = improvement_targets(obs, pols, cfg)
     phase_done("divergences", t0)
     t0 = time.perf_counter()
-    density = pols_member(pols, obs.K, hidden) if from_step1 else _step3_clone(obs, cfg, hidden, should_stop)
+    density = pols_member(clone_source, obs.K, hidden) if from_step1 else _step3_clone(obs, cfg, hidden, should_stop)
     fit_losses.update({f"clone_{k}": v for k, v in getattr(density, "fit_info", {}).items()})
     reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
@@ -253,11 +270,16 @@ def clone_policy(trajectories: list[Trajectory], cfg: Algorithm1Config, should_s
     torch.manual_seed(cfg.seed)
     obs = observe(trajectories, cfg, resolve_device(cfg.device))
     if cfg.policy_model == "drift":
-        pols, hidden, _, _ = _step1_policies(obs, cfg, should_stop, None)
+        pols, hidden, _, _ = _step1_policies(obs, _fixed_std(cfg), should_stop, None)
         density = pols_member(pols, obs.K, hidden)
     else:
         density = _step3_clone(obs, cfg, cfg.policy_hidden, should_stop)
     return {k: v.cpu() for k, v in density.member_state(0).items()}, obs.norms[-1]
+
+
+def _fixed_std(cfg: Algorithm1Config) -> Algorithm1Config:
+    """cfg with step 1's std state-independent: the fit that pi_phi comes from."""
+    return cfg if cfg.policy_std == "fixed" else Algorithm1Config(**{**cfg.__dict__, "policy_std": "fixed"})
 
 
 def pols_member(pols: BatchedGaussian, j: int, hidden: int) -> BatchedGaussian:
@@ -287,11 +309,16 @@ def _step1_policies(obs: Observed, cfg: Algorithm1Config, should_stop: StopCheck
         times = [k / K - 0.5 for k in range(K + 1)]
         t_col = torch.tensor(times, device=dev).view(-1, 1, 1).expand(-1, obs.own_obs.shape[1], 1)
         x = torch.cat([obs.own_obs, t_col], -1).reshape(1, -1, d + 1)
-        drift = DriftGaussian(d, a_dim, cfg.policy_hidden).to(dev)
+        drift = DriftGaussian(d, a_dim, cfg.policy_hidden, cfg.policy_std == "state").to(dev)
         fit_policies(x, obs.acts.reshape(1, -1, a_dim), obs.mask.reshape(1, -1), cfg, should_stop, model=drift,
                      batch=cfg.batch_pairs * (K + 1))  # fmt: skip
         return drift.members(times), cfg.policy_hidden, True, drift.fit_info
-    pols = fit_policies(obs.own_obs, obs.acts, obs.mask, cfg, should_stop, batch=cfg.batch_pairs)
+    model = (
+        BatchedGaussian(K + 1, d, a_dim, cfg.policy_hidden, state_std=True).to(dev)
+        if cfg.policy_std == "state"
+        else None
+    )
+    pols = fit_policies(obs.own_obs, obs.acts, obs.mask, cfg, should_stop, batch=cfg.batch_pairs, model=model)
     return pols, cfg.policy_hidden, False, pols.fit_info
 
 

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
-from lfl_nodes.core.gaussian import gaussian_log_prob
+from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
 
 if TYPE_CHECKING:
     from lfl_nodes.core.algorithm1 import Algorithm1Config
@@ -41,22 +41,41 @@ class BatchedMLP(nn.Module):
 
 
 class BatchedGaussian(nn.Module):
-    """n Gaussian policies (tanh MLP mean, state-independent log std), as the PPO actor."""
+    """n Gaussian policies (tanh MLP mean, state-independent log std), as the PPO actor.
+    ``state_std``: ln std(s) = log_std + a second head of the mean network (0 at the start), a
+    policy that can be surer in some states than in others (step 1's improvements only: no PPO
+    actor has it, so it is never exported as one)."""
 
-    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int):
+    def __init__(self, n: int, obs_dim: int, act_dim: int, hidden: int, state_std: bool = False):
         super().__init__()
-        self.mean = BatchedMLP(n, [obs_dim, hidden, hidden, act_dim], out_std=0.01)
+        self.state_std = state_std
+        self.mean = BatchedMLP(n, [obs_dim, hidden, hidden, act_dim * (2 if state_std else 1)], out_std=0.01)
         self.log_std = nn.Parameter(torch.zeros(n, 1, act_dim))
 
-    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return gaussian_log_prob(act, self.mean(obs), self.log_std)
+    def mean_log_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mu, ln std) on obs."""
+        out = self.mean(obs)
+        if not self.state_std:
+            return out, self._log_std(obs)
+        a = self.log_std.shape[-1]
+        return out[..., :a], self._log_std(obs) + out[..., a:]
 
-    def entropy(self) -> torch.Tensor:
-        return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).squeeze(-1)  # (n,)
+    def _log_std(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.log_std
+
+    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        return gaussian_log_prob(act, *self.mean_log_std(obs))
+
+    def entropy(self, obs: torch.Tensor | None = None, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """(n,): each member's entropy; with ``state_std``, its ``weight``-ed mean over the states obs."""
+        if not self.state_std:
+            return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).squeeze(-1)
+        h = gaussian_entropy(self.mean_log_std(obs)[1])  # (n, B)
+        return (h * weight).sum(1) / weight.sum(1).clamp(min=1)
 
     def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu = self.mean(obs)
-        return mu, self.log_std.exp().expand_as(mu)
+        mu, log_std = self.mean_log_std(obs)
+        return mu, log_std.exp().expand_as(mu)
 
     @classmethod
     def from_actors(cls, states: list[dict[str, torch.Tensor]], names: list | None = None) -> BatchedGaussian:
@@ -81,6 +100,8 @@ class BatchedGaussian(nn.Module):
 
     def member_state(self, j: int) -> dict[str, torch.Tensor]:
         """Member j as a ``ppo.GaussianActor`` state dict (nn.Linear stores weights (out, in))."""
+        if self.state_std:
+            raise ValueError("a state-dependent std is no GaussianActor's")
         out = {}
         for i, (w, b) in enumerate(zip(self.mean.W, self.mean.b, strict=True)):
             out[f"mean.{2 * i}.weight"] = w[j].detach().T.contiguous().clone()
@@ -91,22 +112,16 @@ class BatchedGaussian(nn.Module):
 
 class DriftGaussian(BatchedGaussian):
     """One Gaussian policy conditioned on the time t of its update (the last input column):
-    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope. The inherited entropy() is
-    the one at t = 0, which is the mean over the centred t_k (entropy is linear in ln std)."""
+    a tanh MLP mean of (s, t) and ln std = log_std + t * log_std_slope (+ the state head with
+    ``state_std``). The fixed-std entropy() is the one at t = 0, which is the mean over the centred
+    t_k (entropy is linear in ln std)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
-        super().__init__(1, obs_dim + 1, act_dim, hidden)
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, state_std: bool = False):
+        super().__init__(1, obs_dim + 1, act_dim, hidden, state_std)
         self.log_std_slope = nn.Parameter(torch.zeros(1, 1, act_dim))
 
     def _log_std(self, x: torch.Tensor) -> torch.Tensor:
         return self.log_std + x[..., -1:] * self.log_std_slope
-
-    def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return gaussian_log_prob(act, self.mean(obs), self._log_std(obs))
-
-    def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu = self.mean(obs)
-        return mu, self._log_std(obs).exp().expand_as(mu)
 
     def member_state(self, j: int) -> dict[str, torch.Tensor]:
         raise NotImplementedError("a drift model is no GaussianActor: export members(times).member_state(j)")
@@ -114,7 +129,7 @@ class DriftGaussian(BatchedGaussian):
     def members(self, times: list[float]) -> BatchedGaussian:
         """The policies at ``times`` as independent members: t folds into the first layer's bias."""
         n, (W0, b0) = len(times), (self.mean.W[0][0], self.mean.b[0][0])  # (d + 1, h), (1, h)
-        out = BatchedGaussian(n, W0.shape[0] - 1, self.log_std.shape[-1], W0.shape[1]).to(W0.device)
+        out = BatchedGaussian(n, W0.shape[0] - 1, self.log_std.shape[-1], W0.shape[1], self.state_std).to(W0.device)
         t = torch.tensor(times, dtype=torch.float32, device=W0.device).view(n, 1, 1)
         with torch.no_grad():
             out.mean.W[0].copy_(W0[:-1].expand(n, -1, -1))
@@ -263,12 +278,13 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
         if step == steps:
             break
         if sample.full:
-            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy()).sum()
+            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy(obs, train_m)).sum()
         else:
             idx = sample()
-            m = train_m[:, idx]
-            lp = pol.log_prob(obs[:, idx], act[:, idx])
-            loss = -((lp * m).sum(1) / m.sum(1).clamp(min=1) + cfg.entropy_coef * pol.entropy()).sum()
+            m, o = train_m[:, idx], obs[:, idx]
+            lp = pol.log_prob(o, act[:, idx])
+            ent = pol.entropy(o, m)
+            loss = -((lp * m).sum(1) / m.sum(1).clamp(min=1) + cfg.entropy_coef * ent).sum()
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -292,7 +308,11 @@ def member_slice_mean_std(pols: BatchedGaussian, obs: torch.Tensor, offset: int)
         x = torch.baddbmm(b[offset : offset + n], x, w[offset : offset + n])
         if i < len(pols.mean.W) - 1:
             x = torch.tanh(x)
-    return x, pols.log_std[offset : offset + n].exp().expand_as(x)
+    log_std = pols.log_std[offset : offset + n]
+    if pols.state_std:
+        a = log_std.shape[-1]
+        x, log_std = x[..., :a], log_std + x[..., a:]
+    return x, log_std.exp().expand_as(x)
 
 
 def member_slice_log_prob(pols: BatchedGaussian, obs, act, offset: int) -> torch.Tensor:
