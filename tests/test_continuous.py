@@ -704,3 +704,34 @@ def test_a_state_dependent_std_in_step_1_changes_the_targets_alone(policy_model)
         pol.member_state(0)
     with pytest.raises(ValueError, match="policy_std"):
         Algorithm1Config(policy_std="learned")
+
+
+def test_a_trust_region_learner_model_puts_the_rewards_peak_ahead_of_the_learner():
+    """beta_m: the learner's step modelled as soft-greedy with a KL penalty beta_m to its last policy.
+    The targets are (alpha_m + beta_m)[ln pi_{k+1} + gamma rho_k] - beta_m ln pi_k exactly, and on the
+    learner's own policies (means 0, 0.5, 1; std 0.5) the paper's reward (beta_m = 0) peaks at the
+    last policy's mean, and beta_m = alpha_m moves its peak ahead along the learner's drift, by
+    about the beta_m / alpha_m = 1 update (0.5) that inverting one improvement alone gives."""
+    from lfl_nodes.core.improvements import improvement_targets
+    from lfl_nodes.core.observed import observe
+    from lfl_nodes.core.policy_fits import BatchedGaussian, member_slice_log_prob
+
+    trajs = drifting_policies(n=256)
+    given = {k: constant_actor(mu, 0.5) for k, mu in enumerate((0.0, 0.5, 1.0))}
+    paper, tr = Algorithm1Config(), Algorithm1Config(beta_m=0.7)
+    obs = observe(trajs, paper, torch.device("cpu"), given=True)
+    pols = BatchedGaussian.from_actors([given[k] for k in range(3)])
+    t0, _ = improvement_targets(obs, pols, paper)
+    t1, _ = improvement_targets(obs, pols, tr)
+    lp_own = member_slice_log_prob(pols, obs.own_obs[:2], obs.acts[:2], offset=0)
+    torch.testing.assert_close(t1, (1.4 / 0.7) * t0 - 0.7 * lp_own)
+    means = {}
+    for name, cfg in (("paper", paper), ("trust_region", tr)):
+        model = fit_reward(trajs, replace(cfg, consistency_steps=3000, learning_rate=3e-3, seed=0), policies=given)
+        r = RewardFunction(model.reward_state, model.architecture, model.norm)
+        a = np.linspace(-1, 3, 401, dtype=np.float32)[:, None]
+        s = np.repeat(trajs[0].observations[:1], len(a), 0)
+        means[name] = float(a[np.argmax(r(s, a)), 0])  # the reward's best action in a state
+    assert abs(means["paper"] - 1.0) < 0.1 and 0.4 < means["trust_region"] - means["paper"] < 1.0, means
+    with pytest.raises(ValueError, match="beta_m"):
+        Algorithm1Config(beta_m=-1.0)

@@ -37,3 +37,13 @@ variants:
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer
+  trust_region_5:
+    set: {observer.neural_beta_m: 3.5}
+    arms: [lfl]
+    why: the learner modelled as a trust-region step (KL penalty beta_m = 3.5 to its last policy, as
+      PPO keeps near it) instead of a soft-greedy one; the inverted reward then peaks beta_m / alpha_m
+      = 5 updates ahead of the learner
+  trust_region_10:
+    set: {observer.neural_beta_m: 7.0}
+    arms: [lfl]
+    why: the same with beta_m = 7, a peak 10 updates (one observed window) ahead

@@ -15,7 +15,8 @@ a reward model and the cloned last policy out.
 4. consistency: minimise over phi and one shaping network f_psi_k per improvement
      sum_k mean_{(s,a,s') in D_k} (alpha_m [ln pi_{k+1}(a|s) + gamma rho_k(s')] - r_phi(s,a)
                                     - f_k(s) + gamma f_k(s'))^2,
-   with rho_k(s') and f_k(s') taken as 0 where s' is terminal (absorbing).
+   with rho_k(s') and f_k(s') taken as 0 where s' is terminal (absorbing). ``beta_m`` > 0: the
+   target of a trust-region learner instead (see the field).
 Shapes are asserted at each step (the authors' code broadcast (B,) against (B, 1)).
 Steps 1 and 3 fit with core.policy_fits, step 2 is core.improvements, the result is a
 core.reward_model.RewardNet.
@@ -61,6 +62,13 @@ class Algorithm1Config:
     """Neural Algorithm 1 settings; defaults are the paper's (sec. 6.2)."""
 
     alpha_m: float = 0.7  # the observer's model temperature
+    # The learner model's trust-region weight (0 = the paper's soft-greedy step). A learner that
+    # keeps each step near its last policy (PPO, TRPO, mirror descent) is modelled as
+    # pi_{k+1} = argmax E[Q_k] + alpha_m H - beta_m KL(. || pi_k), which inverts (as Theorem 1) to
+    # (alpha_m + beta_m)[ln pi_{k+1}(a|s) + gamma rho_k(s')] - beta_m ln pi_k(a|s) up to shaping.
+    # With Gaussians of one std that reward peaks beta_m / alpha_m updates ahead of pi_{k+1}'s
+    # mean, where the paper's peaks at it.
+    beta_m: float = 0.0
     gamma: float = 0.99  # discount of the soft MDP the learner is modelled in
     learning_rate: float = 1e-3  # Adam, full batches
     entropy_coef: float = 0.01  # lambda of the policy fits
@@ -141,7 +149,7 @@ class Algorithm1Config:
             raise ValueError("eval_every, policy_hidden and shaping_hidden must be >= 1 and clip_obs > 0")
         if self.batch_pairs < 0:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
-        check_range(self, "entropy_coef clone_window seed", 0)
+        check_range(self, "entropy_coef clone_window seed beta_m", 0)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
         check_range(self, "residual_scale", high=10, above=0)
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
