@@ -129,7 +129,7 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
     assert list(rows) == ["baseline", "state_head", "residual", "soft_observer"]
     not_run = json.loads((tmp_path / "table3_ablations.json").read_text())["not_run"]
-    assert [r["variant"] for r in not_run] == ["all_envs", "window_20_40", "residual_alpha"]
+    assert [r["variant"] for r in not_run] == [v for v in spec["variants"] if v not in rows]  # the file's order
     assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
     assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.7, 0.7, 0.7]
     assert rows["state_head"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
