@@ -123,3 +123,17 @@ def test_state_only_reward_recovers_r_on_deterministic_mdps(seed, S):
     _, pi_true = soft_value_iteration(P, r, 0.5, 0.9)
     _, pi_rec = soft_value_iteration(P, np.repeat(R[:, None], A, axis=1), 0.5, 0.9)
     assert np.max(np.abs(pi_true - pi_rec)) < 1e-6
+
+
+def test_the_gridworld_bench_leaves_one_metrics_row_per_table2_run(tmp_path):
+    """bench_gridworld at 1 seed: gridworld_runs.csv holds every Table 2 run, as its JSON does."""
+    import csv
+    import json
+
+    from lfl_nodes.bench import gridworld as bench
+
+    assert bench.main(["--seeds", "1", "--results-dir", str(tmp_path)]) == 0
+    rows = list(csv.DictReader((tmp_path / "gridworld_runs.csv").open()))
+    runs = json.loads((tmp_path / "gridworld.json").read_text())["runs"]
+    assert [r["learner"] for r in rows] == [r["learner"] for r in runs] and len(rows) == 4
+    assert [float(r["observer"]) for r in rows] == pytest.approx([r["observer"] for r in runs], rel=1e-5)

@@ -22,6 +22,7 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig, run_learner
+from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.soft_mdp import log_policy
 
 # svi settings compared in the bench: the default (last) against plain soft value iteration
@@ -117,11 +118,17 @@ def main(argv=None) -> int:
     t1 = table1(world)
     ceiling = grid_ceiling(world, obs_cfg.alpha_m)
 
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One row per Table 2 run as it ends (a run cut short keeps what it measured).
+    (out_dir / "gridworld_runs.csv").unlink(missing_ok=True)
+    metrics = MetricsLog(out_dir / "gridworld_runs.csv")
     table2, runs = {}, []
     for name in LEARNERS:
         rows = []
         for seed in tqdm(range(args.seeds), desc=f"table 2: {name}", leave=False):
             rows.append(table2_run(at(name, seed), obs_cfg, world))
+            metrics.write(**dataclasses.asdict(rows[-1]))
         runs += [dataclasses.asdict(r) for r in rows]
         L = np.array([r.learner_last for r in rows])
         table2[name] = {"k": rows[0].k, **_summary(rows), "learner_above_ceiling_in": int((L > ceiling).sum())}
@@ -186,8 +193,7 @@ def main(argv=None) -> int:
                  f"{v['observer_min']:.3f}", f"{v['mean_abs_gap']:.3f}"] for v in lengths.values()]  # fmt: skip
     svi_cols = ["setting", "learner score", "observer score", "seeds observer >= learner", "seeds learner improving",
                 "... from its second policy on", "largest drop between consecutive policies"]  # fmt: skip
-    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    metrics.close()
     _plot(table2, ceiling, t1["optimal"], out_dir / "gridworld.png")
     q_above = table2["qlearning"]["learner_above_ceiling_in"]
     body = f"""# Grid world (paper sec. 6.1): Tables 1 and 2
