@@ -25,7 +25,7 @@ core.reward_model.RewardNet.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -216,9 +216,10 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     fit_losses = {f"policies_{k}": v for k, v in info.items()}
     clone_source = pols
     if cfg.policy_std == "state" and policies is None:
-        # The targets' policies, fitted after the fixed-std ones (the clone's source) and with the
-        # global RNG put back after them, so that the rest of the fit draws what it would draw
-        # without them: the variant differs from the fixed-std fit in its targets alone.
+        # The targets' policies, fitted after the fixed-std ones (the clone's source; with
+        # independent fits only their RNG draws are used, so that step 3's clone is the baseline's)
+        # and with the global RNG put back after them, so that the rest of the fit draws what it
+        # would draw without them: the variant differs from the fixed-std fit in its targets alone.
         rng = torch.get_rng_state()
         pols, _, _, info = _step1_policies(obs, cfg, should_stop, None)
         torch.set_rng_state(rng)
@@ -287,7 +288,7 @@ def clone_policy(trajectories: list[Trajectory], cfg: Algorithm1Config, should_s
 
 def _fixed_std(cfg: Algorithm1Config) -> Algorithm1Config:
     """cfg with step 1's std state-independent: the fit that pi_phi comes from."""
-    return cfg if cfg.policy_std == "fixed" else Algorithm1Config(**{**cfg.__dict__, "policy_std": "fixed"})
+    return cfg if cfg.policy_std == "fixed" else replace(cfg, policy_std="fixed")
 
 
 def pols_member(pols: BatchedGaussian, j: int, hidden: int) -> BatchedGaussian:

@@ -64,13 +64,19 @@ class BatchedGaussian(nn.Module):
         return self.log_std
 
     def log_prob(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return gaussian_log_prob(act, *self.mean_log_std(obs))
+        return self.log_prob_and_log_std(obs, act)[0]
 
-    def entropy(self, obs: torch.Tensor | None = None, weight: torch.Tensor | None = None) -> torch.Tensor:
-        """(n,): each member's entropy; with ``state_std``, its ``weight``-ed mean over the states obs."""
+    def log_prob_and_log_std(self, obs: torch.Tensor, act: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ln pi(act | obs) and the ln std it used (for entropy(), from the same forward pass)."""
+        mu, log_std = self.mean_log_std(obs)
+        return gaussian_log_prob(act, mu, log_std), log_std
+
+    def entropy(self, log_std: torch.Tensor | None = None, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """(n,): each member's entropy; with ``state_std``, its ``weight``-ed mean over the rows whose
+        ln std (n, B, a) log_prob_and_log_std gave."""
         if not self.state_std:
             return (self.log_std + 0.5 * math.log(2 * math.pi * math.e)).sum(-1).squeeze(-1)
-        h = gaussian_entropy(self.mean_log_std(obs)[1])  # (n, B)
+        h = gaussian_entropy(log_std)  # (n, B)
         return (h * weight).sum(1) / weight.sum(1).clamp(min=1)
 
     def mean_std(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -262,7 +268,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     for step in range(steps + 1):
         check_stop(should_stop, step, steps, bound=cfg.holdout > 0 and cfg.patience > 0)
         check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
-        lp = pol.log_prob(obs, act) if sample.full else None
+        lp, ls = pol.log_prob_and_log_std(obs, act) if sample.full else (None, None)
         if check:
             with torch.no_grad():
                 lp_all = lp if lp is not None else pol.log_prob(obs, act)
@@ -278,12 +284,12 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
         if step == steps:
             break
         if sample.full:
-            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy(obs, train_m)).sum()
+            loss = -((lp * train_m).sum(1) / denom + cfg.entropy_coef * pol.entropy(ls, train_m)).sum()
         else:
             idx = sample()
-            m, o = train_m[:, idx], obs[:, idx]
-            lp = pol.log_prob(o, act[:, idx])
-            ent = pol.entropy(o, m)
+            m = train_m[:, idx]
+            lp, ls = pol.log_prob_and_log_std(obs[:, idx], act[:, idx])
+            ent = pol.entropy(ls, m)
             loss = -((lp * m).sum(1) / m.sum(1).clamp(min=1) + cfg.entropy_coef * ent).sum()
         opt.zero_grad()
         loss.backward()
