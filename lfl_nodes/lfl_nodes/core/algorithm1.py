@@ -216,10 +216,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     fit_losses = {f"policies_{k}": v for k, v in info.items()}
     clone_source = pols
     if cfg.policy_std == "state" and policies is None:
-        # The targets' policies, fitted after the fixed-std ones (the clone's source; with
-        # independent fits only their RNG draws are used, so that step 3's clone is the baseline's)
-        # and with the global RNG put back after them, so that the rest of the fit draws what it
-        # would draw without them: the variant differs from the fixed-std fit in its targets alone.
+        # Fitted after the fixed-std policies (the clone's source; independent: their RNG draws
+        # keep step 3's clone the baseline's), the global RNG put back after them: the variant
+        # differs from the fixed-std fit in its targets alone.
         rng = torch.get_rng_state()
         pols, _, _, info = _step1_policies(obs, cfg, should_stop, None)
         torch.set_rng_state(rng)
