@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import nn
 
+from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
 
 if TYPE_CHECKING:
@@ -209,6 +210,7 @@ def check_stop(should_stop: StopCheck, step: int, steps: int = 0, bound: bool = 
 
 def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) -> float:
     """``steps`` full Adam steps on ``loss_fn()``; returns the last loss."""
+    retain_freed_memory()
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
     for step in range(steps):
@@ -263,6 +265,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     best = [p.detach().clone() for p in pol.parameters()]
     best_nll = torch.full((n,), float("inf"), device=dev)
     stale = 0
+    retain_freed_memory()
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     sample = Sampler(B, batch, cfg.seed, dev)
     for step in range(steps + 1):

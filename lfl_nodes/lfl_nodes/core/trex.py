@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
+from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.policy_fits import FitStep, Progress, check_stop
 from lfl_nodes.core.reward_model import RewardModelResult, TrexNet
@@ -162,6 +163,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
     E, P, _, L = idx.shape
     torch.manual_seed(cfg.seed)
     net = TrexNet(E, d, cfg.hidden)
+    retain_freed_memory()
     opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
     g = torch.Generator().manual_seed(cfg.seed + 1)
     members = torch.arange(E)[:, None]
