@@ -27,6 +27,23 @@ def test_help_lists_every_parameter_with_its_fields_comment():
     assert r.returncode == 0 and "publish_envs (string, '')" in r.stdout and "num_envs (integer, 32)" in r.stdout
 
 
+def test_help_reads_no_output_dir_starts_no_run_and_lists_the_backend_parameters(tmp_path):
+    """--help only lists: the observer does not restore (or quarantine) what its output_dir holds,
+    the learner starts no run, the MuJoCo observer_policy lists its PPO parameters."""
+    bad = tmp_path / "out" / "checkpoints" / "reward_v0001.json"
+    bad.parent.mkdir(parents=True)
+    bad.write_text("{not json")
+    r = run_node("observer", "--help", "--ros-args", "-p", f"output_dir:={tmp_path / 'out'}")
+    assert r.returncode == 0 and "observer parameters" in r.stdout, r.stderr
+    assert bad.read_text() == "{not json" and not (tmp_path / "out" / "quarantine").exists()
+    assert "observing" not in r.stdout + r.stderr
+    r = run_node("learner", "--help", "--ros-args", "-p", "env_id:=HalfCheetah-v5")
+    assert r.returncode == 0 and "num_envs (integer, 32)" in r.stdout and "run HalfCheetah" not in r.stdout + r.stderr
+    r = run_node("observer_policy", "--help", "--ros-args", "-p", "env_id:=HalfCheetah-v5")
+    assert r.returncode == 0 and "num_updates (integer, 30)" in r.stdout and "policy_dir (string, '')" in r.stdout
+    assert "waiting for reward models" not in r.stdout + r.stderr
+
+
 @pytest.mark.parametrize("main, param", [("replay_main", "bag (string, '')"), ("record_main", "flush_period")])
 def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, param, tmp_path):
     """bag_replay's ``bag`` is required; --help still lists every parameter instead of the refusal,

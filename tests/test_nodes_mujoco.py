@@ -7,6 +7,7 @@ import threading
 
 import numpy as np
 import pytest
+import torch
 from conftest import ROOT
 
 ENV = "InvertedPendulum-v5"
@@ -159,6 +160,7 @@ def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_chec
     from lfl_msgs.msg import RewardModel
     from lfl_nodes.core.algorithm1 import Algorithm1Config
     from lfl_nodes.core.checkpoint import save_checkpoint
+    from lfl_nodes.core.policy_file import read_policy
     from lfl_nodes.core.ppo import PPOConfig, train
     from lfl_nodes.core.reward_fitting import fit_reward_model
     from lfl_nodes.nodes.common import LATCHED_QOS, REWARD_MODEL_TOPIC, overrides
@@ -176,7 +178,8 @@ def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_chec
 
     offline = train_policy(ckpt, tmp_path / "offline", *configs("", settings), progress=lambda m: None)
     node = graph.add(ObserverPolicyNode(context=graph.context,
-                                        parameter_overrides=overrides(**settings, exit_when_done=True)))  # fmt: skip
+                                        parameter_overrides=overrides(**settings, exit_when_done=True,
+                                                                      policy_dir=str(tmp_path / "live"))))  # fmt: skip
     pub_node = graph.add(__import__("rclpy").create_node("model_pub3", context=graph.context))
     pub = pub_node.create_publisher(RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
     graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
@@ -186,6 +189,12 @@ def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_chec
     assert live == [(c["update"], c["return"], c["mean_action_return"]) for c in offline[1:]]
     bc = {(p.bc_return_mean, p.bc_mean_action_return_mean) for p in node.history}
     assert bc == {(offline[0]["return"], offline[0]["mean_action_return"])}  # the clone, scored once
+    # Both paths leave the same last policy on disk, read back checked.
+    live_actor, live_norm, live_meta = read_policy(tmp_path / "live")
+    off_actor, off_norm, _ = read_policy(tmp_path / "offline")
+    assert live_actor.keys() == off_actor.keys() and all(torch.equal(live_actor[k], off_actor[k]) for k in off_actor)
+    assert np.array_equal(live_norm.mean, off_norm.mean) and live_meta["update"] == 4
+    assert live_meta["mean_action_return"] == offline[-1]["mean_action_return"] and live_meta["reward_model"] == 1
 
 
 def test_learner_refuses_a_schedule_shorter_than_its_run(graph):

@@ -37,6 +37,7 @@ from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
     PROGRESS_QOS,
     declare_config,
+    help_requested,
     spin_node,
 )
 from lfl_nodes.nodes.publish import TrajectoryPublisher
@@ -173,6 +174,11 @@ class LearnerNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("learner", **node_kwargs)
         self.cfg = declare_config(self, LearnerNodeConfig)
+        self.backend = None
+        if help_requested():  # --help: the parameters only (no run, no child process, no publisher)
+            declare_config(self, GridLearnerConfig if self.cfg.env_id == "gridworld" else PPOConfig)
+            self.done = True
+            return
         self.backend = GridBackend(self) if self.cfg.env_id == "gridworld" else PPOBackend(self)
         self.learner_cfg, self.total = self.backend.cfg, self.backend.total
         self.run_id = f"{self.cfg.env_id}-{self.backend.name}-{uuid.uuid4().hex[:8]}"
@@ -267,6 +273,8 @@ class LearnerNode(Node):
             self.done = True
 
     def close(self) -> None:
+        if self.backend is None:  # --help
+            return
         self.metrics.close()
         self.backend.close()
 

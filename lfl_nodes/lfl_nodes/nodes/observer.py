@@ -48,6 +48,7 @@ from lfl_nodes.nodes.common import (
     TRAJECTORY_TOPIC,
     TRIGGER_SERVICE,
     declare_config,
+    help_requested,
     spin_node,
 )
 from lfl_nodes.nodes.conversions import chunk_to_trajectory, reward_model_to_msg
@@ -89,6 +90,10 @@ class ObserverNode(Node):
         self.neural_cfg = declare_config(self, Algorithm1Config, prefix="neural_")  # MuJoCo: neural_gamma, ...
         self.trex_cfg = declare_config(self, TrexConfig, prefix="trex_")
         limits = declare_config(self, ChunkLimits)  # max_states, max_chunk_bytes, ...
+        self.worker: ThreadPoolExecutor | None = None
+        if help_requested():  # --help: the parameters only; output_dir is not read (no restore, no quarantine)
+            self.done = True
+            return
         out = Path(self.cfg.output_dir)
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.quarantine_dir = out / "quarantine"
@@ -310,6 +315,8 @@ class ObserverNode(Node):
         return response
 
     def close(self) -> None:
+        if self.worker is None:  # --help
+            return
         self.cancel.set()  # a fit's result could no longer be published: do not wait for it
         self.worker.shutdown(wait=True, cancel_futures=True)
         self.metrics.close()

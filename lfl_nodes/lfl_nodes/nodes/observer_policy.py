@@ -32,7 +32,7 @@ from std_msgs.msg import Header
 
 from lfl_msgs.msg import ObserverProgress, RewardModel
 from lfl_msgs.srv import ObserverPolicyStatus
-from lfl_nodes.core.checkpoint import CheckpointError, ChecksumMismatch
+from lfl_nodes.core.checkpoint import CheckpointError, ChecksumMismatch, check_writable_dir
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
@@ -48,6 +48,7 @@ from lfl_nodes.nodes.common import (
     PROGRESS_QOS,
     REWARD_MODEL_TOPIC,
     declare_config,
+    help_requested,
     spin_node,
 )
 from lfl_nodes.nodes.conversions import msg_to_reward_model
@@ -63,12 +64,17 @@ class ObserverPolicyConfig:
     eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
     metrics_dir: str = ""  # write DIR/observer_policy.csv: a row per PPO update, per model in the grid world ("" = off)
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
+    # MuJoCo: write DIR/policy.safetensors + policy.json (core.policy_file) at each evaluation: the
+    # latest scored policy, with its scores ("" = off).
+    policy_dir: str = ""
 
     def __post_init__(self):
         if self.eval_every < 0 or self.eval_episodes < 1 or self.wait_for_progress_subscribers < 0:
             raise ValueError("eval_every and wait_for_progress_subscribers must be >= 0, eval_episodes >= 1")
         check_range(self, "eval_seed", 0)
         check_env_id(self.env_id)
+        if self.policy_dir:
+            check_writable_dir(self.policy_dir, "policy_dir")  # found here, not by the child's first write
 
 
 class GridPolicy:
@@ -218,6 +224,12 @@ class ObserverPolicyNode(Node):
     def __init__(self, **node_kwargs):
         super().__init__("observer_policy", **node_kwargs)
         self.cfg = declare_config(self, ObserverPolicyConfig)
+        self.backend = None
+        if help_requested():  # --help: the parameters only (no env probe, no subscription)
+            if self.cfg.env_id != "gridworld":
+                declare_config(self, PPOConfig, overrides={"num_updates": 30})
+            self.done = True
+            return
         self.backend = GridPolicy(self) if self.cfg.env_id == "gridworld" else PPOPolicy(self)
         self.done = False
         self.metrics = MetricsLog(Path(self.cfg.metrics_dir) / "observer_policy.csv" if self.cfg.metrics_dir else None)
@@ -291,6 +303,8 @@ class ObserverPolicyNode(Node):
         self.progress.publish(p)
 
     def close(self) -> None:
+        if self.backend is None:  # --help
+            return
         self.metrics.close()
         self.backend.close()
 

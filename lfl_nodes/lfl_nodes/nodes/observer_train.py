@@ -8,7 +8,8 @@ PPO from the checkpoint's cloned policy on its recovered reward, with the observ
 section's settings. Every eval_every updates (and after the last) the policy is scored on the true
 return, sampled AND on its mean action. Writes DIR/policy.safetensors (a ppo.GaussianActor state
 dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256, the commit that
-trained it and the one that fitted the reward), DIR/curve.csv and DIR/curve.png, and DIR/metrics.csv
+trained it and the one that fitted the reward; core.policy_file.read_policy reads both back,
+checked), DIR/curve.csv and DIR/curve.png, and DIR/metrics.csv
 (a row per PPO update: losses, KL, entropy, rate, the true returns where scored). The checkpoint is
 verified before anything is trained.
 """
@@ -16,7 +17,6 @@ verified before anything is trained.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -27,17 +27,14 @@ import torch
 
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
-    atomic_write,
     decode_tensors,
-    encode_tensors,
     load_checkpoint,
-    sha256,
 )
 from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
 from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.policy_file import write_policy
 from lfl_nodes.core.ppo import PPOConfig
-from lfl_nodes.core.provenance import git_commit
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import apply_network_rule
 from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
@@ -99,13 +96,9 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
             progress(f"update {k}/{cfg.num_updates} ({pace})")
     metrics.close()
     updates.close()
-    data = encode_tensors({k: v.detach().cpu().numpy() for k, v in last.items()})
-    atomic_write(out / "policy.safetensors", data)
-    meta = {"checkpoint": str(checkpoint), "reward_sha256": header.sha256, "env_id": env_id, "sha256": sha256(data),
-            "trained_on": "checkpoint" if reward_fn is None else "reward_fn",
-            "obs_mean": stats.mean.tolist(), "obs_var": stats.var.tolist(), "obs_count": stats.count,
-            "ppo": asdict(cfg), "curve": curve, "commit": git_commit(), "reward_commit": header.commit}  # fmt: skip
-    atomic_write(out / "policy.json", json.dumps(meta, indent=1).encode())
+    write_policy(out, last, stats, cfg.hidden, checkpoint=str(checkpoint), reward_sha256=header.sha256, env_id=env_id,
+                 trained_on="checkpoint" if reward_fn is None else "reward_fn", ppo=asdict(cfg), curve=curve,
+                 reward_commit=header.commit)  # fmt: skip
     _plot(curve, out / "curve.png", env_id)
     return curve
 
