@@ -596,12 +596,15 @@ def test_a_fit_reports_each_phase_and_its_progress_while_it_runs(monkeypatch):
     at = [a for p, done, a in calls if p == "consistency" and not done]
     assert [(a.step, a.steps) for a in at] == [(0, 100), (25, 100), (50, 100), (75, 100)]
     assert math.isnan(at[0].eta_s) and all(a.eta_s >= 0 and not a.bound for a in at[1:])
-    assert str(at[0]) == "step 0/100" and re.fullmatch(r"step 25/100, ETA \d+ s", str(at[1]))
+    assert str(at[0]) == "step 0/100" and re.fullmatch(r"step 25/100, loss [-\d.e+]+, ETA \d+ s", str(at[1]))
+    # The loss a report carries is its fit's last step's: at step 25, the loss a 25-step fit ends on.
+    ended = fit_reward(trajs, replace(cfg, consistency_steps=25)).losses["consistency"]
+    assert math.isnan(at[0].loss) and at[1].loss == pytest.approx(ended, rel=1e-6)
     bounded = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=100)
     calls.clear()
     fit_reward(trajs, bounded, progress=lambda phase, s, done, at: calls.append((phase, done, at)))
     at = [a for p, done, a in calls if p == "policies" and not done and a is not None and a.step > 0]
-    assert at and all(a.bound and str(a).startswith(f"step {a.step}/100, ETA <= ") for a in at)  # may stop early
+    assert at and all(a.bound and re.match(rf"step {a.step}/100, loss \S+, ETA <= ", str(a)) for a in at)
     assert all(torch.equal(quiet.reward_state[k], model.reward_state[k]) for k in quiet.reward_state)  # same fit
 
 

@@ -50,6 +50,9 @@ def test_mujoco_pipeline_cross_process(processes, tmp_path):
     assert [r["update"] for r in rows] == ["1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
     fits = list(csv.DictReader((tmp_path / "obs" / "metrics" / "algorithm1.csv").open()))
     assert fits and float(fits[0]["phase_seconds_consistency"]) > 0 and fits[-1]["policies"] == "0..2"
+    progress = list(csv.DictReader((tmp_path / "obs" / "metrics" / "algorithm1_progress.csv").open()))
+    ended = [(r["fit"], r["phase"]) for r in progress if r["done"] == "1"]
+    assert ended[:4] == [("1", p) for p in ("policies", "divergences", "reward_init", "consistency")], ended
 
 
 def test_learner_publishes_every_nth_policy_and_a_fit_is_cancelled_on_close(graph, tmp_path):

@@ -157,17 +157,20 @@ StopCheck = Callable[[], bool] | None
 
 @dataclass(frozen=True)
 class FitStep:
-    """Where a running fit is: ``step`` of ``steps`` and the seconds left at its pace so far
-    (``bound``: at most that, as held-out early stopping can end the fit sooner)."""
+    """Where a running fit is: ``step`` of ``steps``, the seconds left at its pace so far
+    (``bound``: at most that, as held-out early stopping can end the fit sooner) and the training
+    loss of its last step (NaN before the first)."""
 
     step: int
     steps: int
     eta_s: float
     bound: bool = False
+    loss: float = math.nan
 
     def __str__(self) -> str:
         eta = f", ETA {'<= ' if self.bound else ''}{self.eta_s:.0f} s" if math.isfinite(self.eta_s) else ""
-        return f"step {self.step}/{self.steps}{eta}"
+        loss = f", loss {self.loss:.4g}" if math.isfinite(self.loss) else ""
+        return f"step {self.step}/{self.steps}{loss}{eta}"
 
 
 class StepTracker:
@@ -175,20 +178,20 @@ class StepTracker:
     fit's step, its total and when it started, so that a progress report can say how far it is."""
 
     def __init__(self):
-        self.at: tuple[int, int, bool] | None = None
+        self.at: tuple[int, int, bool, float] | None = None
         self.t0 = time.perf_counter()
 
-    def __call__(self, step: int, steps: int, bound: bool = False) -> None:
+    def __call__(self, step: int, steps: int, bound: bool = False, loss: float = math.nan) -> None:
         if step == 0:  # a new fit (a phase can run two: the clone's prior, then its fine-tune)
             self.t0 = time.perf_counter()
-        self.at = (step, steps, bound)
+        self.at = (step, steps, bound, loss)
 
     def now(self) -> FitStep | None:
         if self.at is None:
             return None
-        step, steps, bound = self.at
+        step, steps, bound, loss = self.at
         eta = (steps - step) * (time.perf_counter() - self.t0) / step if step > 0 else math.nan
-        return FitStep(step, steps, eta, bound)
+        return FitStep(step, steps, eta, bound, loss)
 
 
 # progress(phase, seconds, done, at): a phase ended (done, its seconds) or is running (seconds so
@@ -196,14 +199,15 @@ class StepTracker:
 Progress = Callable[[str, float, bool, FitStep | None], None] | None
 
 
-def check_stop(should_stop: StopCheck, step: int, steps: int = 0, bound: bool = False) -> None:
+def check_stop(should_stop: StopCheck, step: int, steps: int = 0, bound: bool = False,
+               loss: torch.Tensor | None = None) -> None:  # fmt: skip
     """Every 25 steps: tell ``should_stop``'s ``at_step`` (if it has one, e.g. a StepTracker) where
-    the fit is, then poll it; True raises FitCancelled."""
+    the fit is and its last step's ``loss``, then poll it; True raises FitCancelled."""
     if should_stop is None or step % 25:
         return
     at_step = getattr(should_stop, "at_step", None)
     if at_step is not None:
-        at_step(step, steps, bound)
+        at_step(step, steps, bound, float(loss.detach()) if loss is not None and step > 0 else math.nan)
     if should_stop():
         raise FitCancelled("Algorithm 1 cancelled")
 
@@ -214,7 +218,7 @@ def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = No
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
     for step in range(steps):
-        check_stop(should_stop, step, steps)
+        check_stop(should_stop, step, steps, loss=loss)
         loss = loss_fn()
         opt.zero_grad()
         loss.backward()
@@ -268,8 +272,9 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
     retain_freed_memory()
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     sample = Sampler(B, batch, cfg.seed, dev)
+    loss = None
     for step in range(steps + 1):
-        check_stop(should_stop, step, steps, bound=cfg.holdout > 0 and cfg.patience > 0)
+        check_stop(should_stop, step, steps, bound=cfg.holdout > 0 and cfg.patience > 0, loss=loss)
         check = cfg.holdout > 0 and (step % cfg.eval_every == 0 or step == steps)
         lp, ls = pol.log_prob_and_log_std(obs, act) if sample.full else (None, None)
         if check:

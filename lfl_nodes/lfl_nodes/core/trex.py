@@ -173,9 +173,9 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
         r = net.members(states[rows].reshape(E, -1, d)).reshape(rows.shape)
         return (r * m[:, :, None]).sum(-1)
 
-    last_report = time.perf_counter()
+    last_report, loss = time.perf_counter(), None
     for step in range(cfg.steps):
-        check_stop(should_stop, step, cfg.steps)
+        check_stop(should_stop, step, cfg.steps, loss=loss)
         b = torch.randint(n_held, P, (E, cfg.batch_pairs), generator=g)
         z = logits(idx[members, b], mask[members, b])
         loss = torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()  # -ln P(later preferred)
@@ -186,7 +186,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
             last_report = time.perf_counter()
             done = step + 1
             eta = (cfg.steps - done) * (last_report - t0) / done
-            progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta))
+            progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta, loss=float(loss.detach())))
     with torch.no_grad():
         z = logits(idx[:, :n_held], mask[:, :n_held]) if n_held else None
         held_acc = float((z[..., 1] > z[..., 0]).float().mean()) if n_held else float("nan")

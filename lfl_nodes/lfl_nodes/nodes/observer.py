@@ -8,6 +8,7 @@ polls for the result, so callbacks keep flowing while Algorithm 1 runs.
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -98,6 +99,9 @@ class ObserverNode(Node):
         self.chunk_dir, self.ckpt_dir = out / "chunks", out / "checkpoints"
         self.quarantine_dir = out / "quarantine"
         self.metrics = MetricsLog(out / "metrics" / "algorithm1.csv")  # one row per fit
+        # A row per progress report of a running fit (about every 5 s) and per phase's end: the loss
+        # curve of each phase (written on the worker thread, its only writer).
+        self.fit_curve = MetricsLog(out / "metrics" / "algorithm1_progress.csv")
         self.fit_seconds: dict[str, float] = {}
         # A fit on the last `window` policies never reads older ones: they stay on disk only.
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), self.cfg.window, limits)
@@ -249,6 +253,10 @@ class ObserverNode(Node):
         def progress(phase: str, seconds: float, done: bool, at) -> None:  # on the worker thread (its logger is safe)
             if done:
                 self.fit_seconds[phase] = seconds
+            nan = math.nan
+            self.fit_curve.write(fit=self.version + 1, phase=phase, seconds=seconds, done=int(done),
+                                 step=at.step if at else nan, steps=at.steps if at else nan,
+                                 loss=at.loss if at else nan)  # fmt: skip
             what = "done in" if done else "running,"
             where = f" ({at})" if at is not None else ""  # the running fit's step and ETA
             self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s{where}")
@@ -320,6 +328,7 @@ class ObserverNode(Node):
         self.cancel.set()  # a fit's result could no longer be published: do not wait for it
         self.worker.shutdown(wait=True, cancel_futures=True)
         self.metrics.close()
+        self.fit_curve.close()
 
 
 def main(args=None):
