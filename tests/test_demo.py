@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -88,6 +89,7 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert results["bc_normalized_mean_action"] == pytest.approx((ma["bc"] - lo) / (hi - lo))
     assert "mean action" in next(line for line in log.splitlines() if "true score" in line)  # console table
     assert "[observer] Algorithm 1 on 2 policies: consistency done in" in log
+    assert re.search(r"^ *\d+\.\d s \[observer_policy\] observer update 2/2: true return", log, re.M)  # when seen
     assert "[observer_policy] observer update 2/2: true return" in log
     names = sorted(f.name for f in (out / "metrics").glob("*.csv"))
     assert names[0] == "algorithm1.csv" and names[1].startswith("learner_") and names[2] == "observer_policy.csv"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 from pathlib import Path
 
 # Log lines worth echoing, by node: every learner update, each Algorithm 1 phase and model, every
@@ -16,10 +17,12 @@ _PREFIX = re.compile(r"^\[(INFO|WARN|ERROR)\] \[[\d.]+\] \[[^\]]+\]: ")
 
 
 class LogEcho:
-    """Prints the progress lines the nodes append to their log files, as they appear."""
+    """Prints the progress lines the nodes append to their log files, as they appear, each after
+    the seconds since the echo started (when it was seen: within a poll of when it was written)."""
 
     def __init__(self, logs: dict[str, Path]):
         self.logs, self.offsets = logs, dict.fromkeys(logs, 0)
+        self.t0 = time.monotonic()
 
     def poll(self) -> None:
         for name, path in self.logs.items():
@@ -32,7 +35,7 @@ class LogEcho:
             self.offsets[name] += len(chunk[:end].encode())
             for line in chunk[:end].splitlines():
                 if ECHO[name].search(line):
-                    print(f"  [{name}] {_PREFIX.sub('', line)}", flush=True)
+                    print(f"{time.monotonic() - self.t0:7.1f} s [{name}] {_PREFIX.sub('', line)}", flush=True)
 
 
 def shutdown_verdict(returncode: int, log: str) -> str:
