@@ -24,6 +24,10 @@ def test_the_curve_scores_every_nth_and_each_observed_policy_beside_the_zero_act
     assert data["verdict"]["sampled"]["above_zero_action"] == (rows[2]["sampled"] > data["zero_action"])
     assert (tmp_path / "learner_curve_InvertedPendulum-v5.png").stat().st_size > 5_000
     assert data["commit"] and "zero action" in (tmp_path / "learner_curve_InvertedPendulum-v5.md").read_text().lower()
+    main(["--params-file", str(CONFIG / "demo_tiny.yaml"), "--set", "learner.num_envs=1", "--tag", "one_env",
+          "--results-dir", str(tmp_path)])  # fmt: skip
+    other = json.loads((tmp_path / "learner_curve_InvertedPendulum-v5_one_env.json").read_text())
+    assert [r["env_steps"] for r in other["rows"]] == [256, 512, 768] and other["sets"] == ["learner.num_envs=1"]
 
 
 def test_the_verdict_asks_for_a_last_policy_above_the_zero_action_and_above_the_first():

@@ -99,6 +99,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run-updates", type=int, default=0,
                     help="run the learner this long, past the file's window (default: its num_updates; at most "
                          "anneal_updates, whose decay the run keeps)")  # fmt: skip
+    ap.add_argument("--tag", default="", help="results as learner_curve_<env>_<tag> (another budget beside the file's)")
     args = ap.parse_args(argv)
     sections = read_args(args, ("learner",))
     cfg, node = section_config(sections, "learner", PPOConfig), section_config(sections, "learner", LearnerNodeConfig)
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> None:
     rows = run(cfg, observed, args.every, episodes, node.eval_seed)
     v = verdict(rows, zero)
     out = Path(args.results_dir) if args.results_dir else None
-    name = f"learner_curve_{cfg.env_id}"
+    name = f"learner_curve_{cfg.env_id}" + (f"_{args.tag}" if args.tag else "")
     table = markdown_table(["update", "env steps", "observed", "train return", "sampled", "mean action"],
                            [[r["update"], r["env_steps"], "yes" if r["observed"] else "", r["train_return"],
                              r["sampled"], r["mean_action"]] for r in rows])  # fmt: skip
