@@ -15,10 +15,11 @@ pytestmark = pytest.mark.skipif(
 
 # In a fresh process: 20 MB allocated, touched and freed; RSS in MB before the free and after it.
 PROBE = """
+import os
 import numpy as np
 from lfl_nodes.core.allocator import retain_freed_memory
 def rss():
-    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+    return int(open("/proc/self/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 on = retain_freed_memory()
 a = np.ones(5 << 20, np.float32)
 held = rss()

@@ -631,13 +631,13 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     rows = list(csv.DictReader((tmp_path / "p" / "curve.csv").open()))
     assert [r["update"] for r in rows] == ["0", "1", "2"] and all(float(r["mean_action_return"]) > 0 for r in rows)
     meta = json.loads((tmp_path / "p" / "policy.json").read_text())
-    assert meta["sha256"] == sha256((tmp_path / "p" / "policy.safetensors").read_bytes())
+    assert meta["sha256"] == sha256((tmp_path / "p" / meta["weights"]).read_bytes())
     assert meta["commit"] == git_commit() and meta["reward_commit"] == header.commit
     updates = list(csv.DictReader((tmp_path / "p" / "metrics.csv").open()))  # a row per PPO update
     assert [r["update"] for r in updates] == ["1", "2"]
     assert {"loss_approx_kl", "loss_entropy", "loss_policy_loss", "steps_per_second", "return_mean"} <= set(updates[0])
     actor = GaussianActor(4, 1, 64)
-    actor.load_state_dict({k: torch.as_tensor(v) for k, v in load_file(tmp_path / "p" / "policy.safetensors").items()})
+    actor.load_state_dict({k: torch.as_tensor(v) for k, v in load_file(tmp_path / "p" / meta["weights"]).items()})
     assert meta["env_id"] == "InvertedPendulum-v5" and (tmp_path / "p" / "curve.png").stat().st_size > 1000
     with pytest.raises(SystemExit) as e:  # an existing output is never overwritten
         main([str(ckpt), "--out", str(tmp_path / "p")])

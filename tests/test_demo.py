@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from lfl_nodes.core.policy_file import read_policy
+
 CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
 KEYS = {"env", "learner_first", "learner_last", "observer", "bc", "normalized", "wall_seconds"}
 
@@ -158,7 +160,7 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
     for arm in ("clone_reward", "zero_reward"):  # the controls, trained from the run's checkpoint
         c = run["arms"][arm]
         assert c["sampled"] > 0 and c["normalized_mean_action"] == pytest.approx((c["mean_action"] - lo) / (hi - lo))
-        assert (tmp_path / "work" / "InvertedPendulum-v5" / "seed_0" / arm / "policy.safetensors").is_file()
+        read_policy(tmp_path / "work" / "InvertedPendulum-v5" / "seed_0" / arm)  # the arm's policy, checked
     assert (tmp_path / "results" / "sb3_learner.png").stat().st_size > 10_000
     kept = tmp_path / "results" / "sb3_learner" / "InvertedPendulum-v5" / "metrics" / "seed_0"
     names = sorted(f.name for f in kept.glob("*.csv"))  # the run's metrics beside its result

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from lfl_nodes.bench.learner_curve import main, verdict, zero_action_return
 
 CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
@@ -12,8 +14,10 @@ CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
 
 def test_the_curve_scores_every_nth_and_each_observed_policy_beside_the_zero_action(tmp_path):
     # The file's window is policies 1..2 (num_updates 3); the run goes on to policy 3.
-    main(["--params-file", str(CONFIG / "demo_tiny.yaml"), "--run-updates", "4", "--every", "3",
-          "--results-dir", str(tmp_path)])  # fmt: skip
+    tiny = ["--params-file", str(CONFIG / "demo_tiny.yaml"), "--results-dir", str(tmp_path)]
+    with pytest.raises(SystemExit, match="anneal_updates"):  # the decay would stretch with the run
+        main([*tiny, "--run-updates", "4"])
+    main([*tiny, "--set", "learner.anneal_updates=4", "--run-updates", "4", "--every", "3"])
     data = json.loads((tmp_path / "learner_curve_InvertedPendulum-v5.json").read_text())
     rows = data["rows"]
     # every 3rd (0, 3), the observed ones (1, 2) and the last (3)
@@ -24,8 +28,7 @@ def test_the_curve_scores_every_nth_and_each_observed_policy_beside_the_zero_act
     assert data["verdict"]["sampled"]["above_zero_action"] == (rows[2]["sampled"] > data["zero_action"])
     assert (tmp_path / "learner_curve_InvertedPendulum-v5.png").stat().st_size > 5_000
     assert data["commit"] and "zero action" in (tmp_path / "learner_curve_InvertedPendulum-v5.md").read_text().lower()
-    main(["--params-file", str(CONFIG / "demo_tiny.yaml"), "--set", "learner.num_envs=1", "--tag", "one_env",
-          "--results-dir", str(tmp_path)])  # fmt: skip
+    main([*tiny, "--set", "learner.num_envs=1", "--tag", "one_env"])
     other = json.loads((tmp_path / "learner_curve_InvertedPendulum-v5_one_env.json").read_text())
     assert [r["env_steps"] for r in other["rows"]] == [256, 512, 768] and other["sets"] == ["learner.num_envs=1"]
 

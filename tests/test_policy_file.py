@@ -8,27 +8,48 @@ import numpy as np
 import pytest
 import torch
 
-from lfl_nodes.core.checkpoint import CheckpointError
+from lfl_nodes.core.checkpoint import CheckpointError, encode_tensors, header_digest
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.policy import GaussianActor
-from lfl_nodes.core.policy_file import META, WEIGHTS, read_policy, write_policy
+from lfl_nodes.core.policy_file import META, read_policy, write_policy
+
+STATS = RunningMeanStd.of([0.1, 0.2, 0.3], [1.0, 2.0, 3.0], 50.0)
+
+
+def actor(seed: int = 0) -> dict:
+    torch.manual_seed(seed)
+    return GaussianActor(3, 2, 8).state_dict()
 
 
 @pytest.fixture
 def written(tmp_path):
-    torch.manual_seed(0)
-    actor = GaussianActor(3, 2, 8).state_dict()
-    stats = RunningMeanStd.of([0.1, 0.2, 0.3], [1.0, 2.0, 3.0], 50.0)
-    write_policy(tmp_path, actor, stats, 8, env_id="Pendulum-v1", update=7)
-    return tmp_path, actor, stats
+    a = actor()
+    write_policy(tmp_path, a, STATS, 8, env_id="Pendulum-v1", update=7, commit="abc")
+    return tmp_path, a
+
+
+def weights_of(d):
+    return d / json.loads((d / META).read_text())["weights"]
 
 
 def test_a_written_policy_reads_back_the_same(written):
-    d, actor, stats = written
+    d, a = written
     got, norm, meta = read_policy(d)
-    assert got.keys() == actor.keys() and all(torch.equal(got[k], actor[k]) for k in actor)
-    assert np.array_equal(norm.mean, stats.mean) and np.array_equal(norm.var, stats.var) and norm.count == 50.0
-    assert meta["update"] == 7 and meta["env_id"] == "Pendulum-v1" and meta["hidden"] == 8
+    assert got.keys() == a.keys() and all(torch.equal(got[k], a[k]) for k in a)
+    assert np.array_equal(norm.mean, STATS.mean) and np.array_equal(norm.var, STATS.var) and norm.count == 50.0
+    assert meta["update"] == 7 and meta["env_id"] == "Pendulum-v1" and meta["hidden"] == 8 and meta["commit"] == "abc"
+
+
+def test_a_newer_policy_replaces_the_older_and_a_write_cut_short_leaves_the_older_readable(written):
+    d, a = written
+    b = actor(1)
+    write_policy(d, b, STATS, 8, update=8)
+    got, _, meta = read_policy(d)
+    assert meta["update"] == 8 and all(torch.equal(got[k], b[k]) for k in b)
+    assert [p.name for p in d.glob("policy_*.safetensors")] == [meta["weights"]]  # the older weights are gone
+    # Killed after the weights and before the JSON: the newer weights sit beside the older pair.
+    (d / "policy_0123456789ab.safetensors").write_bytes(encode_tensors({k: v.numpy() for k, v in a.items()}))
+    assert read_policy(d)[2]["update"] == 8
 
 
 def _tamper_json(d, **change):
@@ -40,8 +61,8 @@ def _tamper_json(d, **change):
 @pytest.mark.parametrize(
     "damage, problem",
     [
-        (lambda d: (d / WEIGHTS).write_bytes((d / WEIGHTS).read_bytes()[:-3] + b"xyz"), "sha256 mismatch"),
-        (lambda d: (d / WEIGHTS).unlink(), "cannot read"),
+        (lambda d: weights_of(d).write_bytes(weights_of(d).read_bytes()[:-3] + b"xyz"), "sha256 mismatch"),
+        (lambda d: weights_of(d).unlink(), "cannot read"),
         (lambda d: (d / META).write_text("{not json"), "not JSON"),
         (lambda d: (d / META).write_text("[]"), "not a policy file"),
         (lambda d: _tamper_json(d, update=8), "header_sha256 mismatch"),
@@ -55,12 +76,27 @@ def test_a_damaged_policy_is_refused_naming_the_file(written, damage, problem):
     assert str(d) in str(e.value)
 
 
-def test_weights_that_do_not_fit_their_statistics_are_refused(tmp_path):
-    actor = GaussianActor(3, 2, 8).state_dict()
-    write_policy(tmp_path, actor, RunningMeanStd.of([0.0] * 4, [1.0] * 4), 8)  # 4 statistics for 3 obs dims
-    with pytest.raises(CheckpointError, match="not a GaussianActor policy"):
-        read_policy(tmp_path)
-    nan_std = {**actor, "log_std": torch.full((2,), float("nan"))}
-    write_policy(tmp_path, nan_std, RunningMeanStd.of([0.0] * 3, [1.0] * 3), 8)
-    with pytest.raises(CheckpointError, match="not finite"):
+def _resign(d, **change):
+    """A JSON changed and signed again: only the checks behind the header's digest stand."""
+    write_policy(d, actor(), STATS, 8)
+    meta = json.loads((d / META).read_text())
+    meta.update(change)
+    meta["header_sha256"] = header_digest(meta)
+    (d / META).write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize(
+    "make, problem",
+    [
+        (lambda d: write_policy(d, actor(), RunningMeanStd.of([0.0] * 4, [1.0] * 4), 8), "statistics of"),
+        (lambda d: write_policy(d, actor(), STATS, 9), "hidden 9 for weights 8 wide"),
+        (lambda d: write_policy(d, actor(), STATS, True), "hidden True"),
+        (lambda d: write_policy(d, actor(), RunningMeanStd.of([0.0] * 3, [-1.0] * 3), 8), "negative variance"),
+        (lambda d: write_policy(d, {**actor(), "log_std": torch.full((2,), float("nan"))}, STATS, 8), "not finite"),
+        (lambda d: _resign(d, weights="../policy_0123456789ab.safetensors"), "must name"),
+    ],
+)
+def test_a_policy_that_does_not_fit_its_own_header_is_refused(tmp_path, make, problem):
+    make(tmp_path)
+    with pytest.raises(CheckpointError, match=problem):
         read_policy(tmp_path)

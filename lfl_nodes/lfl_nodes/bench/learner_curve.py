@@ -14,6 +14,7 @@ beats the zero action and the last beats the first, in the mode reported.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -104,7 +105,17 @@ def main(argv: list[str] | None = None) -> None:
     sections = read_args(args, ("learner",))
     cfg, node = section_config(sections, "learner", PPOConfig), section_config(sections, "learner", LearnerNodeConfig)
     observed = list(range(node.publish_from, cfg.num_updates, node.publish_every))  # the file's window
+    if args.every < 1:
+        raise SystemExit(f"error: --every must be >= 1, got {args.every}")
+    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"error: --tag may hold letters, digits, '_', '.' and '-' only, got {args.tag!r}")
     if args.run_updates:
+        # The window's policies are the node's only if the lr / clip decay is the run's whole plan.
+        if args.run_updates < cfg.num_updates or (cfg.anneal and not cfg.anneal_updates):
+            raise SystemExit(
+                f"error: --run-updates {args.run_updates} needs at least the file's num_updates "
+                f"({cfg.num_updates}) and, with anneal, an anneal_updates fixing the decay"
+            )
         cfg = replace(cfg, num_updates=args.run_updates)
     episodes = node.eval_episodes or 10
     print(f"{cfg.env_id}: {cfg.num_updates} updates of {cfg.num_envs} x {cfg.num_steps}, scored every {args.every}")
@@ -118,7 +129,11 @@ def main(argv: list[str] | None = None) -> None:
                              r["sampled"], r["mean_action"]] for r in rows])  # fmt: skip
     window = f"{observed[0]}..{observed[-1]} every {node.publish_every}" if observed else "none"
     sets = "".join(f" --set {s}" for s in args.set)
-    extend = f" --run-updates {args.run_updates}" if args.run_updates else ""
+    extend = (
+        (f" --run-updates {args.run_updates}" if args.run_updates else "")
+        + f" --every {args.every}"
+        + (f" --tag {args.tag}" if args.tag else "")
+    )
     lines = [
         f"# {cfg.env_id}: the learner's true return over its run",
         "",

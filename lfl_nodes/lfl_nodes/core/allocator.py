@@ -5,7 +5,9 @@ at paper size. glibc's defaults (a dynamic mmap threshold, the heap trimmed once
 at its top) hand that memory back to the kernel after each step and fault it in again on the
 next: a fifth of a paper-size consistency step on a 2-core VM (docs/results/analysis_performance.md).
 Fixing both thresholds keeps it (PPO's minibatches are small: no gain measured there, so it is not set).
-No library does this for torch on CPU; it is two mallopt calls."""
+The reward fits call it, so it changes the allocator of whatever process runs one. jemalloc or
+tcmalloc through LD_PRELOAD would do the same, but only if set before the process starts and
+with a package more; this is two mallopt calls."""
 
 from __future__ import annotations
 

@@ -20,6 +20,7 @@ from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.policy import Scores, evaluate_both
 from lfl_nodes.core.policy_file import write_policy
 from lfl_nodes.core.ppo import PPOConfig, UpdateResult, train
+from lfl_nodes.core.provenance import git_commit
 from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult
 
 # Why the observer policy refuses a RewardModel (counted per reason, readable on its status service):
@@ -136,6 +137,7 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
                                  cfg.clip_obs)  # fmt: skip
 
         bc = score(actor)
+        commit = git_commit() if node_cfg.policy_dir else ""  # once: git runs are not per evaluation
         for u in observer_ppo(cfg, actor, stats, reward_fn):
             if stop.is_set():
                 break
@@ -144,10 +146,10 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
             if k == cfg.num_updates or (every > 0 and k % every == 0):
                 # Both scores: a narrower std alone wins on sampled returns (docs/results/analysis_HalfCheetah-v5.md).
                 ev = score(u.after.actor)
-                if node_cfg.policy_dir:
+                if node_cfg.policy_dir and not stop.is_set():
                     write_policy(node_cfg.policy_dir, u.after.actor, stats, cfg.hidden, env_id=cfg.env_id, update=k,
                                  reward_model=reward.version, return_mean=ev.sampled,
-                                 mean_action_return=ev.mean_action, ppo=asdict(cfg))  # fmt: skip
+                                 mean_action_return=ev.mean_action, ppo=asdict(cfg), commit=commit)  # fmt: skip
             out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
     except Exception as e:
         out.put(RuntimeError(f"{type(e).__name__}: {e}"))

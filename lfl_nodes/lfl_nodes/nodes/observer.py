@@ -102,6 +102,7 @@ class ObserverNode(Node):
         # A row per progress report of a running fit (about every 5 s) and per phase's end: the loss
         # curve of each phase (written on the worker thread, its only writer).
         self.fit_curve = MetricsLog(out / "metrics" / "algorithm1_progress.csv")
+        self.fits_started = 0  # numbers the fits in it, cancelled and failed ones included
         self.fit_seconds: dict[str, float] = {}
         # A fit on the last `window` policies never reads older ones: they stay on disk only.
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), self.cfg.window, limits)
@@ -249,14 +250,19 @@ class ObserverNode(Node):
 
     def _fit(self, trajectories, cfg, run_id):
         self.fit_seconds = {}
+        self.fits_started += 1
+        fit_number = self.fits_started
 
         def progress(phase: str, seconds: float, done: bool, at) -> None:  # on the worker thread (its logger is safe)
             if done:
                 self.fit_seconds[phase] = seconds
             nan = math.nan
-            self.fit_curve.write(fit=self.version + 1, phase=phase, seconds=seconds, done=int(done),
-                                 step=at.step if at else nan, steps=at.steps if at else nan,
-                                 loss=at.loss if at else nan)  # fmt: skip
+            try:  # a full disk must not fail the fit
+                self.fit_curve.write(fit=fit_number, phase=phase, seconds=seconds, done=int(done),
+                                     step=at.step if at else nan, steps=at.steps if at else nan,
+                                     loss=at.loss if at else nan)  # fmt: skip
+            except OSError as e:
+                self.get_logger().warning(f"algorithm1_progress.csv not written: {e}")
             what = "done in" if done else "running,"
             where = f" ({at})" if at is not None else ""  # the running fit's step and ETA
             self.get_logger().info(f"{name} on {len(trajectories)} policies: {phase} {what} {seconds:.1f} s{where}")

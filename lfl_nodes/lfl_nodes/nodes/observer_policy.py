@@ -53,6 +53,8 @@ from lfl_nodes.nodes.common import (
 )
 from lfl_nodes.nodes.conversions import msg_to_reward_model
 
+PPO_DEFAULTS = {"num_updates": 30}  # the observer's PPO where it differs from the learner's (paper sec. 6.2)
+
 
 @dataclass
 class ObserverPolicyConfig:
@@ -64,7 +66,7 @@ class ObserverPolicyConfig:
     eval_seed: int = 10_000  # the first evaluation episode's seed, the same for every policy scored
     metrics_dir: str = ""  # write DIR/observer_policy.csv: a row per PPO update, per model in the grid world ("" = off)
     exit_when_done: bool = False  # MuJoCo: stop the node after the last update
-    # MuJoCo: write DIR/policy.safetensors + policy.json (core.policy_file) at each evaluation: the
+    # MuJoCo: write DIR/policy.json + its weights (core.policy_file) at each evaluation: the
     # latest scored policy, with its scores ("" = off).
     policy_dir: str = ""
 
@@ -125,7 +127,7 @@ class PPOPolicy:
 
     def __init__(self, node: ObserverPolicyNode):
         self.node = node
-        self.ppo_cfg = declare_config(node, PPOConfig, overrides={"num_updates": 30})
+        self.ppo_cfg = declare_config(node, PPOConfig, overrides=PPO_DEFAULTS)
         probe = gym.make(node.cfg.env_id)
         self.dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
         probe.close()
@@ -227,7 +229,7 @@ class ObserverPolicyNode(Node):
         self.backend = None
         if help_requested():  # --help: the parameters only (no env probe, no subscription)
             if self.cfg.env_id != "gridworld":
-                declare_config(self, PPOConfig, overrides={"num_updates": 30})
+                declare_config(self, PPOConfig, overrides=PPO_DEFAULTS)
             self.done = True
             return
         self.backend = GridPolicy(self) if self.cfg.env_id == "gridworld" else PPOPolicy(self)

@@ -6,8 +6,8 @@ or on a live observer's checkpoints/).
 
 PPO from the checkpoint's cloned policy on its recovered reward, with the observer_policy
 section's settings. Every eval_every updates (and after the last) the policy is scored on the true
-return, sampled AND on its mean action. Writes DIR/policy.safetensors (a ppo.GaussianActor state
-dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256, the commit that
+return, sampled AND on its mean action. Writes DIR/policy_<sha12>.safetensors (a ppo.GaussianActor
+state dict) with DIR/policy.json (its normalisation statistics, the settings, the sha256, the commit that
 trained it and the one that fitted the reward; core.policy_file.read_policy reads both back,
 checked), DIR/curve.csv and DIR/curve.png, and DIR/metrics.csv
 (a row per PPO update: losses, KL, entropy, rate, the true returns where scored). The checkpoint is
@@ -37,7 +37,7 @@ from lfl_nodes.core.policy_file import write_policy
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
 from lfl_nodes.nodes.common import apply_network_rule
-from lfl_nodes.nodes.observer_policy import ObserverPolicyConfig
+from lfl_nodes.nodes.observer_policy import PPO_DEFAULTS, ObserverPolicyConfig
 from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
 
 
@@ -49,7 +49,7 @@ def configs(params_file: str, sets: dict) -> tuple[ObserverPolicyConfig, PPOConf
     if unknown:
         raise ParamsFileError(params_file or "--set", f"unknown observer_policy parameter(s) {', '.join(unknown)}")
 
-    return build_config(ObserverPolicyConfig, values), build_config(PPOConfig, values, num_updates=30)
+    return build_config(ObserverPolicyConfig, values), build_config(PPOConfig, values, **PPO_DEFAULTS)
 
 
 def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPolicyConfig, ppo: PPOConfig,
@@ -145,4 +145,4 @@ def main(args=None):
     except (CheckpointError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         raise SystemExit(2 if not isinstance(e, CheckpointError) else 1) from None
-    print(f"policy written: {Path(ns.out) / 'policy.safetensors'}")
+    print(f"policy written: {Path(ns.out) / 'policy.json'} (core.policy_file.read_policy loads it)")
