@@ -14,6 +14,7 @@ beats the zero action and the last beats the first, in the mode reported.
 from __future__ import annotations
 
 import argparse
+import re
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -99,11 +100,22 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--run-updates", type=int, default=0,
                     help="run the learner this long, past the file's window (default: its num_updates; at most "
                          "anneal_updates, whose decay the run keeps)")  # fmt: skip
+    ap.add_argument("--tag", default="", help="results as learner_curve_<env>_<tag> (another budget beside the file's)")
     args = ap.parse_args(argv)
     sections = read_args(args, ("learner",))
     cfg, node = section_config(sections, "learner", PPOConfig), section_config(sections, "learner", LearnerNodeConfig)
     observed = list(range(node.publish_from, cfg.num_updates, node.publish_every))  # the file's window
+    if args.every < 1:
+        raise SystemExit(f"error: --every must be >= 1, got {args.every}")
+    if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"error: --tag may hold letters, digits, '_', '.' and '-' only, got {args.tag!r}")
     if args.run_updates:
+        # The window's policies are the node's only if the lr / clip decay is the run's whole plan.
+        if args.run_updates < cfg.num_updates or (cfg.anneal and not cfg.anneal_updates):
+            raise SystemExit(
+                f"error: --run-updates {args.run_updates} needs at least the file's num_updates "
+                f"({cfg.num_updates}) and, with anneal, an anneal_updates fixing the decay"
+            )
         cfg = replace(cfg, num_updates=args.run_updates)
     episodes = node.eval_episodes or 10
     print(f"{cfg.env_id}: {cfg.num_updates} updates of {cfg.num_envs} x {cfg.num_steps}, scored every {args.every}")
@@ -111,13 +123,17 @@ def main(argv: list[str] | None = None) -> None:
     rows = run(cfg, observed, args.every, episodes, node.eval_seed)
     v = verdict(rows, zero)
     out = Path(args.results_dir) if args.results_dir else None
-    name = f"learner_curve_{cfg.env_id}"
+    name = f"learner_curve_{cfg.env_id}" + (f"_{args.tag}" if args.tag else "")
     table = markdown_table(["update", "env steps", "observed", "train return", "sampled", "mean action"],
                            [[r["update"], r["env_steps"], "yes" if r["observed"] else "", r["train_return"],
                              r["sampled"], r["mean_action"]] for r in rows])  # fmt: skip
     window = f"{observed[0]}..{observed[-1]} every {node.publish_every}" if observed else "none"
     sets = "".join(f" --set {s}" for s in args.set)
-    extend = f" --run-updates {args.run_updates}" if args.run_updates else ""
+    extend = (
+        (f" --run-updates {args.run_updates}" if args.run_updates else "")
+        + f" --every {args.every}"
+        + (f" --tag {args.tag}" if args.tag else "")
+    )
     lines = [
         f"# {cfg.env_id}: the learner's true return over its run",
         "",
