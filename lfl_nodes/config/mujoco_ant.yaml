@@ -5,7 +5,9 @@
 # Ant terminates like Hopper, so termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). One bench run
 # (docs/results/mujoco_Ant-v5.md, these settings, with the reward state term 128 as on Hopper):
-# normalised -3.78 sampled; the learner (2M env steps) is far below the zero action (994.8).
+# normalised -3.78 sampled; the learner (2M env steps) is far below the zero action (994.8). Over
+# the authors' whole 76 updates it never clears the zero action in either mode
+# (docs/results/learner_curve_Ant-v5.md): no window of this learner is fit for LfL yet.
 learner:
   ros__parameters:
     env_id: Ant-v5
