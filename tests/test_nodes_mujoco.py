@@ -198,6 +198,7 @@ def test_observer_train_gives_the_observer_policy_nodes_scores_for_the_same_chec
     assert live_actor.keys() == off_actor.keys() and all(torch.equal(live_actor[k], off_actor[k]) for k in off_actor)
     assert np.array_equal(live_norm.mean, off_norm.mean) and live_meta["update"] == 4
     assert live_meta["mean_action_return"] == offline[-1]["mean_action_return"] and live_meta["reward_model"] == 1
+    assert live_meta["run_id"] == "run" and live_meta["reward_sha256"] == header.sha256
 
 
 def test_learner_refuses_a_schedule_shorter_than_its_run(graph):

@@ -85,6 +85,8 @@ class WorkerModel:
     obs_mean: np.ndarray
     obs_var: np.ndarray
     obs_count: float
+    run_id: str = ""  # the learner run it was fitted on and its weights' sha256: the saved policy's provenance
+    sha256: str = ""
 
     def reward(self) -> RewardFunction:
         norm = RunningMeanStd.of(self.obs_mean, self.obs_var, self.obs_count)
@@ -115,7 +117,10 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
     WorkerModel; ``node_cfg``: the node's ObserverPolicyConfig. Sends an ObserverUpdate per update
     (scored every ``node_cfg.eval_every`` and after the last), Switched; None at the end."""
 
+    current = [model]  # the model in use, for the saved policy's provenance
+
     def load(m: WorkerModel):
+        current[0] = m
         return m.reward(), m.version
 
     try:
@@ -148,7 +153,8 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
                 ev = score(u.after.actor)
                 if node_cfg.policy_dir and not stop.is_set():
                     write_policy(node_cfg.policy_dir, u.after.actor, stats, cfg.hidden, env_id=cfg.env_id, update=k,
-                                 reward_model=reward.version, return_mean=ev.sampled,
+                                 reward_model=reward.version, run_id=current[0].run_id,
+                                 reward_sha256=current[0].sha256, return_mean=ev.sampled,
                                  mean_action_return=ev.mean_action, ppo=asdict(cfg), commit=commit)  # fmt: skip
             out.put(ObserverUpdate(k, u.env_steps, u.steps_per_second, reward.version, bc, u.losses, u.timings, ev))
     except Exception as e:

@@ -138,7 +138,8 @@ class PPOPolicy:
         if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != dims:
             return "wrong_env", f"architecture {arch} does not fit {node.cfg.env_id} (obs, act) = {dims}"
         model = WorkerModel(header.version, {k: np.asarray(v) for k, v in tensors.items()}, arch,
-                            np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count)  # fmt: skip
+                            np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count,
+                            header.run_id, header.sha256)  # fmt: skip
         try:  # built here only to refuse a bad model; the child builds its own
             model.reward()
         except (RuntimeError, KeyError, ValueError, TypeError) as e:
