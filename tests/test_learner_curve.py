@@ -40,3 +40,14 @@ def test_the_verdict_asks_for_a_last_policy_above_the_zero_action_and_above_the_
     assert v["sampled"] == {"first": 10.0, "last": 20.0, "above_zero_action": True, "rising": True}
     assert v["mean_action"] == {"first": 30.0, "last": 25.0, "above_zero_action": True, "rising": False}
     assert verdict([{**r, "observed": False} for r in rows], 0.0) == {}
+
+
+@pytest.mark.parametrize(
+    "flags, problem",
+    [(["--every", "0"], "--every must be >= 1"), (["--tag", "../x"], "--tag may hold"),
+     (["--set", "learner.anneal_updates=4", "--run-updates", "2"], "needs at least the file's num_updates")],
+)  # fmt: skip
+def test_bad_flags_are_refused_before_anything_runs(tmp_path, flags, problem):
+    with pytest.raises(SystemExit, match=problem):
+        main(["--params-file", str(CONFIG / "demo_tiny.yaml"), "--results-dir", str(tmp_path), *flags])
+    assert not list(tmp_path.iterdir())

@@ -29,8 +29,8 @@ from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
 from lfl_nodes.core.observer import reward_function, train_from_clone
-from lfl_nodes.core.policy import evaluate_both, run_episodes
-from lfl_nodes.core.ppo import GaussianActor, PolicySnapshot, PPOConfig, train
+from lfl_nodes.core.policy import evaluate_both, load_actor, run_episodes
+from lfl_nodes.core.ppo import PolicySnapshot, PPOConfig, train
 from lfl_nodes.core.reward_quality import draw_segments, return_correlation
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig, fit_trex
@@ -344,9 +344,7 @@ def snapshot_kl(p: PolicySnapshot, q: PolicySnapshot, obs: np.ndarray, hidden: i
     """Mean over obs of KL(p(.|s) || q(.|s)), each policy with its own normalisation."""
     dists = []
     for snap in (p, q):
-        with torch.random.fork_rng(devices=[]):  # as evaluate(): leave the global torch RNG alone
-            actor = GaussianActor(obs.shape[1], snap.actor["log_std"].shape[0], hidden)
-        actor.load_state_dict(snap.actor)
+        actor = load_actor(snap.actor, obs.shape[1], snap.actor["log_std"].shape[0], hidden)
         with torch.no_grad():
             dists.append(actor.dist(torch.as_tensor(snap.norm.normalize(obs, clip))))
     return float(torch.distributions.kl_divergence(*dists).sum(-1).mean())

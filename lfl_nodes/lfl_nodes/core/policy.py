@@ -63,6 +63,16 @@ class Agent(nn.Module):
         return self.critic(obs).squeeze(-1)
 
 
+def load_actor(state: dict[str, torch.Tensor], obs_dim: int, act_dim: int, hidden: int = 64) -> GaussianActor:
+    """A GaussianActor holding ``state`` (load_state_dict's errors as they are). Built under a
+    forked RNG: its overwritten initialisation must not advance the global torch RNG, or loading a
+    policy mid-run would change the training run that follows."""
+    with torch.random.fork_rng(devices=[]):
+        actor = GaussianActor(obs_dim, act_dim, hidden)
+    actor.load_state_dict(state)
+    return actor
+
+
 @dataclass
 class PolicySnapshot:
     """Policy k as the observer must see it: actor weights and the normalisation in force."""
@@ -132,11 +142,7 @@ def _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, modes
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
     low, high = envs.single_action_space.low, envs.single_action_space.high
-    # Built under a forked RNG: its (overwritten) initialisation must not advance the global torch
-    # RNG, or evaluating a policy mid-run would change the training run that follows.
-    with torch.random.fork_rng(devices=[]):
-        actor = GaussianActor(obs_dim, act_dim, hidden)
-    actor.load_state_dict(actor_state)
+    actor = load_actor(actor_state, obs_dim, act_dim, hidden)
     gens = [torch.Generator().manual_seed(seed) for _ in modes]
     obs, _ = envs.reset(seed=[seed + i for i in range(E)] * len(modes))
     total = np.zeros(E * len(modes))

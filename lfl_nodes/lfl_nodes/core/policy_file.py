@@ -23,7 +23,7 @@ from lfl_nodes.core.checkpoint import (
     sha256,
 )
 from lfl_nodes.core.normalization import RunningMeanStd
-from lfl_nodes.core.policy import GaussianActor
+from lfl_nodes.core.policy import load_actor
 from lfl_nodes.core.provenance import git_commit
 
 META = "policy.json"
@@ -87,8 +87,7 @@ def read_policy(directory: str | Path) -> tuple[dict[str, torch.Tensor], Running
         if not (np.isfinite(mean).all() and np.isfinite(var).all() and (var >= 0).all() and math.isfinite(count)):
             raise ValueError("statistics that are not finite (or a negative variance)")
         actor = {k: torch.as_tensor(v) for k, v in tensors.items()}
-        with torch.random.fork_rng(devices=[]):  # the check draws an initialisation: leave the caller's RNG
-            GaussianActor(obs_dim, act_dim, hidden).load_state_dict(actor)
+        load_actor(actor, obs_dim, act_dim, hidden)
         if not all(torch.isfinite(v).all() for v in actor.values()):
             raise ValueError("weights that are not finite")
     except (KeyError, IndexError, TypeError, ValueError, RuntimeError) as e:

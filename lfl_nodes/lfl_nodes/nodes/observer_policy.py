@@ -38,7 +38,8 @@ from lfl_nodes.core.evaluation import grid_observer_policy, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog, eta_s
 from lfl_nodes.core.observer import REFUSE_REASONS, ObserverUpdate, Switched, WorkerModel, observer_ppo_worker
-from lfl_nodes.core.ppo import GaussianActor, PPOConfig
+from lfl_nodes.core.policy import load_actor
+from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import MAX_WIDTH, REWARD_KINDS
 from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
@@ -153,8 +154,7 @@ class PPOPolicy:
                 hidden = header.policy_architecture.get("hidden", 64)
                 if not isinstance(hidden, int) or not 1 <= hidden <= MAX_WIDTH:
                     raise ValueError(f"policy hidden must be an int in [1, {MAX_WIDTH}], got {hidden!r}")
-                with torch.random.fork_rng(devices=[]):
-                    GaussianActor(*dims, hidden).load_state_dict({k: torch.as_tensor(v) for k, v in policy.items()})
+                load_actor({k: torch.as_tensor(v) for k, v in policy.items()}, *dims, hidden)
             except (RuntimeError, KeyError, ValueError, TypeError) as e:
                 return "wrong_env", f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})"
         if self.proc is not None:
