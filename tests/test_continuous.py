@@ -18,7 +18,7 @@ from lfl_nodes.core.algorithm1 import (
     fit_reward,
 )
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
-from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.normalization import ReturnScaler, RunningMeanStd
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
 from lfl_nodes.core.shaping import _states_and_successors
@@ -43,6 +43,39 @@ def test_ppo_is_deterministic_for_a_seed():
     for x, y in zip(a, b, strict=True):
         assert np.array_equal(x.trajectory.actions, y.trajectory.actions)
         assert all(torch.equal(x.after.actor[k], y.after.actor[k]) for k in x.after.actor)
+
+
+def test_reward_scaling_divides_by_the_std_of_discounted_returns_that_reset_at_episode_ends():
+    rng = np.random.default_rng(0)
+    r1, r2 = rng.normal(3.0, 1.0, (6, 2)), rng.normal(3.0, 1.0, (5, 2))
+    d1, d2 = np.zeros((6, 2), bool), np.zeros((5, 2), bool)
+    d1[2, 0] = d2[1, 1] = True
+    scaler = ReturnScaler(2, gamma=0.9)
+    out1, out2 = scaler(r1, d1), scaler(r2, d2)
+    # The discounted returns written out: env 0's resets after step 2, env 1's runs on across the calls.
+    rets, g = [], np.zeros(2)
+    for r, d in zip(np.concatenate([r1, r2]), np.concatenate([d1, d2]), strict=True):
+        g = 0.9 * g + r
+        rets.append(g.copy())
+        g[d] = 0.0
+    rets = np.array(rets)
+    np.testing.assert_allclose(rets[3, 0], r1[3, 0])
+    np.testing.assert_allclose(out1, r1 / rets[:6].std(), rtol=1e-3)
+    np.testing.assert_allclose(out2, r2 / rets.std(), rtol=1e-3)
+    big = ReturnScaler(1, gamma=0.0)
+    big(np.tile([[1.0], [2.0]], (5000, 1)), np.zeros((10000, 1), bool))  # std 0.5
+    assert big(np.array([[1000.0]]), np.zeros((1, 1), bool))[0, 0] == 10.0  # 1000 / ~10 std, clipped
+
+
+def test_reward_scaling_changes_what_ppo_learns_from_and_not_what_it_records():
+    runs = [list(train(PPOConfig(env_id="Pendulum-v1", num_updates=2, seed=3, norm_reward=on, **SMALL)))
+            for on in (False, True)]  # fmt: skip
+    plain, scaled = runs
+    assert np.array_equal(plain[0].trajectory.actions, scaled[0].trajectory.actions)  # policy 0 is the same
+    assert plain[0].episode_returns == scaled[0].episode_returns  # true returns are reported
+    assert not all(torch.equal(plain[0].after.actor[k], scaled[0].after.actor[k]) for k in plain[0].after.actor)
+    # Pendulum's returns are in the hundreds; scaled, its value targets are a few units.
+    assert scaled[1].losses["value_loss"] < plain[1].losses["value_loss"] / 20, (plain[1].losses, scaled[1].losses)
 
 
 def test_a_learner_stopped_early_is_the_prefix_of_its_planned_run():

@@ -40,3 +40,28 @@ class RunningMeanStd:
 
     def normalize(self, x: np.ndarray, clip: float = 10.0) -> np.ndarray:
         return np.clip((x - self.mean) / np.sqrt(self.var + 1e-8), -clip, clip).astype(np.float32)
+
+
+class ReturnScaler:
+    """Reward scaling as SB3's VecNormalize and gymnasium's NormalizeReward do it: rewards divided
+    by the running std of each env's discounted return (reset at every episode end), then clipped.
+    Written here because those wrappers scale inside ``step``: PPO here learns from rewards that a
+    ``reward_fn`` computes once per rollout, after the steps, so the scaling has to follow it.
+    A rollout is scaled by statistics that include its own returns (a per-step wrapper folds them
+    in step by step: the same once the statistics have settled)."""
+
+    def __init__(self, num_envs: int, gamma: float, clip: float = 10.0):
+        self.gamma, self.clip = gamma, clip
+        self.ret = np.zeros(num_envs, np.float64)
+        self.stats = RunningMeanStd(1)
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
+        """(T, N) rewards and episode ends (terminated or truncated) -> (T, N) scaled rewards."""
+        returns = np.empty(rewards.shape, np.float64)
+        for t in range(rewards.shape[0]):
+            self.ret = self.ret * self.gamma + rewards[t]
+            returns[t] = self.ret
+            self.ret[dones[t]] = 0.0
+        self.stats.update(returns.reshape(-1, 1))
+        scaled = rewards / np.sqrt(self.stats.var[0] + 1e-8)
+        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)

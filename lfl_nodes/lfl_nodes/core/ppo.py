@@ -29,7 +29,7 @@ from torch import nn
 
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
-from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.normalization import ReturnScaler, RunningMeanStd
 from lfl_nodes.core.policy import Agent, GaussianActor, PolicySnapshot, evaluate, layer, resolve_device
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.vector_env import ParallelVectorEnv, auto_workers, make_envs
@@ -70,6 +70,9 @@ class PPOConfig:
     max_grad_norm: float = 0.5  # gradient-norm clip
     hidden: int = 64  # two tanh layers, actor and critic
     norm_obs: bool = True  # running observation normalisation
+    # Rewards divided by the running std of the discounted return, clipped at +-10 (SB3's VecNormalize,
+    # CleanRL's MuJoCo PPO). Off in the paper's setting; Ant's learner needs it (analysis_Ant-v5.md).
+    norm_reward: bool = False
     clip_obs: float = 10.0  # normalised observations are clipped to +-clip_obs
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
     # The envs whose steps are recorded for publishing: "all", or indices such as "0,3,5"
@@ -198,6 +201,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         return torch.as_tensor(x, dtype=torch.float32)
 
     record = recorded_envs(cfg)
+    scale_rewards = ReturnScaler(cfg.num_envs, cfg.gamma) if cfg.norm_reward else None
     parallel = isinstance(envs, ParallelVectorEnv)
     # One thread was faster than two for the 2048-row minibatches here (4.3 vs 4.9 ms each).
     update_threads = cfg.torch_threads or 1
@@ -256,6 +260,8 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
             timings["reward"] = time.perf_counter() - tr
         if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
             R -= cfg.soft_alpha * LOGP
+        if scale_rewards is not None:
+            R = scale_rewards(R, TERM | TRUNC)
         rollout_s = time.perf_counter() - t0
 
         trajs = [Trajectory(S[:, e].copy(), S2[:, e].copy(), A[:, e].copy(), TERM[:, e].copy(), TRUNC[:, e].copy(),
