@@ -47,3 +47,10 @@ variants:
     set: {observer.neural_beta_m: 7.0}
     arms: [lfl]
     why: the same with beta_m = 7, a peak 10 updates (one observed window) ahead
+  observer_norm_reward:
+    set: {observer_policy.norm_reward: true}
+    arms: [lfl, clone_reward]
+    why: the observer's PPO scales its reward by the running std of the discounted return
+      (VecNormalize's reward scaling, on in OpenAI baselines' MuJoCo PPO2 script). Unscaled, the
+      observer's value loss on the lfl reward is 1,450-4,400 (the learner's 7-14) and the gradient
+      norm is clipped over actor and critic together
