@@ -71,7 +71,7 @@ class PPOConfig:
     hidden: int = 64  # two tanh layers, actor and critic
     norm_obs: bool = True  # running observation normalisation
     # Rewards divided by the running std of the discounted return, clipped at +-10 (SB3's VecNormalize,
-    # on in OpenAI baselines' and CleanRL's MuJoCo PPO). Off by default: the spec names observation normalisation only.
+    # on in OpenAI baselines' and CleanRL's MuJoCo PPO). Off by default: the paper names observation normalisation only.
     norm_reward: bool = False
     clip_obs: float = 10.0  # normalised observations are clipped to +-clip_obs
     record_env: int = 0  # the env whose steps are recorded for the observer (-1: none)
