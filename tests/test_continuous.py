@@ -78,6 +78,15 @@ def test_reward_scaling_changes_what_ppo_learns_from_and_not_what_it_records():
     assert scaled[1].losses["value_loss"] < plain[1].losses["value_loss"] / 20, (plain[1].losses, scaled[1].losses)
 
 
+def test_init_log_std_sets_the_first_policys_std_and_a_cloned_actor_keeps_its_own():
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=1, seed=3, init_log_std=-1.0, **SMALL)
+    first = next(train(cfg)).policy
+    assert torch.equal(first.actor["log_std"], torch.full((1,), -1.0))
+    clone = {k: v.clone() for k, v in first.actor.items()}
+    clone["log_std"].fill_(0.3)
+    assert torch.equal(next(train(cfg, init_actor=clone)).policy.actor["log_std"], clone["log_std"])
+
+
 def test_a_learner_stopped_early_is_the_prefix_of_its_planned_run():
     """anneal_updates: the decay spans the planned run, so stopping after 2 of 4 planned updates gives
     exactly the first 2 updates of the 4-update run (and not a run that decays to 0 in 2)."""

@@ -67,6 +67,7 @@ class PPOConfig:
     # state's reward).
     soft_alpha: float = 0.0
     learn_std: bool = True  # False freezes ln std at its initial (e.g. the cloned) value
+    init_log_std: float = 0.0  # the actor's ln std before the first update (not with an init_actor)
     max_grad_norm: float = 0.5  # gradient-norm clip
     hidden: int = 64  # two tanh layers, actor and critic
     norm_obs: bool = True  # running observation normalisation
@@ -184,6 +185,8 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
     agent = Agent(obs_dim, act_dim, cfg.hidden)
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
+    else:
+        agent.actor.log_std.data.fill_(cfg.init_log_std)
     agent.actor.log_std.requires_grad_(cfg.learn_std)
     # The rollout's actor: the agent's own on CPU, else a CPU copy refreshed after each update.
     actor = agent.actor
