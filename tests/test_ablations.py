@@ -94,7 +94,8 @@ def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
     assert isinstance(reward_net(residual.architecture).base.mean.W[0], torch.Tensor)
 
 
-def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str = "") -> dict:
+def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str = "", machine: str | None = None
+           ) -> dict:  # fmt: skip
     norm = {"lfl": {"sampled": lfl + 0.5, "mean_action": lfl}, "bc": {"sampled": bc, "mean_action": bc}}
     if clone is not None:
         norm["clone_reward"] = {"sampled": clone + 0.5, "mean_action": clone}
@@ -102,6 +103,7 @@ def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str =
         "config": {},
         "commit": "abc",
         "variant": variant,
+        **({"machine": machine} if machine else {}),
         "result": {
             "seed": seed,
             "normalized": norm,
@@ -142,18 +144,52 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     assert "Not run yet: `all_envs` (`learner.publish_envs=all`)" in md
 
 
+def test_a_variant_from_another_cpu_is_compared_with_the_control_run_on_that_cpu(tmp_path):
+    spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
+    spec["_path"] = "ablations/halfcheetah.yaml"
+    control = next(n for n, v in spec["variants"].items() if v.get("control"))
+    intel, amd = "vm (2 cores, Intel(R) Xeon(R) Processor, Python 3.12.1)", "vm (2 cores, AMD EPYC, Python 3.12.1)"
+    saved = {"table3_seeds": [record(s, 0.6, 0.7, 0.8, machine=intel) for s in range(3)],
+             f"table3_ablations/{control}": [record(s, 0.2, 0.3, 0.4, machine=amd) for s in range(3)],
+             "table3_ablations/soft_observer": [record(s, 0.5, 0.1, 0.4, machine=amd) for s in range(3)],
+             "table3_ablations/state_head": [record(s, 0.9, None, 0.4, machine=amd) for s in range(2)]}  # fmt: skip
+    for d, recs in saved.items():
+        out = tmp_path / d / "HalfCheetah-v5" if d == "table3_seeds" else tmp_path / "table3_ablations" / \
+            "HalfCheetah-v5" / d.split("/")[1]  # fmt: skip
+        out.mkdir(parents=True)
+        for r in recs:
+            (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
+    ablations.write_ablations(spec, tmp_path)
+    rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
+    # Against the control's lfl (0.2) on the same CPU, not Table 3's (0.6) from another.
+    assert rows["soft_observer"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
+    assert rows["soft_observer"]["cpus"] == ["AMD EPYC"]
+    # The control's clone is the reference's clone where the clone is the same: (b) from the control.
+    assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
+    assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.3, 0.3]
+    assert rows[control]["delta_vs_baseline_mean_action"]["per_seed"] == [0.0, 0.0, 0.0]
+    md = (tmp_path / "table3_ablations.md").read_text()
+    assert "| AMD EPYC |" in md and "| Intel(R) Xeon(R) Processor |" in md
+
+
 def test_every_ablation_file_names_real_parameters_and_arms():
     for path in sorted((CONFIG / "ablations").glob("*.yaml")):
         spec = ablations.load_ablations(path)
         for name in spec["variants"]:
             (cfg,) = ablations.variant_configs(spec, name, 1)  # refuses a parameter no node has
             base = experiment_from_params(ROOT / spec["params_file"], 0, arms=cfg.arms)
-            assert cfg.arms[0] == "lfl" and cfg != base, (path.name, name)  # lfl runs; the set changes something
+            control = spec["variants"][name].get("control", False)
+            assert cfg.arms[0] == "lfl" and (cfg != base) != control, (path.name, name)  # a set changes something
 
 
 def test_a_bad_ablation_file_is_refused_with_its_name(tmp_path):
     p = tmp_path / "a.yaml"
-    for text in ("variants: [1]\n", "params_file: x\nvariants:\n  v: {arms: [bogus]}\n", "params_file: [\n"):
+    for text in (
+        "variants: [1]\n",
+        "params_file: x\nvariants:\n  v: {arms: [bogus]}\n",
+        "params_file: [\n",
+        "params_file: x\nvariants:\n  v: {set: {}}\n",
+    ):
         p.write_text(text)
         with pytest.raises(SystemExit, match=str(p)):
             ablations.load_ablations(p)

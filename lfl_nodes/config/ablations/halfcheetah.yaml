@@ -54,3 +54,10 @@ variants:
       (VecNormalize's reward scaling, on in OpenAI baselines' MuJoCo PPO2 script). Unscaled, the
       observer's value loss on the lfl reward is 1,450-4,400 (the learner's 7-14) and the gradient
       norm is clipped over actor and critic together
+  baseline_rerun:
+    set: {}
+    control: true
+    arms: [lfl, clone_reward]
+    why: the baseline's settings run again beside a variant measured on another machine. A seed's
+      learner is the same run only on the same CPU (float rounding differs between CPU models), so
+      a variant from another machine is compared with this row, not with the baseline's seeds

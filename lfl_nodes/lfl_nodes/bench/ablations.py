@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import re
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,8 @@ from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, prob_improvement, summar
 
 
 def load_ablations(path: str | Path) -> dict:
-    """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why"}}}."""
+    """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why"}}}.
+    A variant with an empty set is a control (``control: true``): the baseline rerun beside it."""
     path = Path(path)
     try:
         spec = yaml.safe_load(path.read_text())
@@ -48,6 +50,8 @@ def load_ablations(path: str | Path) -> dict:
     for name, v in spec["variants"].items():
         if not isinstance(v, dict) or not isinstance(v.get("set", {}), dict):
             raise SystemExit(f"error: {path}: variant {name!r} needs a set mapping")
+        if not v.get("set") and v.get("control") is not True:
+            raise SystemExit(f"error: {path}: variant {name!r} changes nothing (a control says control: true)")
         bad = set(v.get("arms", ["lfl"])) - set(PPO_ARMS)
         if bad or not str(name).isidentifier():
             raise SystemExit(f"error: {path}: variant {name!r}: unknown arms {sorted(bad)} or not a plain name")
@@ -97,13 +101,32 @@ def _norm(records: list[dict], arm: str, mode: str) -> list[float]:
     return [r["result"]["normalized"][arm][mode] for r in records]
 
 
-def variant_row(name: str, v: dict, records: list[dict], base: dict[int, dict]) -> dict:
-    """One row: the variant's lfl (and clone_reward: its own, else the baseline's where the clone is
-    the same) against the baseline's lfl on the same seeds."""
+def same_cpu_references(records: list[dict], base: dict[int, dict], controls: list[dict[int, dict]]) -> list:
+    """Per record, the baseline's run of its seed on the same machine: Table 3's seed where that ran
+    there, else a control variant's (None where neither did). A seed's learner is the same run only
+    on the same CPU model: float rounding differs between them, and the runs diverge."""
+    out = []
+    for r in records:
+        seed, machine = r["result"]["seed"], r.get("machine")
+        runs = [base.get(seed), *(c.get(seed) for c in controls)]
+        out.append(next((b for b in runs if b is not None and b.get("machine") == machine), None))
+    return out
+
+
+def cpu(record: dict) -> str:
+    """The CPU model of a record's machine string ("vm (2 cores, <model>, Python ...)")."""
+    m = re.search(r"cores, (.*?), Python", record.get("machine", ""))
+    return m.group(1) if m else record.get("machine", "unknown")
+
+
+def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
+    """One row: the variant's lfl (and clone_reward: its own, else the reference's where the clone is
+    the same) against the lfl of the same seeds' references (same_cpu_references)."""
     seeds = [r["result"]["seed"] for r in records]
-    base_recs = [base[s] for s in seeds if s in base]
+    base_recs = [b for b in refs if b is not None]
     row = {"variant": name, "set": v.get("set", {}), "why": v.get("why", ""), "seeds": seeds,
-           "commits": sorted({r.get("commit", "unknown") for r in records})}  # fmt: skip
+           "commits": sorted({r.get("commit", "unknown") for r in records}),
+           "cpus": sorted({cpu(r) for r in records})}  # fmt: skip
     for mode in MODES:
         lfl = _norm(records, "lfl", mode)
         row[f"lfl_{mode}"] = summary(lfl)
@@ -148,17 +171,19 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
     rows = []
     if base_recs:
         rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
-                                base_recs, base_all))  # fmt: skip
+                                base_recs, base_recs))  # fmt: skip
+    saved = {name: load_seeds(out_dir / "table3_ablations" / env / name) for name in spec["variants"]}
+    controls = [{r["result"]["seed"]: r for r in saved[n]} for n, v in spec["variants"].items() if v.get("control")]
     not_run = []
     for name, v in spec["variants"].items():
-        recs = load_seeds(out_dir / "table3_ablations" / env / name)
+        recs = saved[name]
         if recs:
-            rows.append(variant_row(name, v, recs, base_all))
+            rows.append(variant_row(name, v, recs, same_cpu_references(recs, base_all, controls)))
         else:
             not_run.append({"variant": name, "set": v.get("set", {}), "why": v.get("why", "")})
     header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
               "clone_reward mean action", "P(lfl > clone) mean action", "lfl - baseline lfl (mean action)",
-              "bc mean action", "corr (learner)", "corr per step", "lfl ln std"]  # fmt: skip
+              "bc mean action", "corr (learner)", "corr per step", "lfl ln std", "CPU"]  # fmt: skip
     table = []
     for r in rows:
         d = r.get("delta_vs_baseline_mean_action")
@@ -167,9 +192,9 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
             fmt(r["lfl_sampled"]), fmt(r["lfl_mean_action"]), fmt(r.get("clone_reward_sampled")),
             fmt(r.get("clone_reward_mean_action")) + ("" if r["clone_reward_source"] == "own" else " (b)"),
             f"{r['p_lfl_gt_clone_mean_action']:.2f}" if "p_lfl_gt_clone_mean_action" in r else "-",
-            "-" if d is None or r["variant"] == "baseline" else f"{d['mean']:+.2f}",
+            "-" if d is None or r["variant"] == "baseline" or r["set"] == {} else f"{d['mean']:+.2f}",
             fmt(r["bc_mean_action"]), f"{r['reward_corr_learner']:.2f}", f"{r['reward_corr_all_per_step']:.2f}",
-            f"{r['lfl_final_ln_std']:.2f}",
+            f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
     if not_run:
@@ -183,8 +208,10 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
           "policy, 1 = its last, each mode against the learner in the same mode), IQM over the seeds "
           "[95 % bootstrap CI]. (b): the baseline's clone_reward, where the variant's clone is the "
           "baseline's to the last digit. lfl - baseline lfl: mean over seeds of the paired difference "
-          "(same seeds, same learner). corr: Pearson correlation of lfl's segment returns with the true "
-          "ones on the learner's policies, and over every source per step.\n\n"
+          "(same seeds, same learner: the baseline's run on the same CPU, Table 3's or a control's; a "
+          "seed's learner is the same run only on the same CPU model). corr: Pearson correlation of "
+          "lfl's segment returns with the true ones on the learner's policies, and over every source "
+          "per step.\n\n"
           + markdown_table(header, table) + "\n\n" + why + "\n")  # fmt: skip
     data = {"env": env, "ablation_file": spec["_path"], "rows": rows, "not_run": not_run}
     return write_results("table3_ablations", data, md, out_dir)
