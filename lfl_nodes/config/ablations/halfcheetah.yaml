@@ -61,3 +61,8 @@ variants:
     why: the baseline's settings run again beside a variant measured on another machine. A seed's
       learner is the same run only on the same CPU (float rounding differs between CPU models), so
       a variant from another machine is compared with this row, not with the baseline's seeds
+  frozen_std:
+    set: {observer_policy.learn_std: false}
+    arms: [lfl, clone_reward]
+    why: the observer's PPO keeps the clone's std (ln std frozen), so that narrowing the action noise
+      cannot pay and any sampled gain has to come from the mean action
