@@ -1,22 +1,27 @@
-# Paper sec. 6.2, Table 3, Ant: PPO 32 envs x 2048 steps, observed updates 10..30 every 5, observer PPO
-# for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
+# Paper sec. 6.2, Table 3, Ant: PPO 32 envs x 2048 steps, observed updates 10..30 every 5 (this file:
+# 15..35, below), observer PPO for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
 # Not the paper's: neural_clone_window 0 pools the 5 observed trajectories for the clone / reward
 # initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_HalfCheetah-v5.md);
 # Ant terminates like Hopper, so termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). One bench run
-# (docs/results/mujoco_Ant-v5.md, these settings, with the reward state term 128 as on Hopper):
-# normalised -3.78 sampled; the learner (2M env steps) is far below the zero action (994.8). Over
-# the authors' whole 76 updates it never clears the zero action in either mode
-# (docs/results/learner_curve_Ant-v5.md): no window of this learner is fit for LfL yet.
+# with the paper's learner and window (docs/results/mujoco_Ant-v5.md, at 6c21234): normalised -3.78
+# sampled; over the authors' whole 76 updates that learner never clears the zero action (994.8) in
+# either mode (docs/results/learner_curve_Ant-v5.md).
+# Not the paper's: the learner starts with ln std -1 (init_log_std; the paper's 0). At std 1 a
+# sampled step's control cost (about 2.1) exceeds Ant's survival reward (1); at std 0.37 the same
+# PPO walks (docs/results/learner_curve_Ant-v5_init_log_std.md). The window 15..35 is the earliest
+# of the paper's spacing whose last policy clears the zero action in both modes while rising
+# (sampled 734 -> 1079, mean action 1029 -> 1682; 10..30 ends at 966 sampled).
 learner:
   ros__parameters:
     env_id: Ant-v5
     num_envs: 32
     num_steps: 2048
-    num_updates: 31      # policies 0..30
+    num_updates: 36      # policies 0..35
     anneal_updates: 76   # lr / clip decay over the authors' 5M-step run, stopped early
-    publish_from: 10     # the observer sees policies 10, 15, .., 30 (env 0 of 32: 2048 pairs each)
+    publish_from: 15     # the observer sees policies 15, 20, .., 35 (env 0 of 32: 2048 pairs each)
     publish_every: 5
+    init_log_std: -1.0   # the actor's ln std before the first update (the paper's: 0)
     eval_episodes: 10
     seed: 0
 observer:
