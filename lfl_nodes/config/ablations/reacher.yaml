@@ -1,0 +1,17 @@
+# Table 3 ablations on Reacher: scripts/bench_ablations lfl_nodes/config/ablations/reacher.yaml
+# Each variant is mujoco_reacher.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
+# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+params_file: lfl_nodes/config/mujoco_reacher.yaml
+seeds: 3
+variants:
+  observer_norm_reward:
+    set: {observer_policy.norm_reward: true}
+    arms: [lfl, clone_reward]
+    why: the observer's PPO scales its reward by the running std of the discounted return
+      (VecNormalize's reward scaling), the lever that lifted lfl above clone_reward on HalfCheetah
+  baseline_rerun:
+    set: {}
+    control: true
+    arms: [lfl, clone_reward]
+    why: the baseline's settings run again beside a variant measured on another machine (a seed's
+      learner is the same run only on the same CPU model)
