@@ -127,10 +127,13 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
         out.mkdir(parents=True)
         for r in recs:
             (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
-    ablations.write_ablations(spec, tmp_path)
-    rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
+    ablations.write_ablations([spec], tmp_path)
+    rows = {
+        r["variant"]: r
+        for r in json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]["HalfCheetah-v5"]["rows"]
+    }
     assert list(rows) == ["baseline", "state_head", "residual", "soft_observer"]
-    not_run = json.loads((tmp_path / "table3_ablations.json").read_text())["not_run"]
+    not_run = json.loads((tmp_path / "table3_ablations.json").read_text())["envs"][env]["not_run"]
     assert [r["variant"] for r in not_run] == [v for v in spec["variants"] if v not in rows]  # the file's order
     assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
     assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.7, 0.7, 0.7]
@@ -159,8 +162,11 @@ def test_a_variant_from_another_cpu_is_compared_with_the_control_run_on_that_cpu
         out.mkdir(parents=True)
         for r in recs:
             (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
-    ablations.write_ablations(spec, tmp_path)
-    rows = {r["variant"]: r for r in json.loads((tmp_path / "table3_ablations.json").read_text())["rows"]}
+    ablations.write_ablations([spec], tmp_path)
+    rows = {
+        r["variant"]: r
+        for r in json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]["HalfCheetah-v5"]["rows"]
+    }
     # Against the control's lfl (0.2) on the same CPU, not Table 3's (0.6) from another.
     assert rows["soft_observer"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
     assert rows["soft_observer"]["cpus"] == ["AMD EPYC"]
@@ -170,6 +176,26 @@ def test_a_variant_from_another_cpu_is_compared_with_the_control_run_on_that_cpu
     assert rows[control]["delta_vs_baseline_mean_action"]["per_seed"] == [0.0, 0.0, 0.0]
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "| AMD EPYC |" in md and "| Intel(R) Xeon(R) Processor |" in md
+
+
+def test_one_table_has_a_section_per_ablation_file_and_refuses_two_files_for_one_env(tmp_path):
+    specs = []
+    for name in ("halfcheetah", "reacher"):
+        spec = ablations.load_ablations(CONFIG / "ablations" / f"{name}.yaml")
+        specs.append(spec | {"_path": f"ablations/{name}.yaml"})
+    saved = {"HalfCheetah-v5": record(0, 0.6, 0.7, 0.8), "Reacher-v5": record(0, 0.2, 0.3, 0.4)}
+    for env, r in saved.items():
+        (tmp_path / "table3_seeds" / env).mkdir(parents=True)
+        (tmp_path / "table3_seeds" / env / "seed_0.json").write_text(json.dumps(r))
+    ablations.write_ablations(specs, tmp_path)
+    envs = json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]
+    assert list(envs) == ["HalfCheetah-v5", "Reacher-v5"]
+    assert envs["Reacher-v5"]["rows"][0]["lfl_mean_action"]["per_seed"] == [0.2]
+    assert envs["Reacher-v5"]["ablation_file"] == "ablations/reacher.yaml"
+    md = (tmp_path / "table3_ablations.md").read_text()
+    assert md.index("## HalfCheetah-v5") < md.index("`scripts/bench_ablations ablations/reacher.yaml`")
+    with pytest.raises(SystemExit, match="two ablation files for one env"):
+        ablations.write_ablations([specs[1], specs[1]], tmp_path)
 
 
 def test_every_ablation_file_names_real_parameters_and_arms():

@@ -1,4 +1,4 @@
-"""Table 3 ablations (issue 16 item 6) -> docs/results/table3_ablations.{md,json}.
+"""Table 3 ablations (issue 16 item 6) -> docs/results/table3_ablations.{md,json}, one section per env.
 
 An ablation file (lfl_nodes/config/ablations/<env>.yaml) names a params file, a number of seeds
 and variants; each variant is that params file with a few parameters changed (``set``, as
@@ -161,8 +161,9 @@ def fmt(s: dict | None) -> str:
     return "-" if not s else fmt_iqm(s)
 
 
-def write_ablations(spec: dict, out_dir: Path) -> Path:
-    """table3_ablations.{md,json}: the baseline row (Table 3's seeds) and one row per saved variant."""
+def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
+    """One ablation file's env: (env, its JSON, its markdown section): the baseline row (Table 3's
+    seeds) and one row per saved variant."""
     cfg0 = variant_configs(spec, next(iter(spec["variants"])), 1)[0]
     env = cfg0.learner.env_id
     base_all = {r["result"]["seed"]: r for r in load_seeds(out_dir / "table3_seeds" / env)}
@@ -203,8 +204,22 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
             + ", ".join(f"`{r['variant']}` ({', '.join(f'`{k}={v}`' for k, v in r['set'].items())})" for r in not_run)
             + "."
         )
-    md = (f"# Table 3 ablations on {env} (issue 16 item 6)\n\n"
-          f"`scripts/bench_ablations {spec['_path']}`. Normalised scores (0 = the learner's first observed "
+    md = f"## {env}\n\n`scripts/bench_ablations {spec['_path']}`\n\n" + markdown_table(header, table) + "\n\n" + why
+    return env, {"ablation_file": spec["_path"], "rows": rows, "not_run": not_run}, md
+
+
+def ablation_files() -> list[Path]:
+    return sorted((repo_root() / "lfl_nodes" / "config" / "ablations").glob("*.yaml"))
+
+
+def write_ablations(specs: list[dict], out_dir: Path) -> Path:
+    """table3_ablations.{md,json}: one section per ablation file (one env each)."""
+    sections = [env_section(spec, out_dir) for spec in specs]
+    envs = [env for env, _, _ in sections]
+    if len(set(envs)) != len(envs):
+        raise SystemExit(f"error: two ablation files for one env: {sorted(envs)}")
+    md = ("# Table 3 ablations (issue 16 item 6)\n\n"
+          "Normalised scores (0 = the learner's first observed "
           "policy, 1 = its last, each mode against the learner in the same mode), IQM over the seeds "
           "[95 % bootstrap CI]. (b): the baseline's clone_reward, where the variant's clone is the "
           "baseline's to the last digit. lfl - baseline lfl: mean over seeds of the paired difference "
@@ -212,8 +227,8 @@ def write_ablations(spec: dict, out_dir: Path) -> Path:
           "seed's learner is the same run only on the same CPU model). corr: Pearson correlation of "
           "lfl's segment returns with the true ones on the learner's policies, and over every source "
           "per step.\n\n"
-          + markdown_table(header, table) + "\n\n" + why + "\n")  # fmt: skip
-    data = {"env": env, "ablation_file": spec["_path"], "rows": rows, "not_run": not_run}
+          + "\n\n".join(m for _, _, m in sections) + "\n")  # fmt: skip
+    data = {"envs": {env: d for env, d, _ in sections}}
     return write_results("table3_ablations", data, md, out_dir)
 
 
@@ -235,7 +250,13 @@ def main(argv=None) -> int:
         if unknown:
             raise SystemExit(f"error: unknown variants {sorted(unknown)}")
         run_ablations(spec, out_dir, args.seeds or int(spec["seeds"]), only)
-    print(write_ablations(spec, out_dir).read_text())
+    # The table covers every ablation file of the repo, this one included.
+    specs = [spec]
+    for path in ablation_files():
+        if path.resolve() != Path(args.ablations).resolve():
+            specs.append(load_ablations(path) | {"_path": str(path.relative_to(repo_root()))})
+    specs.sort(key=lambda s: Path(s["_path"]).name)
+    print(write_ablations(specs, out_dir).read_text())
     return 0
 
 
