@@ -157,6 +157,10 @@ def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
     return row
 
 
+def sets(overrides: dict) -> str:
+    return ", ".join(f"`{k}={v}`" for k, v in overrides.items())
+
+
 def fmt(s: dict | None) -> str:
     return "-" if not s else fmt_iqm(s)
 
@@ -189,7 +193,7 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     for r in rows:
         d = r.get("delta_vs_baseline_mean_action")
         table.append([
-            r["variant"], ", ".join(f"`{k}={v}`" for k, v in r["set"].items()) or "-", len(r["seeds"]),
+            r["variant"], sets(r["set"]) or "-", len(r["seeds"]),
             fmt(r["lfl_sampled"]), fmt(r["lfl_mean_action"]), fmt(r.get("clone_reward_sampled")),
             fmt(r.get("clone_reward_mean_action")) + ("" if r["clone_reward_source"] == "own" else " (b)"),
             f"{r['p_lfl_gt_clone_mean_action']:.2f}" if "p_lfl_gt_clone_mean_action" in r else "-",
@@ -200,9 +204,7 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
     if not_run:
         why += (
-            "\n\nNot run yet: "
-            + ", ".join(f"`{r['variant']}` ({', '.join(f'`{k}={v}`' for k, v in r['set'].items())})" for r in not_run)
-            + "."
+            "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."
         )
     md = f"## {env}\n\n`scripts/bench_ablations {spec['_path']}`\n\n" + markdown_table(header, table) + "\n\n" + why
     return env, {"ablation_file": spec["_path"], "rows": rows, "not_run": not_run}, md
