@@ -85,6 +85,9 @@ def test_init_log_std_sets_the_first_policys_std_and_a_cloned_actor_keeps_its_ow
     clone = {k: v.clone() for k, v in first.actor.items()}
     clone["log_std"].fill_(0.3)
     assert torch.equal(next(train(cfg, init_actor=clone)).policy.actor["log_std"], clone["log_std"])
+    for bad in (float("nan"), -10.0, 3.0):
+        with pytest.raises(ValueError, match="init_log_std must be in"):
+            PPOConfig(env_id="Pendulum-v1", init_log_std=bad)
 
 
 def test_a_learner_stopped_early_is_the_prefix_of_its_planned_run():

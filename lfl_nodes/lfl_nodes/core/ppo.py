@@ -96,9 +96,8 @@ class PPOConfig:
         a, n = self.anneal_updates, self.num_updates
         if a < 0 or 0 < a < n:
             raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
-        for name in ("num_envs", "num_steps", "num_updates", "update_epochs", "num_minibatches", "hidden"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check_range(self, "num_envs num_steps num_updates update_epochs num_minibatches hidden", 1)
+        check_range(self, "init_log_std", -5, 2)  # std 0.007 .. 7.4: NaN or a typo such as -10 refused
         check_range(self, "learning_rate clip_coef max_grad_norm clip_obs", above=0)
         check_range(self, "gamma gae_lambda", 0, 1)
         check_range(self, "vf_coef ent_coef torch_threads seed", 0)
