@@ -114,6 +114,22 @@ def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str =
     }
 
 
+def table_rows(results: Path, spec: dict, saved: dict[str, list[dict]], env: str = "HalfCheetah-v5") -> dict:
+    """Saves records as the benches do ({"table3_seeds" or "table3_ablations/<variant>": records}),
+    writes the table and returns its rows by variant."""
+    for d, recs in saved.items():
+        out = (
+            results / "table3_seeds" / env
+            if d == "table3_seeds"
+            else results / "table3_ablations" / env / d.removeprefix("table3_ablations/")
+        )
+        out.mkdir(parents=True)
+        for r in recs:
+            (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
+    ablations.write_ablations([spec], results)
+    return {r["variant"]: r for r in json.loads((results / "table3_ablations.json").read_text())["envs"][env]["rows"]}
+
+
 def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clone_is_the_same(tmp_path):
     spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
     spec["_path"] = "ablations/halfcheetah.yaml"
@@ -122,16 +138,7 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
              "table3_ablations/state_head": [record(s, 0.9 + s / 10, None, 0.8) for s in range(3)],  # same clone
              "table3_ablations/residual": [record(s, 0.9, None, 0.5) for s in range(3)],  # another clone
              "table3_ablations/soft_observer": [record(s, 0.9, 0.85, 0.8) for s in range(3)]}  # fmt: skip
-    for d, recs in saved.items():
-        out = tmp_path / d / env if d == "table3_seeds" else tmp_path / "table3_ablations" / env / d.split("/")[1]
-        out.mkdir(parents=True)
-        for r in recs:
-            (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
-    ablations.write_ablations([spec], tmp_path)
-    rows = {
-        r["variant"]: r
-        for r in json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]["HalfCheetah-v5"]["rows"]
-    }
+    rows = table_rows(tmp_path, spec, saved)
     assert list(rows) == ["baseline", "state_head", "residual", "soft_observer"]
     not_run = json.loads((tmp_path / "table3_ablations.json").read_text())["envs"][env]["not_run"]
     assert [r["variant"] for r in not_run] == [v for v in spec["variants"] if v not in rows]  # the file's order
@@ -156,17 +163,7 @@ def test_a_variant_from_another_cpu_is_compared_with_the_control_run_on_that_cpu
              f"table3_ablations/{control}": [record(s, 0.2, 0.3, 0.4, machine=amd) for s in range(3)],
              "table3_ablations/soft_observer": [record(s, 0.5, 0.1, 0.4, machine=amd) for s in range(3)],
              "table3_ablations/state_head": [record(s, 0.9, None, 0.4, machine=amd) for s in range(2)]}  # fmt: skip
-    for d, recs in saved.items():
-        out = tmp_path / d / "HalfCheetah-v5" if d == "table3_seeds" else tmp_path / "table3_ablations" / \
-            "HalfCheetah-v5" / d.split("/")[1]  # fmt: skip
-        out.mkdir(parents=True)
-        for r in recs:
-            (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
-    ablations.write_ablations([spec], tmp_path)
-    rows = {
-        r["variant"]: r
-        for r in json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]["HalfCheetah-v5"]["rows"]
-    }
+    rows = table_rows(tmp_path, spec, saved)
     # Against the control's lfl (0.2) on the same CPU, not Table 3's (0.6) from another.
     assert rows["soft_observer"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
     assert rows["soft_observer"]["cpus"] == ["AMD EPYC"]
