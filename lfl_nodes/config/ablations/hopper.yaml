@@ -1,0 +1,18 @@
+# Table 3 ablations on Hopper: scripts/bench_ablations lfl_nodes/config/ablations/hopper.yaml
+# Each variant is mujoco_hopper.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
+# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+params_file: lfl_nodes/config/mujoco_hopper.yaml
+seeds: 3
+variants:
+  observer_norm_reward:
+    set: {observer_policy.norm_reward: true}
+    arms: [lfl, clone_reward]
+    why: the observer's PPO scales its reward by the running std of the discounted return
+      (VecNormalize's reward scaling). Hopper is where lfl already beats clone_reward in Table 3, so
+      this checks that scaling does not lose that
+  baseline_rerun:
+    set: {}
+    control: true
+    arms: [lfl, clone_reward]
+    why: the baseline's settings run again beside a variant measured on another machine (a seed's
+      learner is the same run only on the same CPU model)
