@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from lfl_nodes.bench.experiment import ARMS, MODES, PPO_ARMS, ExperimentConfig, run_experiment
+from lfl_nodes.core import ppo
 from lfl_nodes.core.algorithm1 import (
     Algorithm1Config,
     DriftGaussian,
@@ -65,6 +66,8 @@ def test_reward_scaling_divides_by_the_std_of_discounted_returns_that_reset_at_e
     big = ReturnScaler(1, gamma=0.0)
     big(np.tile([[1.0], [2.0]], (5000, 1)), np.zeros((10000, 1), bool))  # std 0.5
     assert big(np.array([[1000.0]]), np.zeros((1, 1), bool))[0, 0] == 10.0  # 1000 / ~10 std, clipped
+    # A new reward model (source) starts afresh: as a new scaler would, not from the old statistics.
+    np.testing.assert_array_equal(scaler(r2, d2, source=2), ReturnScaler(2, gamma=0.9)(r2, d2))
 
 
 def test_reward_scaling_changes_what_ppo_learns_from_and_not_what_it_records():
@@ -76,6 +79,32 @@ def test_reward_scaling_changes_what_ppo_learns_from_and_not_what_it_records():
     assert not all(torch.equal(plain[0].after.actor[k], scaled[0].after.actor[k]) for k in plain[0].after.actor)
     # Pendulum's returns are in the hundreds; scaled, its value targets are a few units.
     assert scaled[1].losses["value_loss"] < plain[1].losses["value_loss"] / 20, (plain[1].losses, scaled[1].losses)
+    assert "reward_std" not in plain[1].losses and scaled[1].losses["reward_std"] > 1.0  # returns in the hundreds
+
+
+def test_ppo_scales_with_every_episode_end_and_restarts_for_a_new_reward_model(monkeypatch):
+    calls = []
+
+    class Recording(ReturnScaler):
+        def __call__(self, rewards, dones, source=None):
+            calls.append((dones.copy(), source))
+            return super().__call__(rewards, dones, source)
+
+    class Versioned:  # a reward model that the observer replaces after the first rollout
+        version = 1
+
+        def __call__(self, obs, act, next_obs):
+            return -np.square(act).sum(1)
+
+    reward = Versioned()
+    monkeypatch.setattr(ppo, "ReturnScaler", Recording)
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=2, seed=3, norm_reward=True, **SMALL)
+    for _ in train(cfg, reward_fn=reward):
+        reward.version = 2
+    assert [source for _, source in calls] == [1, 2]
+    dones = calls[0][0]
+    assert dones.shape == (SMALL["num_steps"], SMALL["num_envs"])
+    assert dones[199].all() and dones[399].all() and dones.sum() == 2 * SMALL["num_envs"]  # Pendulum truncates at 200
 
 
 def test_init_log_std_sets_the_first_policys_std_and_a_cloned_actor_keeps_its_own():

@@ -43,8 +43,9 @@ class RunningMeanStd:
 
 
 class ReturnScaler:
-    """Reward scaling as SB3's VecNormalize and gymnasium's NormalizeReward do it: rewards divided
-    by the running std of each env's discounted return (reset at every episode end), then clipped.
+    """Reward scaling as SB3's VecNormalize and OpenAI baselines' VecNormalize do it: rewards
+    divided by the running std of each env's discounted return (reset at every episode end,
+    truncation included, as they do), then clipped.
     Written here because those wrappers scale inside ``step``: PPO here learns from rewards that a
     ``reward_fn`` computes once per rollout, after the steps, so the scaling has to follow it.
     A rollout is scaled by statistics that include its own returns (a per-step wrapper folds them
@@ -54,14 +55,22 @@ class ReturnScaler:
         self.gamma, self.clip = gamma, clip
         self.ret = np.zeros(num_envs, np.float64)
         self.stats = RunningMeanStd(1)
+        self.source = None
 
-    def __call__(self, rewards: np.ndarray, dones: np.ndarray) -> np.ndarray:
-        """(T, N) rewards and episode ends (terminated or truncated) -> (T, N) scaled rewards."""
+    @property
+    def std(self) -> float:
+        return float(np.sqrt(self.stats.var[0] + 1e-8))
+
+    def __call__(self, rewards: np.ndarray, dones: np.ndarray, source=None) -> np.ndarray:
+        """(T, N) rewards and episode ends (terminated or truncated) -> (T, N) scaled rewards.
+        ``source``: the reward model's version; a new one starts the statistics afresh (its
+        rewards are on a scale of their own, which old statistics would take many updates to reach)."""
+        if source != self.source:
+            self.ret[:], self.stats, self.source = 0.0, RunningMeanStd(1), source
         returns = np.empty(rewards.shape, np.float64)
         for t in range(rewards.shape[0]):
             self.ret = self.ret * self.gamma + rewards[t]
             returns[t] = self.ret
             self.ret[dones[t]] = 0.0
         self.stats.update(returns.reshape(-1, 1))
-        scaled = rewards / np.sqrt(self.stats.var[0] + 1e-8)
-        return np.clip(scaled, -self.clip, self.clip).astype(np.float32)
+        return np.clip(rewards / self.std, -self.clip, self.clip).astype(np.float32)

@@ -32,10 +32,12 @@ REFUSE_REASONS = ("foreign_run", "not_newer", "checksum", "malformed", "wrong_en
 
 
 class SwappableReward:
-    """A reward function whose model can be replaced from another thread."""
+    """A reward function whose model can be replaced from another thread (``swap``), or by
+    ``poll``, called before each use. ``version`` names the model in use: PPO's reward scaling
+    starts afresh when it changes."""
 
-    def __init__(self, fn: RewardFunction, version: int = 1):
-        self._fn, self.version = fn, version
+    def __init__(self, fn: RewardFunction, version: int = 1, poll: Callable[[], None] | None = None):
+        self._fn, self.version, self.poll = fn, version, poll
         self._lock = threading.Lock()
 
     def swap(self, fn: RewardFunction, version: int) -> None:
@@ -43,6 +45,8 @@ class SwappableReward:
             self._fn, self.version = fn, version
 
     def __call__(self, obs, act, next_obs=None) -> np.ndarray:
+        if self.poll is not None:
+            self.poll()
         with self._lock:
             fn = self._fn
         return fn(obs, act, next_obs)
@@ -124,16 +128,16 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
         return m.reward(), m.version
 
     try:
-        reward = SwappableReward(*load(model))
 
-        def reward_fn(obs, act, next_obs):
-            try:  # a newer model, between two environment steps
+        def newest() -> None:  # a newer model, between two rollouts
+            try:
                 while True:
                     reward.swap(*load(models.get_nowait()))
                     out.put(Switched(reward.version))
             except queue.Empty:
                 pass
-            return reward(obs, act, next_obs)
+
+        reward = SwappableReward(*load(model), poll=newest)
 
         every, actor = node_cfg.eval_every, {k: torch.as_tensor(v) for k, v in actor.items()}
 
@@ -143,7 +147,7 @@ def observer_ppo_worker(cfg: PPOConfig, actor, stats, model, node_cfg, out, mode
 
         bc = score(actor)
         commit = git_commit() if node_cfg.policy_dir else ""  # once: git runs are not per evaluation
-        for u in observer_ppo(cfg, actor, stats, reward_fn):
+        for u in observer_ppo(cfg, actor, stats, reward):
             if stop.is_set():
                 break
             k = u.policy_index + 1

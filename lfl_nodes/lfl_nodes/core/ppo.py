@@ -89,10 +89,6 @@ class PPOConfig:
     device: str = "cpu"
 
     def __post_init__(self):
-        if self.soft_alpha < 0:
-            raise ValueError(f"soft_alpha must be >= 0, got {self.soft_alpha}")
-        if self.env_workers < 0:
-            raise ValueError(f"env_workers must be >= 0, got {self.env_workers}")
         a, n = self.anneal_updates, self.num_updates
         if a < 0 or 0 < a < n:
             raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
@@ -100,7 +96,7 @@ class PPOConfig:
         check_range(self, "init_log_std", -5, 2)  # std 0.007 .. 7.4: NaN or a typo such as -10 refused
         check_range(self, "learning_rate clip_coef max_grad_norm clip_obs", above=0)
         check_range(self, "gamma gae_lambda", 0, 1)
-        check_range(self, "vf_coef ent_coef torch_threads seed", 0)
+        check_range(self, "soft_alpha env_workers vf_coef ent_coef torch_threads seed", 0)
         check_range(self, "record_env", -1, self.num_envs - 1)  # -1: none
         resolve_device(self.device)  # validates the name
         recorded_envs(self)  # validates publish_envs
@@ -263,7 +259,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
             R -= cfg.soft_alpha * LOGP
         if scale_rewards is not None:
-            R = scale_rewards(R, TERM | TRUNC)
+            R = scale_rewards(R, TERM | TRUNC, source=getattr(reward_fn, "version", None))
         rollout_s = time.perf_counter() - t0
 
         trajs = [Trajectory(S[:, e].copy(), S2[:, e].copy(), A[:, e].copy(), TERM[:, e].copy(), TRUNC[:, e].copy(),
@@ -331,6 +327,8 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
                          "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
                          "clip_fraction": ((ratio - 1).abs() > clip).float().mean().item()}  # fmt: skip
         stats["entropy"] = float(gaussian_entropy(agent.actor.log_std.detach()))
+        if scale_rewards is not None:  # the learned values are in units of this std of the return
+            stats["reward_std"] = scale_rewards.std
         if device.type != "cpu":
             actor.load_state_dict({k: v.cpu() for k, v in agent.actor.state_dict().items()})
         t3 = time.perf_counter()
