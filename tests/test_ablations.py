@@ -94,8 +94,9 @@ def test_the_residual_reward_is_the_lfl_reward_minus_its_initialisation():
     assert isinstance(reward_net(residual.architecture).base.mean.W[0], torch.Tensor)
 
 
-def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str = "", machine: str | None = None
-           ) -> dict:  # fmt: skip
+def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str = "", machine: str | None = None,
+           learner: float = 1.0) -> dict:  # fmt: skip
+    """A saved seed as the bench writes it; ``learner``: the learner run's scores (same learner run: same value)."""
     norm = {"lfl": {"sampled": lfl + 0.5, "mean_action": lfl}, "bc": {"sampled": bc, "mean_action": bc}}
     if clone is not None:
         norm["clone_reward"] = {"sampled": clone + 0.5, "mean_action": clone}
@@ -107,7 +108,13 @@ def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str =
         "result": {
             "seed": seed,
             "normalized": norm,
-            "scores": {"bc": {"sampled": bc * 100, "mean_action": bc * 200}},
+            "scores": {
+                "bc": {"sampled": bc * 100, "mean_action": bc * 200},
+                **{
+                    p: {"sampled": learner, "mean_action": learner + i}
+                    for i, p in enumerate(("learner_first", "learner_last"))
+                },
+            },  # fmt: skip
             "reward_corr": {"lfl": {"learner": 0.5, "all_per_step": 0.9}},
             "curves": {"lfl": [{"ln_std": -0.9}]},
         },
@@ -154,25 +161,32 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     assert "Not run yet: `all_envs` (`learner.publish_envs=all`)" in md
 
 
-def test_a_variant_from_another_cpu_is_compared_with_the_control_run_on_that_cpu(tmp_path):
+def test_a_variant_is_compared_with_the_baseline_run_on_the_same_learner_run(tmp_path):
     spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
     spec["_path"] = "ablations/halfcheetah.yaml"
     control = next(n for n, v in spec["variants"].items() if v.get("control"))
     intel, amd = "vm (2 cores, Intel(R) Xeon(R) Processor, Python 3.12.1)", "vm (2 cores, AMD EPYC, Python 3.12.1)"
-    saved = {"table3_seeds": [record(s, 0.6, 0.7, 0.8, machine=intel) for s in range(3)],
-             f"table3_ablations/{control}": [record(s, 0.2, 0.3, 0.4, machine=amd) for s in range(3)],
-             "table3_ablations/soft_observer": [record(s, 0.5, 0.1, 0.4, machine=amd) for s in range(3)],
-             "table3_ablations/state_head": [record(s, 0.9, None, 0.4, machine=amd) for s in range(2)]}  # fmt: skip
+    saved = {"table3_seeds": [record(s, 0.6, 0.7, 0.8, machine=intel, learner=1.0) for s in range(3)],
+             f"table3_ablations/{control}": [record(s, 0.2, 0.3, 0.4, machine=amd, learner=2.0) for s in range(3)],
+             "table3_ablations/soft_observer": [record(s, 0.5, 0.1, 0.4, machine=amd, learner=2.0) for s in range(3)],
+             "table3_ablations/state_head": [record(s, 0.9, None, 0.4, machine=amd, learner=2.0) for s in range(2)],
+             # the same CPU, but a learner that trained otherwise (another commit): no reference
+             "table3_ablations/trust_region_5": [record(s, 0.9, None, 0.4, machine=amd, learner=3.0)
+                                                 for s in range(3)]}  # fmt: skip
     rows = table_rows(tmp_path, spec, saved)
-    # Against the control's lfl (0.2) on the same CPU, not Table 3's (0.6) from another.
+    # Against the control's lfl (0.2) on the same learner run, not Table 3's (0.6) on another.
     assert rows["soft_observer"]["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.3, 0.3, 0.3])
+    assert rows["soft_observer"]["delta_vs_baseline_mean_action"]["ci"] == pytest.approx([0.3, 0.3])
     assert rows["soft_observer"]["cpus"] == ["AMD EPYC"]
     # The control's clone is the reference's clone where the clone is the same: (b) from the control.
     assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
     assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.3, 0.3]
     assert rows[control]["delta_vs_baseline_mean_action"]["per_seed"] == [0.0, 0.0, 0.0]
+    assert "delta_vs_baseline_mean_action" not in rows["trust_region_5"]
+    assert rows["trust_region_5"]["clone_reward_source"] == "none"
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "| AMD EPYC |" in md and "| Intel(R) Xeon(R) Processor |" in md
+    assert "| +0.30 [+0.30, +0.30] |" in md
 
 
 def test_one_table_has_a_section_per_ablation_file_and_refuses_two_files_for_one_env(tmp_path):
@@ -195,9 +209,29 @@ def test_one_table_has_a_section_per_ablation_file_and_refuses_two_files_for_one
         ablations.write_ablations([specs[1], specs[1]], tmp_path)
 
 
+def test_a_file_given_replaces_the_repos_file_for_its_env_and_a_variant_may_not_change_the_env(tmp_path):
+    scratch = tmp_path / "quick.yaml"
+    scratch.write_text("params_file: lfl_nodes/config/mujoco_halfcheetah.yaml\n"
+                       "variants:\n  quick: {set: {observer_policy.num_updates: 2}}\n")  # fmt: skip
+    spec, specs = ablations.table_specs(str(scratch))
+    assert spec["_path"] == str(scratch.resolve()) and spec in specs
+    envs = [ablations.ablation_env(s) for s in specs]
+    assert envs.count("HalfCheetah-v5") == 1 and "Reacher-v5" in envs
+    assert ablations.table_specs(str(CONFIG / "ablations" / "reacher.yaml"))[0]["_path"] == (
+        "lfl_nodes/config/ablations/reacher.yaml")  # fmt: skip
+    scratch.write_text("params_file: lfl_nodes/config/mujoco_halfcheetah.yaml\n"
+                       "variants:\n  other: {set: {learner.env_id: Hopper-v5, observer.env_id: Hopper-v5,"
+                       " observer_policy.env_id: Hopper-v5}}\n"
+                       "  same: {set: {observer_policy.num_updates: 2}}\n")  # fmt: skip
+    with pytest.raises(SystemExit, match="different envs"):
+        ablations.table_specs(str(scratch))
+
+
 def test_every_ablation_file_names_real_parameters_and_arms():
-    for path in sorted((CONFIG / "ablations").glob("*.yaml")):
-        spec = ablations.load_ablations(path)
+    specs = [ablations.load_ablations(p) | {"_path": p.name} for p in sorted((CONFIG / "ablations").glob("*.yaml"))]
+    ablations.one_file_per_env(specs)  # one file per env
+    for spec in specs:
+        path = Path(spec["_path"])
         for name in spec["variants"]:
             (cfg,) = ablations.variant_configs(spec, name, 1)  # refuses a parameter no node has
             base = experiment_from_params(ROOT / spec["params_file"], 0, arms=cfg.arms)

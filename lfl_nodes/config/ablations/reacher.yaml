@@ -8,7 +8,8 @@ variants:
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
     why: the observer's PPO scales its reward by the running std of the discounted return
-      (VecNormalize's reward scaling), the lever that lifted lfl above clone_reward on HalfCheetah
+      (VecNormalize's reward scaling). On HalfCheetah (3 seeds) it lifted both lfl and clone_reward
+      on the mean action, lfl to about clone_reward's level
   baseline_rerun:
     set: {}
     control: true

@@ -101,15 +101,22 @@ def _norm(records: list[dict], arm: str, mode: str) -> list[float]:
     return [r["result"]["normalized"][arm][mode] for r in records]
 
 
-def same_cpu_references(records: list[dict], base: dict[int, dict], controls: list[dict[int, dict]]) -> list:
-    """Per record, the baseline's run of its seed on the same machine: Table 3's seed where that ran
-    there, else a control variant's (None where neither did). A seed's learner is the same run only
-    on the same CPU model: float rounding differs between them, and the runs diverge."""
+def same_learner(a: dict, b: dict) -> bool:
+    """Whether two records observed the same learner run: its first and last observed policies score
+    the same to the last digit in both modes. A seed's learner is the same run only on the same CPU
+    model (float rounding differs between them and the runs diverge), and only at a commit that
+    trains it the same way; equal scores say both, where a machine string would say neither."""
+    return all(a["result"]["scores"][p] == b["result"]["scores"][p] for p in ("learner_first", "learner_last"))
+
+
+def same_learner_references(records: list[dict], base: dict[int, dict], controls: list[dict[int, dict]]) -> list:
+    """Per record, the baseline's run of its seed on the same learner run (same_learner): Table 3's
+    seed where that is it, else a control variant's (None where neither is)."""
     out = []
     for r in records:
-        seed, machine = r["result"]["seed"], r.get("machine")
+        seed = r["result"]["seed"]
         runs = [base.get(seed), *(c.get(seed) for c in controls)]
-        out.append(next((b for b in runs if b is not None and b.get("machine") == machine), None))
+        out.append(next((b for b in runs if b is not None and same_learner(r, b)), None))
     return out
 
 
@@ -121,7 +128,7 @@ def cpu(record: dict) -> str:
 
 def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
     """One row: the variant's lfl (and clone_reward: its own, else the reference's where the clone is
-    the same) against the lfl of the same seeds' references (same_cpu_references)."""
+    the same) against the lfl of the same seeds' references (same_learner_references)."""
     seeds = [r["result"]["seed"] for r in records]
     base_recs = [b for b in refs if b is not None]
     row = {"variant": name, "set": v.get("set", {}), "why": v.get("why", ""), "seeds": seeds,
@@ -144,8 +151,7 @@ def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
             row[f"p_lfl_gt_clone_{mode}"] = prob_improvement(lfl, clone)
         row[f"bc_{mode}"] = summary(_norm(records, "bc", mode))
         if len(base_recs) == len(records):
-            diff = np.subtract(lfl, _norm(base_recs, "lfl", mode))
-            row[f"delta_vs_baseline_{mode}"] = {"per_seed": diff.tolist(), "mean": float(diff.mean())}
+            row[f"delta_vs_baseline_{mode}"] = summary(np.subtract(lfl, _norm(base_recs, "lfl", mode)).tolist())
     corr = [r["result"]["reward_corr"]["lfl"] for r in records]
     row["reward_corr_learner"] = float(np.mean([c["learner"] for c in corr]))
     row["reward_corr_all_per_step"] = float(np.mean([c["all_per_step"] for c in corr]))
@@ -161,15 +167,27 @@ def sets(overrides: dict) -> str:
     return ", ".join(f"`{k}={v}`" for k, v in overrides.items())
 
 
+def fmt_delta(d: dict) -> str:
+    lo, hi = d["ci"]
+    return f"{d['iqm']:+.2f} [{lo:+.2f}, {hi:+.2f}]"
+
+
 def fmt(s: dict | None) -> str:
     return "-" if not s else fmt_iqm(s)
+
+
+def ablation_env(spec: dict) -> str:
+    """The env every variant of the file runs (refused where a variant's ``set`` changes it)."""
+    envs = {name: variant_configs(spec, name, 1)[0].learner.env_id for name in spec["variants"]}
+    if len(set(envs.values())) != 1:
+        raise SystemExit(f"error: {spec['_path']}: the variants run different envs {envs}")
+    return next(iter(envs.values()))
 
 
 def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     """One ablation file's env: (env, its JSON, its markdown section): the baseline row (Table 3's
     seeds) and one row per saved variant."""
-    cfg0 = variant_configs(spec, next(iter(spec["variants"])), 1)[0]
-    env = cfg0.learner.env_id
+    env = ablation_env(spec)
     base_all = {r["result"]["seed"]: r for r in load_seeds(out_dir / "table3_seeds" / env)}
     seeds = range(int(spec["seeds"]))
     base_recs = [base_all[s] for s in seeds if s in base_all]
@@ -183,7 +201,7 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     for name, v in spec["variants"].items():
         recs = saved[name]
         if recs:
-            rows.append(variant_row(name, v, recs, same_cpu_references(recs, base_all, controls)))
+            rows.append(variant_row(name, v, recs, same_learner_references(recs, base_all, controls)))
         else:
             not_run.append({"variant": name, "set": v.get("set", {}), "why": v.get("why", "")})
     header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
@@ -193,11 +211,11 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     for r in rows:
         d = r.get("delta_vs_baseline_mean_action")
         table.append([
-            r["variant"], sets(r["set"]) or "-", len(r["seeds"]),
+            r["variant"], sets(r["set"]) or ("-" if r["variant"] == "baseline" else "control"), len(r["seeds"]),
             fmt(r["lfl_sampled"]), fmt(r["lfl_mean_action"]), fmt(r.get("clone_reward_sampled")),
             fmt(r.get("clone_reward_mean_action")) + ("" if r["clone_reward_source"] == "own" else " (b)"),
             f"{r['p_lfl_gt_clone_mean_action']:.2f}" if "p_lfl_gt_clone_mean_action" in r else "-",
-            "-" if d is None or r["variant"] == "baseline" or r["set"] == {} else f"{d['mean']:+.2f}",
+            "-" if d is None or r["variant"] == "baseline" or r["set"] == {} else fmt_delta(d),
             fmt(r["bc_mean_action"]), f"{r['reward_corr_learner']:.2f}", f"{r['reward_corr_all_per_step']:.2f}",
             f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
@@ -210,23 +228,46 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     return env, {"ablation_file": spec["_path"], "rows": rows, "not_run": not_run}, md
 
 
-def ablation_files() -> list[Path]:
-    return sorted((repo_root() / "lfl_nodes" / "config" / "ablations").glob("*.yaml"))
+def one_file_per_env(specs: list[dict]) -> None:
+    envs = [ablation_env(spec) for spec in specs]
+    if len(set(envs)) != len(envs):
+        raise SystemExit(f"error: two ablation files for one env: {sorted(envs)} ({[s['_path'] for s in specs]})")
+
+
+def table_specs(path: str) -> tuple[dict, list[dict]]:
+    """The ablation file to run and every file of the table: the repo's (lfl_nodes/config/ablations/),
+    where ``path`` takes the place of its own env's file; checked before anything runs."""
+    spec = load_ablations(path)
+    spec["_path"] = shown_path(path)
+    env = ablation_env(spec)
+    specs = [spec]
+    for other in sorted((repo_root() / "lfl_nodes" / "config" / "ablations").glob("*.yaml")):
+        o = load_ablations(other) | {"_path": shown_path(other)}
+        if other.resolve() != Path(path).resolve() and ablation_env(o) != env:
+            specs.append(o)
+    specs.sort(key=lambda s: Path(s["_path"]).name)
+    one_file_per_env(specs)
+    return spec, specs
+
+
+def shown_path(path: str | Path) -> str:
+    """The path as the table shows it: relative to the repo where it is in it."""
+    p = Path(path).resolve()
+    return str(p.relative_to(repo_root())) if p.is_relative_to(repo_root()) else str(p)
 
 
 def write_ablations(specs: list[dict], out_dir: Path) -> Path:
     """table3_ablations.{md,json}: one section per ablation file (one env each)."""
+    one_file_per_env(specs)
     sections = [env_section(spec, out_dir) for spec in specs]
-    envs = [env for env, _, _ in sections]
-    if len(set(envs)) != len(envs):
-        raise SystemExit(f"error: two ablation files for one env: {sorted(envs)}")
     md = ("# Table 3 ablations (issue 16 item 6)\n\n"
           "Normalised scores (0 = the learner's first observed "
           "policy, 1 = its last, each mode against the learner in the same mode), IQM over the seeds "
           "[95 % bootstrap CI]. (b): the baseline's clone_reward, where the variant's clone is the "
-          "baseline's to the last digit. lfl - baseline lfl: mean over seeds of the paired difference "
-          "(same seeds, same learner: the baseline's run on the same CPU, Table 3's or a control's; a "
-          "seed's learner is the same run only on the same CPU model). corr: Pearson correlation of "
+          "baseline's to the last digit. lfl - baseline lfl: IQM over seeds of the paired difference "
+          "[95 % bootstrap CI] against the baseline's run on the same learner run (its learner scores "
+          "the same to the last digit: Table 3's seed or a control's; a seed's learner is the same run "
+          "only on the same CPU model); - where there is none. corr: Pearson correlation of "
           "lfl's segment returns with the true ones on the learner's policies, and over every source "
           "per step.\n\n"
           + "\n\n".join(m for _, _, m in sections) + "\n")  # fmt: skip
@@ -243,8 +284,7 @@ def main(argv=None) -> int:
     ap.add_argument("--results-dir", default="", help="where the table and the saved seeds go (default docs/results)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    spec = load_ablations(args.ablations)
-    spec["_path"] = args.ablations
+    spec, specs = table_specs(args.ablations)
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
     if not args.table_only:
         only = [n.strip() for n in args.only.split(",") if n.strip()]
@@ -252,12 +292,6 @@ def main(argv=None) -> int:
         if unknown:
             raise SystemExit(f"error: unknown variants {sorted(unknown)}")
         run_ablations(spec, out_dir, args.seeds or int(spec["seeds"]), only)
-    # The table covers every ablation file of the repo, this one included.
-    specs = [spec]
-    for path in ablation_files():
-        if path.resolve() != Path(args.ablations).resolve():
-            specs.append(load_ablations(path) | {"_path": str(path.relative_to(repo_root()))})
-    specs.sort(key=lambda s: Path(s["_path"]).name)
     print(write_ablations(specs, out_dir).read_text())
     return 0
 
