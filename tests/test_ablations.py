@@ -1,7 +1,7 @@
 """Table 3 ablations: shared learner runs, the residual reward, and the ablation table's controls."""
 
 import json
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -121,17 +121,29 @@ def record(seed: int, lfl: float, clone: float | None, bc: float, variant: str =
     }
 
 
+def with_config(r: dict, spec: dict, variant: str | None, base_only: bool = False) -> dict:
+    """``r`` with the config its bench would have saved: the variant's (None: the params file's)."""
+    seed = r["result"]["seed"]
+    if variant is None:
+        cfg = experiment_from_params(ROOT / spec["params_file"], seed)
+    else:
+        cfg = ablations.variant_configs(spec, variant, seed + 1, base_only)[seed]
+    return {**r, "config": json.loads(json.dumps(asdict(cfg)))}
+
+
 def table_rows(results: Path, spec: dict, saved: dict[str, list[dict]], env: str = "HalfCheetah-v5") -> dict:
-    """Saves records as the benches do ({"table3_seeds" or "table3_ablations/<variant>": records}),
-    writes the table and returns its rows by variant."""
+    """Saves records as the benches do ({"table3_seeds[/superseded]" or "table3_ablations/<variant>":
+    records}, each given its experiment's config unless it has one), writes the table and returns
+    its rows by variant."""
     for d, recs in saved.items():
-        out = (
-            results / "table3_seeds" / env
-            if d == "table3_seeds"
-            else results / "table3_ablations" / env / d.removeprefix("table3_ablations/")
-        )
+        variant = None if d.startswith("table3_seeds") else d.removeprefix("table3_ablations/")
+        if variant is None:
+            out = results / d.replace("table3_seeds", f"table3_seeds/{env}", 1)
+        else:
+            out = results / "table3_ablations" / env / variant
         out.mkdir(parents=True)
         for r in recs:
+            r = r if r["config"] else with_config(r, spec, variant)
             (out / f"seed_{r['result']['seed']}.json").write_text(json.dumps(r))
     ablations.write_ablations([spec], results)
     return {r["variant"]: r for r in json.loads((results / "table3_ablations.json").read_text())["envs"][env]["rows"]}
@@ -181,7 +193,7 @@ def test_a_variant_is_compared_with_the_baseline_run_on_the_same_learner_run(tmp
     # The control's clone is the reference's clone where the clone is the same: (b) from the control.
     assert rows["state_head"]["clone_reward_source"] == "baseline (same clone)"
     assert rows["state_head"]["clone_reward_mean_action"]["per_seed"] == [0.3, 0.3]
-    assert rows[control]["delta_vs_baseline_mean_action"]["per_seed"] == [0.0, 0.0, 0.0]
+    assert "delta_vs_baseline_mean_action" not in rows[control]  # not compared with itself
     assert "delta_vs_baseline_mean_action" not in rows["trust_region_5"]
     assert rows["trust_region_5"]["clone_reward_source"] == "none"
     md = (tmp_path / "table3_ablations.md").read_text()
@@ -234,7 +246,7 @@ def test_every_ablation_file_names_real_parameters_and_arms():
         path = Path(spec["_path"])
         for name in spec["variants"]:
             (cfg,) = ablations.variant_configs(spec, name, 1)  # refuses a parameter no node has
-            base = experiment_from_params(ROOT / spec["params_file"], 0, arms=cfg.arms)
+            (base,) = ablations.variant_configs(spec, name, 1, base_only=True)  # what it is compared with
             control = spec["variants"][name].get("control", False)
             assert cfg.arms[0] == "lfl" and (cfg != base) != control, (path.name, name)  # a set changes something
 
@@ -250,3 +262,28 @@ def test_a_bad_ablation_file_is_refused_with_its_name(tmp_path):
         p.write_text(text)
         with pytest.raises(SystemExit, match=str(p)):
             ablations.load_ablations(p)
+
+
+def test_a_variant_measured_on_an_earlier_base_is_compared_with_that_base_and_a_stale_one_with_nothing(tmp_path):
+    """After a setting of the params file changes, a variant measured before says so (``base``) and is
+    compared with runs of that base (here a superseded Table 3 seed); a variant whose saved seeds are
+    not what the files now give is marked stale and gets no paired difference."""
+    scaled, head = {"observer_policy.norm_reward": True}, {"observer.neural_state_head": 128}
+    spec = {"params_file": "lfl_nodes/config/mujoco_halfcheetah.yaml", "seeds": 2, "_path": "x.yaml",
+            "variants": {"state_head": {"set": head, "arms": ["lfl"]},
+                         "state_head_on_scaled": {"base": scaled, "set": head, "arms": ["lfl"]}}}  # fmt: skip
+    earlier = [with_config(record(s, 0.4, 0.5, 0.8), spec, "state_head_on_scaled", base_only=True) for s in range(2)]
+    saved = {"table3_seeds": [record(s, 0.6, 0.7, 0.8) for s in range(2)],
+             "table3_seeds/superseded": earlier,
+             "table3_ablations/state_head_on_scaled": [record(s, 0.9, None, 0.8) for s in range(2)],
+             "table3_ablations/state_head": [with_config(record(s, 0.9, None, 0.8), spec, "state_head_on_scaled")
+                                             for s in range(2)]}  # fmt: skip
+    rows = table_rows(tmp_path, spec, saved)
+    on = rows["state_head_on_scaled"]
+    assert on["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.5, 0.5])  # 0.9 - 0.4, not - 0.6
+    assert on["stale"] == [] and on["base"] == scaled
+    assert rows["state_head"]["stale"] == ["observer.norm_reward"]
+    assert "delta_vs_baseline_mean_action" not in rows["state_head"]
+    md = (tmp_path / "table3_ablations.md").read_text()
+    assert "| state_head (stale) |" in md and "on `observer_policy.norm_reward=True`" in md
+    assert "`state_head` (observer.norm_reward)" in md

@@ -71,6 +71,10 @@ def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
                for s in range(2)]  # fmt: skip
     lfl_mujoco.run_seeds(changed, tmp_path)
     assert calls == [0, 1, 0, 1]  # another experiment: rerun
+    commit = saved["commit"]
+    kept = json.loads((tmp_path / "superseded" / f"seed_1_{commit}.json").read_text())
+    assert kept["config"] == saved["config"]  # the earlier experiment's seed is kept, not overwritten
+    assert json.loads((tmp_path / "seed_1.json").read_text())["config"]["observer_updates"] == 3
 
 
 def test_demo_refuses_a_bad_set_or_params_file_before_starting_anything(tmp_path, capsys):
@@ -179,6 +183,10 @@ def test_a_saved_seed_matches_when_only_a_field_added_since_is_missing_at_its_de
     changed["algorithm1"]["alpha_m"] = 0.5
     assert not same_config(changed, config, cfg) and not same_config(None, config, cfg)
     assert not same_config({**config, "gone": 1}, config, cfg)  # a field the code no longer has
+    from lfl_nodes.bench.results import config_diff
+
+    assert config_diff(changed, config, cfg) == ["algorithm1.alpha_m"] and config_diff(old, config, cfg) == []
+    assert config_diff({**changed, "gone": 1}, config, cfg) == ["algorithm1.alpha_m", "gone"]
 
 
 def test_an_experiment_config_checks_its_own_ranges():

@@ -176,11 +176,49 @@ def test_table3_is_built_from_the_saved_seeds_with_the_output_contract(tmp_path)
     assert (tmp_path / "table3.png").exists() and (tmp_path / "table3_Hopper-v5.png").exists()
     md = (tmp_path / "table3.md").read_text()
     assert "## Hopper-v5: 3 seeds" in md and "Not run yet: HalfCheetah" in md
+    assert "**Stale**: seed(s) 0, 1, 2" in md  # p.yaml is no params file here: nothing vouches for them
     assert "lfl mean-action IQM > 1: yes" in md and "lfl reward correlation >= 0.9: **no**" in md
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
-    row = "Hopper-v5.md) | -0.99 +- 0.78 | 3 | 1.13 | 1.13 | trex_time 0.40 | 0.80 (0.50) / 0.40 (nan) |"
+    row = "Hopper-v5.md) | -0.99 +- 0.78 | 3 (3 stale) | 1.13 | 1.13 | trex_time 0.40 | 0.80 (0.50) / 0.40 (nan) |"
     assert (
         row in text
         and "| [Ant-v5](docs/results/analysis_Ant-v5.md) | 1.53 +- 0.60 | 0 | not run in Table 3 yet" in text
     )
+
+
+def test_a_seed_from_before_its_params_file_changed_is_marked_stale(tmp_path):
+    """A saved seed stands for its params file only while the file still gives its experiment: one
+    run before a setting changed is named stale (with the fields), in the JSON, markdown and README."""
+    from dataclasses import asdict
+
+    from lfl_nodes.bench.experiment import experiment_from_params
+
+    params = "lfl_nodes/config/mujoco_hopper.yaml"
+    d = tmp_path / "table3_seeds" / "Hopper-v5"
+    d.mkdir(parents=True)
+    for seed in (0, 1):
+        record = fake_record(seed, 120.0)
+        record["config"] = json.loads(json.dumps(asdict(experiment_from_params(table3.repo_root() / params, seed))))
+        record["params_file"] = params
+        if seed == 1:  # run before the observer's reward scaling was switched
+            record["config"]["observer"]["norm_reward"] = not record["config"]["observer"]["norm_reward"]
+        (d / f"seed_{seed}.json").write_text(json.dumps(record))
+    readme = tmp_path / "README.md"
+    readme.write_text(f"{table3.README_BEGIN}\n{table3.README_END}\n")
+    table3.write_table3(tmp_path, readme)
+    env = json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]
+    assert env["stale_seeds"] == {"1": ["observer.norm_reward"]}
+    md = (tmp_path / "table3.md").read_text()
+    assert f"**Stale**: seed(s) 1 ran an experiment that is not `{params}`" in md
+    assert "differs in observer.norm_reward" in md
+    assert "| 2 (1 stale) |" in readme.read_text()
+    # A seed whose params file cannot be read is never taken for the file's experiment.
+    (d / "seed_1.json").unlink()
+    table3.write_table3(tmp_path, None)
+    assert json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"] == {}
+    record = json.loads((d / "seed_0.json").read_text()) | {"params_file": "gone.yaml"}
+    (d / "seed_0.json").write_text(json.dumps(record))
+    table3.write_table3(tmp_path, None)
+    (why,) = json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"]["0"]
+    assert "gone.yaml" in why and "not found" in why

@@ -16,8 +16,10 @@ rerun resumes; the table is rebuilt from everything saved.
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import re
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -33,13 +35,16 @@ from lfl_nodes.bench.experiment import (
     run_learner,
 )
 from lfl_nodes.bench.lfl_mujoco import run_seeds
-from lfl_nodes.bench.results import markdown_table, repo_root, write_results
+from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
 from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, prob_improvement, summary
 
 
 def load_ablations(path: str | Path) -> dict:
     """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why"}}}.
-    A variant with an empty set is a control (``control: true``): the baseline rerun beside it."""
+    A variant with an empty set is a control (``control: true``): the baseline rerun beside it. A
+    variant's ``base`` (optional, as ``set``) is what it was measured against where that is not the
+    params file as it is now (a setting changed in the file since): it runs base + set and is
+    compared with runs of base alone."""
     path = Path(path)
     try:
         spec = yaml.safe_load(path.read_text())
@@ -48,8 +53,8 @@ def load_ablations(path: str | Path) -> dict:
     if not isinstance(spec, dict) or not isinstance(spec.get("variants"), dict) or "params_file" not in spec:
         raise SystemExit(f"error: {path}: needs params_file and a variants mapping")
     for name, v in spec["variants"].items():
-        if not isinstance(v, dict) or not isinstance(v.get("set", {}), dict):
-            raise SystemExit(f"error: {path}: variant {name!r} needs a set mapping")
+        if not isinstance(v, dict) or not isinstance(v.get("set", {}), dict) or not isinstance(v.get("base", {}), dict):
+            raise SystemExit(f"error: {path}: variant {name!r} needs a set mapping (and base, if any, a mapping)")
         if not v.get("set") and v.get("control") is not True:
             raise SystemExit(f"error: {path}: variant {name!r} changes nothing (a control says control: true)")
         bad = set(v.get("arms", ["lfl"])) - set(PPO_ARMS)
@@ -59,11 +64,18 @@ def load_ablations(path: str | Path) -> dict:
     return spec
 
 
-def variant_configs(spec: dict, name: str, seeds: int) -> list:
+def overrides(v: dict) -> dict:
+    """What a variant runs: the params file with its base, then its set, applied."""
+    return {**v.get("base", {}), **v.get("set", {})}
+
+
+def variant_configs(spec: dict, name: str, seeds: int, base_only: bool = False) -> list:
+    """The variant's experiment per seed (``base_only``: the one it is compared with)."""
     v = spec["variants"][name]
     arms = tuple(v.get("arms", ["lfl"]))
+    sets_ = v.get("base", {}) if base_only else overrides(v)
     try:
-        return [experiment_from_params(repo_root() / spec["params_file"], s, v.get("set", {}), arms=arms)
+        return [experiment_from_params(repo_root() / spec["params_file"], s, sets_, arms=arms)
                 for s in range(seeds)]  # fmt: skip
     except ValueError as e:
         raise SystemExit(f"error: variant {name}: {e}") from None
@@ -93,7 +105,7 @@ def run_ablations(spec: dict, out_dir: Path, seeds: int, only: list[str] | None 
         logging.info(f"variant {name}: {spec['variants'][name].get('set', {})} on {seeds} seeds")
         env = cfgs[0].learner.env_id
         run_seeds(cfgs, out_dir / "table3_ablations" / env / name,
-                  {"params_file": spec["params_file"], "overrides": spec["variants"][name].get("set", {}),
+                  {"params_file": spec["params_file"], "overrides": overrides(spec["variants"][name]),
                    "variant": name}, learner_for=learner_for)  # fmt: skip
 
 
@@ -109,14 +121,22 @@ def same_learner(a: dict, b: dict) -> bool:
     return all(a["result"]["scores"][p] == b["result"]["scores"][p] for p in ("learner_first", "learner_last"))
 
 
-def same_learner_references(records: list[dict], base: dict[int, dict], controls: list[dict[int, dict]]) -> list:
-    """Per record, the baseline's run of its seed on the same learner run (same_learner): Table 3's
-    seed where that is it, else a control variant's (None where neither is)."""
+def ran(record: dict, cfg) -> list[str]:
+    """Where a saved record's experiment is not ``cfg`` (an ExperimentConfig); the PPO arms run
+    beside it do not count (each fit and PPO run seeds itself)."""
+    return [f for f in config_diff(record.get("config", {}), json.loads(json.dumps(asdict(cfg))), cfg) if f != "arms"]
+
+
+def same_learner_references(records: list[dict], pool: list[dict], base_cfgs: dict[int, object]) -> list:
+    """Per record, a run of its seed's base experiment (``base_cfgs[seed]``: the params file, with the
+    variant's base where it has one) on the same learner run (same_learner), from ``pool`` (Table 3's
+    seeds, current and superseded, then every variant's); None where there is none."""
     out = []
     for r in records:
         seed = r["result"]["seed"]
-        runs = [base.get(seed), *(c.get(seed) for c in controls)]
-        out.append(next((b for b in runs if b is not None and same_learner(r, b)), None))
+        cfg = base_cfgs.get(seed)
+        found = (b for b in pool if b is not r and b["result"]["seed"] == seed and same_learner(r, b))
+        out.append(next((b for b in found if cfg is not None and not ran(b, cfg)), None))
     return out
 
 
@@ -131,7 +151,7 @@ def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
     the same) against the lfl of the same seeds' references (same_learner_references)."""
     seeds = [r["result"]["seed"] for r in records]
     base_recs = [b for b in refs if b is not None]
-    row = {"variant": name, "set": v.get("set", {}), "why": v.get("why", ""), "seeds": seeds,
+    row = {"variant": name, "set": v.get("set", {}), "base": v.get("base", {}), "why": v.get("why", ""), "seeds": seeds,
            "commits": sorted({r.get("commit", "unknown") for r in records}),
            "cpus": sorted({cpu(r) for r in records})}  # fmt: skip
     for mode in MODES:
@@ -188,20 +208,31 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     """One ablation file's env: (env, its JSON, its markdown section): the baseline row (Table 3's
     seeds) and one row per saved variant."""
     env = ablation_env(spec)
-    base_all = {r["result"]["seed"]: r for r in load_seeds(out_dir / "table3_seeds" / env)}
+    t3 = out_dir / "table3_seeds" / env
+    base_all = {r["result"]["seed"]: r for r in load_seeds(t3)}
     seeds = range(int(spec["seeds"]))
     base_recs = [base_all[s] for s in seeds if s in base_all]
     rows = []
     if base_recs:
         rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
                                 base_recs, base_recs))  # fmt: skip
+        now = {s: experiment_from_params(repo_root() / spec["params_file"], s) for s in base_all}
+        rows[0]["stale"] = sorted({f for r in base_recs for f in ran(r, now[r["result"]["seed"]])})
     saved = {name: load_seeds(out_dir / "table3_ablations" / env / name) for name in spec["variants"]}
-    controls = [{r["result"]["seed"]: r for r in saved[n]} for n, v in spec["variants"].items() if v.get("control")]
+    pool = [*base_all.values(), *load_seeds(t3 / "superseded"), *(r for recs in saved.values() for r in recs)]
     not_run = []
     for name, v in spec["variants"].items():
         recs = saved[name]
         if recs:
-            rows.append(variant_row(name, v, recs, same_learner_references(recs, base_all, controls)))
+            n = max(r["result"]["seed"] for r in recs) + 1
+            now, base = variant_configs(spec, name, n), variant_configs(spec, name, n, base_only=True)
+            stale = {r["result"]["seed"]: ran(r, now[r["result"]["seed"]]) for r in recs}
+            # A stale seed (not the variant as the files give it now) is compared with nothing: what
+            # its base was is not known.
+            base = {s: c for s, c in enumerate(base) if not stale.get(s)}
+            row = variant_row(name, v, recs, same_learner_references(recs, pool, base))
+            row["stale"] = sorted({f for d in stale.values() for f in d})
+            rows.append(row)
         else:
             not_run.append({"variant": name, "set": v.get("set", {}), "why": v.get("why", "")})
     header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
@@ -211,7 +242,10 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     for r in rows:
         d = r.get("delta_vs_baseline_mean_action")
         table.append([
-            r["variant"], sets(r["set"]) or ("-" if r["variant"] == "baseline" else "control"), len(r["seeds"]),
+            r["variant"] + (" (stale)" if r.get("stale") else ""),
+            (sets(r["set"]) or ("-" if r["variant"] == "baseline" else "control"))
+            + (f" on {sets(r['base'])}" if r.get("base") else ""),
+            len(r["seeds"]),
             fmt(r["lfl_sampled"]), fmt(r["lfl_mean_action"]), fmt(r.get("clone_reward_sampled")),
             fmt(r.get("clone_reward_mean_action")) + ("" if r["clone_reward_source"] == "own" else " (b)"),
             f"{r['p_lfl_gt_clone_mean_action']:.2f}" if "p_lfl_gt_clone_mean_action" in r else "-",
@@ -220,6 +254,10 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
             f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
+    stale = [f"`{r['variant']}` ({', '.join(r['stale'])})" for r in rows if r.get("stale")]
+    if stale:
+        why += ("\n\nStale (saved seeds that are not the variant as the files give it now, differing in the "
+                "fields named; rerunning the file reruns them): " + ", ".join(stale) + ".")  # fmt: skip
     if not_run:
         why += (
             "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."

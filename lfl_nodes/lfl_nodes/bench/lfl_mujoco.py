@@ -18,7 +18,7 @@ import logging
 import shutil
 import time
 from collections.abc import Callable
-from dataclasses import MISSING, asdict, fields, is_dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 from lfl_nodes.bench.experiment import (
@@ -29,41 +29,22 @@ from lfl_nodes.bench.experiment import (
     run_experiment,
 )
 from lfl_nodes.bench.params import parse_sets
-from lfl_nodes.bench.results import repo_root, stamp
+from lfl_nodes.bench.results import config_diff, repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
 
 
 def same_config(saved: dict | None, config: dict, cfg) -> bool:
-    """``saved`` is ``config``, where a field added to the code since it was saved counts as saved at
-    its default (the code then behaves as before the field existed)."""
-    if saved is None:
-        return False
-    for f in fields(cfg):
-        have, want = saved.get(f.name, _MISSING), config[f.name]
-        value = getattr(cfg, f.name)
-        if is_dataclass(value) and isinstance(have, dict):
-            if not same_config(have, want, value):
-                return False
-        elif have is _MISSING:
-            default = f.default_factory() if f.default_factory is not MISSING else f.default
-            if (
-                default is MISSING
-                or json.loads(json.dumps(asdict(default) if is_dataclass(default) else default)) != want
-            ):
-                return False
-        elif have != want:
-            return False
-    return set(saved) <= set(config)
-
-
-_MISSING = object()
+    """``saved`` is ``config`` (results.config_diff: a field added to the code since it was saved counts
+    as saved at its default)."""
+    return saved is not None and not config_diff(saved, config, cfg)
 
 
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
               learner_for: Callable[[ExperimentConfig], LearnerRun] | None = None) -> list[dict]:  # fmt: skip
     """Run (or load, when saved for the same config) one experiment per seed, saving each as it ends
     with ``meta`` (params file, overrides) and the date, machine and commit it ran at, and its
-    metrics in seed_dir/metrics/seed_<n>/ (rewritten when the seed runs again).
+    metrics in seed_dir/metrics/seed_<n>/ (rewritten when the seed runs again). A seed saved for
+    another experiment moves to seed_dir/superseded/seed_<n>_<its commit>.json.
     ``learner_for(cfg)``: a finished learner run for cfg (shared between experiments), else each runs its own."""
     seed_dir.mkdir(parents=True, exist_ok=True)
     results, t_run, ran = [], time.perf_counter(), 0
@@ -77,7 +58,11 @@ def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = 
                 logging.info(f"[seed {seed}] loaded from {path} (same experiment)")
                 results.append(saved["result"])
                 continue
-            logging.info(f"[seed {seed}] {path} is from another experiment: rerunning")
+            # Kept, not overwritten: an ablation run against the earlier experiment still needs it.
+            keep = seed_dir / "superseded" / f"seed_{seed}_{saved.get('commit', 'unknown')}.json"
+            keep.parent.mkdir(exist_ok=True)
+            path.replace(keep)
+            logging.info(f"[seed {seed}] {path} is from another experiment (kept as {keep}): rerunning")
         t0 = time.perf_counter()
         learner = learner_for(cfg) if learner_for is not None else None
         metrics_dir = seed_dir / "metrics" / f"seed_{seed}"

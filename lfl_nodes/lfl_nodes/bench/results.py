@@ -6,11 +6,12 @@ import datetime
 import json
 import os
 import platform
+from dataclasses import MISSING, asdict, fields, is_dataclass
 from pathlib import Path
 
 from lfl_nodes.core.provenance import git_commit, repo_root
 
-__all__ = ["git_commit", "markdown_table", "repo_root", "stamp", "write_results"]
+__all__ = ["config_diff", "git_commit", "markdown_table", "repo_root", "stamp", "write_results"]
 
 
 def machine() -> str:
@@ -54,3 +55,25 @@ def write_results(name: str, data: dict, markdown_body: str, out_dir: Path | Non
         f"{markdown_body.rstrip()}\n\n_Date {meta['date']}, machine {meta['machine']}, commit {meta['commit']}._\n"
     )
     return md
+
+
+_MISSING = object()
+
+
+def config_diff(saved: dict, config: dict, cfg, prefix: str = "") -> list[str]:
+    """The dotted fields where a saved config (JSON of a dataclass) is not ``config`` (the JSON of
+    ``cfg``). A field added to the code since it was saved counts as saved at its default (the code
+    then behaves as before the field existed); a saved field the code no longer has differs."""
+    out = []
+    for f in fields(cfg):
+        have, want, value, name = saved.get(f.name, _MISSING), config[f.name], getattr(cfg, f.name), prefix + f.name
+        if is_dataclass(value) and isinstance(have, dict):
+            out += config_diff(have, want, value, name + ".")
+        elif have is _MISSING:
+            default = f.default_factory() if f.default_factory is not MISSING else f.default
+            as_json = None if default is MISSING else asdict(default) if is_dataclass(default) else default
+            if default is MISSING or json.loads(json.dumps(as_json)) != want:
+                out.append(name)
+        elif have != want:
+            out.append(name)
+    return out + [prefix + k for k in sorted(set(saved) - set(config))]

@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 from scipy import stats
 
-from lfl_nodes.bench.experiment import ARMS, MODES, PAPER_TABLE3
-from lfl_nodes.bench.results import markdown_table, repo_root, write_results
+from lfl_nodes.bench.experiment import ARMS, MODES, PAPER_TABLE3, PPO_ARMS, experiment_from_params
+from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
 
 ENVS = ("HalfCheetah-v5", "Hopper-v5", "Reacher-v5", "Ant-v5")
 RIVALS = ("clone_reward", "zero_reward", "trex_time")  # what lfl must beat in both modes (the target)
@@ -52,6 +53,21 @@ def load_seeds(seed_dir: Path) -> list[dict]:
     return sorted(records, key=lambda r: r["result"]["seed"])
 
 
+def not_as_now(record: dict) -> list[str]:
+    """Where a saved seed's experiment is not what its params file (and overrides) give at this
+    commit: the differing config fields, or why the file cannot be read; [] when it is the same.
+    A seed run before the params file changed then says so instead of standing for the new file."""
+    path = Path(record.get("params_file", ""))
+    path = path if path.is_absolute() else repo_root() / path
+    config = record.get("config", {})
+    try:
+        oracle, arms = bool(config.get("oracle", False)), tuple(config.get("arms", PPO_ARMS))
+        cfg = experiment_from_params(path, record["result"]["seed"], record.get("overrides") or {}, oracle, arms)
+    except (OSError, ValueError) as e:
+        return [str(e)]
+    return config_diff(config, json.loads(json.dumps(asdict(cfg))), cfg)
+
+
 def env_table(records: list[dict]) -> dict:
     results = [r["result"] for r in records]
     arms = [a for a in ARMS if all(a in r["scores"] for r in results)]
@@ -78,6 +94,8 @@ def env_table(records: list[dict]) -> dict:
         "seed_commits": sorted({r.get("commit", "unknown") for r in records}),
         "eval_episodes": records[0]["config"]["eval_episodes"],
         "eval_seed": records[0]["config"]["eval_seed"],
+        # seed -> where it is not the params file's experiment at this commit (absent: all are)
+        "stale_seeds": {str(r["result"]["seed"]): d for r in records if (d := not_as_now(r))},
     }
 
 
@@ -129,11 +147,18 @@ def env_markdown(env: str, t: dict) -> str:
     )  # fmt: skip
     checks = "; ".join(f"{k}: {'yes' if v else '**no**'}" for k, v in targets(t).items())
     sets = "".join(f" --set {k}={v}" for k, v in t["overrides"].items())
+    stale = ""
+    if t.get("stale_seeds"):
+        fields_ = sorted({f for d in t["stale_seeds"].values() for f in d})
+        stale = (f"\n**Stale**: seed(s) {', '.join(t['stale_seeds'])} ran an experiment that is not "
+                 f"`{t['params_file']}`{sets} at this commit (it differs in {', '.join(fields_)}); rerunning "
+                 f"`scripts/bench_lfl_mujoco --params-file {t['params_file']}{sets} --seeds {t['seeds']}` "
+                 "reruns those seeds.\n")  # fmt: skip
     return f"""## {env}: {t["seeds"]} seeds (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
 
 `{t["params_file"]}`{sets}; seeds from commit(s) {", ".join(t["seed_commits"])}; {t["eval_episodes"]} evaluation
 episodes per policy (seeds {t["eval_seed"]}..), the same for every arm. ![{env}](table3_{env}.png)
-
+{stale}
 {table}
 
 Reward correlation (Pearson, predicted vs true return of 100 held-out segments of 50-1000 steps from
@@ -203,7 +228,8 @@ def readme_table(data: dict) -> str:
         corr = " / ".join(
             f"{c[k]:.2f} ({ps.get(k, float('nan')):.2f})" if k in c else "-" for k in ("lfl", "trex_time")
         )
-        rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | {t['seeds']} | {n['lfl']['sampled']['iqm']:.2f} | "
+        seeds = f"{t['seeds']} ({len(t['stale_seeds'])} stale)" if t.get("stale_seeds") else t["seeds"]
+        rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | {seeds} | {n['lfl']['sampled']['iqm']:.2f} | "
                     f"{n['lfl']['mean_action']['iqm']:.2f} | {rival} | {corr} |")  # fmt: skip
     return "\n".join(rows)
 
