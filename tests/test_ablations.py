@@ -268,8 +268,10 @@ def test_a_variant_measured_on_an_earlier_base_is_compared_with_that_base_and_a_
     """After a setting of the params file changes, a variant measured before says so (``base``) and is
     compared with runs of that base (here a superseded Table 3 seed); a variant whose saved seeds are
     not what the files now give is marked stale and gets no paired difference."""
-    scaled, head = {"observer_policy.norm_reward": True}, {"observer.neural_state_head": 128}
-    spec = {"params_file": "lfl_nodes/config/mujoco_halfcheetah.yaml", "seeds": 2, "_path": "x.yaml",
+    params = "lfl_nodes/config/mujoco_halfcheetah.yaml"
+    other = not experiment_from_params(ROOT / params, 0).observer.norm_reward  # the file before it changed
+    scaled, head = {"observer_policy.norm_reward": other}, {"observer.neural_state_head": 128}
+    spec = {"params_file": params, "seeds": 2, "_path": "x.yaml",
             "variants": {"state_head": {"set": head, "arms": ["lfl"]},
                          "state_head_on_scaled": {"base": scaled, "set": head, "arms": ["lfl"]}}}  # fmt: skip
     earlier = [with_config(record(s, 0.4, 0.5, 0.8), spec, "state_head_on_scaled", base_only=True) for s in range(2)]
@@ -285,5 +287,5 @@ def test_a_variant_measured_on_an_earlier_base_is_compared_with_that_base_and_a_
     assert rows["state_head"]["stale"] == ["observer.norm_reward"]
     assert "delta_vs_baseline_mean_action" not in rows["state_head"]
     md = (tmp_path / "table3_ablations.md").read_text()
-    assert "| state_head (stale) |" in md and "on `observer_policy.norm_reward=True`" in md
+    assert "| state_head (stale) |" in md and f"on `observer_policy.norm_reward={other}`" in md
     assert "`state_head` (observer.norm_reward)" in md

@@ -12,6 +12,10 @@
 # PPO walks (docs/results/learner_curve_Ant-v5_init_log_std.md). The window 15..35 is the earliest
 # of the paper's spacing whose last policy clears the zero action in both modes while rising
 # (sampled 734 -> 1079, mean action 1029 -> 1682; 10..30 ends at 966 sampled).
+# Not the paper's: the observer's PPO scales its reward by the running std of the discounted
+# return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
+# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
+# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: Ant-v5
@@ -48,3 +52,4 @@ observer_policy:
     eval_every: 5
     eval_episodes: 10
     seed: 1
+    norm_reward: true    # rewards / running std of the discounted return (docs/results/table3_ablations.md)

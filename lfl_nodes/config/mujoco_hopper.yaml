@@ -5,6 +5,10 @@
 # state term (neural_state_head 128); termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0; the paper: 0), without which
 # the observer learned to fall (normalised -2.17, with it 2.01 on seed 0; docs/results/analysis_Hopper-v5.md).
+# Not the paper's: the observer's PPO scales its reward by the running std of the discounted
+# return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
+# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
+# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: Hopper-v5
@@ -40,3 +44,4 @@ observer_policy:
     eval_every: 5
     eval_episodes: 10
     seed: 1
+    norm_reward: true    # rewards / running std of the discounted return (docs/results/table3_ablations.md)

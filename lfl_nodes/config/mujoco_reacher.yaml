@@ -3,6 +3,10 @@
 # Not the paper's: neural_policy_model drift fits the 11 observed policies as one time-conditioned
 # network and clones its last policy (the paper: one fit per trajectory; here those fits see a KL of
 # 3.57 per improvement against the true 0.011). See docs/results/mujoco_Reacher-v5.md.
+# Not the paper's: the observer's PPO scales its reward by the running std of the discounted
+# return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
+# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
+# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: Reacher-v5
@@ -35,3 +39,4 @@ observer_policy:
     eval_every: 5
     eval_episodes: 10
     seed: 1
+    norm_reward: true    # rewards / running std of the discounted return (docs/results/table3_ablations.md)

@@ -1,53 +1,65 @@
 # Table 3 ablations on HalfCheetah: scripts/bench_ablations lfl_nodes/config/ablations/halfcheetah.yaml
 # Each variant is mujoco_halfcheetah.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
-# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+# PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
+# measured on where the file has changed since (applied before `set`; its runs are the reference).
+# Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_halfcheetah.yaml
 seeds: 3
 variants:
   state_head:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_state_head: 128}
     arms: [lfl]
     why: a state term c(s) in r, the part of Theorem 2's r_bar that can rank states (ln pi_phi with a
       state-independent std cannot)
   residual:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_residual: true}
     arms: [lfl]
     why: r_phi minus its initialisation ln pi_phi (what the consistency step changed), so that nothing
       pulls the observer onto the clone's mean
   soft_observer:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.soft_alpha: 0.7}
     arms: [lfl, clone_reward]
     why: the observer optimises the soft objective the reward was inverted under (r - alpha_m ln pi,
       alpha_m = 0.7), so narrowing the std no longer pays; clone_reward then holds the clone
   all_envs:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)
   window_20_40:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {learner.publish_from: 20}
     arms: [lfl, clone_reward]
     why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
   residual_alpha:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
     arms: [lfl]
     why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's, so that the
       observer follows only what inverting the improvements added to step 3
   state_std:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer
   trust_region_5:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_beta_m: 3.5}
     arms: [lfl]
     why: the learner modelled as a trust-region step (KL penalty beta_m = 3.5 to its last policy, as
       PPO keeps near it) instead of a soft-greedy one; the inverted reward then peaks beta_m / alpha_m
       = 5 updates ahead of the learner
   trust_region_10:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_beta_m: 7.0}
     arms: [lfl]
     why: the same with beta_m = 7, a peak 10 updates (one observed window) ahead
   observer_norm_reward:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
     why: the observer's PPO scales its reward by the running std of the discounted return
@@ -55,6 +67,7 @@ variants:
       observer's value loss on the lfl reward is 1,450-4,400 (the learner's 7-14) and the gradient
       norm is clipped over actor and critic together
   baseline_rerun:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {}
     control: true
     arms: [lfl, clone_reward]

@@ -1,16 +1,20 @@
 # Table 3 ablations on Hopper: scripts/bench_ablations lfl_nodes/config/ablations/hopper.yaml
 # Each variant is mujoco_hopper.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
-# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+# PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
+# measured on where the file has changed since (applied before `set`; its runs are the reference).
+# Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_hopper.yaml
 seeds: 3
 variants:
   observer_norm_reward:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
     why: the observer's PPO scales its reward by the running std of the discounted return
       (VecNormalize's reward scaling). Hopper is where lfl already beats clone_reward in Table 3, so
       this checks that scaling does not lose that
   baseline_rerun:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {}
     control: true
     arms: [lfl, clone_reward]

@@ -1,16 +1,20 @@
 # Table 3 ablations on Reacher: scripts/bench_ablations lfl_nodes/config/ablations/reacher.yaml
 # Each variant is mujoco_reacher.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
-# PPO arms `arms`; the baseline row is Table 3's own seeds. Results: docs/results/table3_ablations.md
+# PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
+# measured on where the file has changed since (applied before `set`; its runs are the reference).
+# Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_reacher.yaml
 seeds: 3
 variants:
   observer_norm_reward:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
     why: the observer's PPO scales its reward by the running std of the discounted return
       (VecNormalize's reward scaling). On HalfCheetah (3 seeds) it lifted both lfl and clone_reward
       on the mean action, lfl to about clone_reward's level
   baseline_rerun:
+    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {}
     control: true
     arms: [lfl, clone_reward]
