@@ -1,6 +1,7 @@
 """Table 3 ablations: shared learner runs, the residual reward, and the ablation table's controls."""
 
 import json
+import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -131,6 +132,15 @@ def with_config(r: dict, spec: dict, variant: str | None, base_only: bool = Fals
     return {**r, "config": json.loads(json.dumps(asdict(cfg)))}
 
 
+def repo_spec_on_the_file_as_it_is() -> dict:
+    """The repo's HalfCheetah ablation file with no variant's ``base``: every row measured against
+    the params file as it is (the base mechanism has its own test)."""
+    spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
+    for v in spec["variants"].values():
+        v.pop("base", None)
+    return spec
+
+
 def table_rows(results: Path, spec: dict, saved: dict[str, list[dict]], env: str = "HalfCheetah-v5") -> dict:
     """Saves records as the benches do ({"table3_seeds[/superseded]" or "table3_ablations/<variant>":
     records}, each given its experiment's config unless it has one), writes the table and returns
@@ -150,7 +160,7 @@ def table_rows(results: Path, spec: dict, saved: dict[str, list[dict]], env: str
 
 
 def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clone_is_the_same(tmp_path):
-    spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
+    spec = repo_spec_on_the_file_as_it_is()
     spec["_path"] = "ablations/halfcheetah.yaml"
     env = "HalfCheetah-v5"
     saved = {"table3_seeds": [record(s, 0.6 + s / 10, 0.7, 0.8) for s in range(3)],
@@ -174,7 +184,7 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
 
 
 def test_a_variant_is_compared_with_the_baseline_run_on_the_same_learner_run(tmp_path):
-    spec = ablations.load_ablations(CONFIG / "ablations" / "halfcheetah.yaml")
+    spec = repo_spec_on_the_file_as_it_is()
     spec["_path"] = "ablations/halfcheetah.yaml"
     control = next(n for n, v in spec["variants"].items() if v.get("control"))
     intel, amd = "vm (2 cores, Intel(R) Xeon(R) Processor, Python 3.12.1)", "vm (2 cores, AMD EPYC, Python 3.12.1)"
@@ -286,6 +296,17 @@ def test_a_variant_measured_on_an_earlier_base_is_compared_with_that_base_and_a_
     assert on["stale"] == [] and on["base"] == scaled
     assert rows["state_head"]["stale"] == ["observer.norm_reward"]
     assert "delta_vs_baseline_mean_action" not in rows["state_head"]
+    # A control rerun since keeps its earlier runs under superseded/: still the reference they were.
+    shutil.rmtree(tmp_path / "table3_seeds" / "HalfCheetah-v5" / "superseded")
+    control = tmp_path / "table3_ablations" / "HalfCheetah-v5" / "unscaled_control" / "superseded"
+    control.mkdir(parents=True)
+    for r in earlier:
+        (control / f"seed_{r['result']['seed']}_abc.json").write_text(json.dumps(r))
+    spec["variants"]["unscaled_control"] = {"base": scaled, "set": {}, "control": True, "arms": ["lfl"]}
+    ablations.write_ablations([spec], tmp_path)
+    data = json.loads((tmp_path / "table3_ablations.json").read_text())["envs"]["HalfCheetah-v5"]
+    on = next(r for r in data["rows"] if r["variant"] == "state_head_on_scaled")
+    assert on["delta_vs_baseline_mean_action"]["per_seed"] == pytest.approx([0.5, 0.5])
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "| state_head (stale) |" in md and f"on `observer_policy.norm_reward={other}`" in md
     assert "`state_head` (observer.norm_reward)" in md

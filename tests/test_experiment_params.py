@@ -75,6 +75,11 @@ def test_bench_saves_each_seed_and_a_rerun_resumes(tmp_path, monkeypatch):
     kept = json.loads((tmp_path / "superseded" / f"seed_1_{commit}.json").read_text())
     assert kept["config"] == saved["config"]  # the earlier experiment's seed is kept, not overwritten
     assert json.loads((tmp_path / "seed_1.json").read_text())["config"]["observer_updates"] == 3
+    assert (tmp_path / "superseded" / "metrics" / f"seed_1_{commit}" / "lfl.csv").exists()  # its metrics too
+    lfl_mujoco.run_seeds(cfgs, tmp_path)  # back to the first experiment at the same commit: a second name
+    assert calls == [0, 1, 0, 1, 0, 1]
+    again = json.loads((tmp_path / "superseded" / f"seed_1_{commit}_1.json").read_text())
+    assert again["config"]["observer_updates"] == 3 and kept["config"] == saved["config"]  # neither lost
 
 
 def test_demo_refuses_a_bad_set_or_params_file_before_starting_anything(tmp_path, capsys):

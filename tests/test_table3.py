@@ -211,12 +211,24 @@ def test_a_seed_from_before_its_params_file_changed_is_marked_stale(tmp_path):
     assert env["stale_seeds"] == {"1": ["observer.norm_reward"]}
     md = (tmp_path / "table3.md").read_text()
     assert f"**Stale**: seed(s) 1 ran an experiment that is not `{params}`" in md
-    assert "differs in observer.norm_reward" in md
+    assert "at this commit (observer.norm_reward); rerunning" in md
     assert "| 2 (1 stale) |" in readme.read_text()
-    # A seed whose params file cannot be read is never taken for the file's experiment.
     (d / "seed_1.json").unlink()
     table3.write_table3(tmp_path, None)
     assert json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"] == {}
+    # A seed run with --set is the file's experiment with those overrides, and not the file's without.
+    record = json.loads((d / "seed_0.json").read_text())
+    record["config"] = json.loads(
+        json.dumps(asdict(experiment_from_params(table3.repo_root() / params, 0, {"observer_policy.num_updates": 3})))
+    )
+    for overrides, stale in (
+        ({}, {"0": ["observer_updates", "observer.num_updates"]}),
+        ({"observer_policy.num_updates": 3}, {}),
+    ):
+        (d / "seed_0.json").write_text(json.dumps(record | {"overrides": overrides}))
+        table3.write_table3(tmp_path, None)
+        assert json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"] == stale
+    # A seed whose params file cannot be read is never taken for the file's experiment.
     record = json.loads((d / "seed_0.json").read_text()) | {"params_file": "gone.yaml"}
     (d / "seed_0.json").write_text(json.dumps(record))
     table3.write_table3(tmp_path, None)

@@ -13,9 +13,9 @@
 # of the paper's spacing whose last policy clears the zero action in both modes while rising
 # (sampled 734 -> 1079, mean action 1029 -> 1682; 10..30 ends at 966 sampled).
 # Not the paper's: the observer's PPO scales its reward by the running std of the discounted
-# return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
-# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
-# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
+# return (observer_policy norm_reward, VecNormalize's reward scaling); on HalfCheetah and Hopper,
+# unscaled, the critic's loss is in the thousands and the shared gradient-norm clip starves the actor. Not measured on
+# Ant; it lifted lfl on HalfCheetah and Hopper and changed nothing on Reacher (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: Ant-v5

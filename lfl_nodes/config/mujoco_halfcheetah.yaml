@@ -5,8 +5,8 @@
 # last policy (see docs/results/analysis_HalfCheetah-v5.md).
 # Not the paper's: the observer's PPO scales its reward by the running std of the discounted
 # return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
-# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
-# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
+# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on the
+# same learner runs, lfl's mean-action score +0.45 [+0.19, +0.92] over 3 seeds (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5

@@ -7,8 +7,8 @@
 # the observer learned to fall (normalised -2.17, with it 2.01 on seed 0; docs/results/analysis_Hopper-v5.md).
 # Not the paper's: the observer's PPO scales its reward by the running std of the discounted
 # return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
-# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
-# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
+# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on the
+# same learner runs, lfl's mean-action score +2.22 [+1.56, +2.88] over 2 seeds (table3_ablations.md).
 learner:
   ros__parameters:
     env_id: Hopper-v5

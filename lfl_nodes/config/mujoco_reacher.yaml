@@ -4,9 +4,10 @@
 # network and clones its last policy (the paper: one fit per trajectory; here those fits see a KL of
 # 3.57 per improvement against the true 0.011). See docs/results/mujoco_Reacher-v5.md.
 # Not the paper's: the observer's PPO scales its reward by the running std of the discounted
-# return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
-# loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on 3
-# seeds, lfl's mean-action score +0.45 on HalfCheetah, none on Reacher (table3_ablations.md).
+# return (observer_policy norm_reward, VecNormalize's reward scaling); on HalfCheetah and Hopper,
+# unscaled, the critic's loss is in the thousands and the shared gradient-norm clip starves the actor. Here the loss is
+# small and it changed nothing (paired -0.05 [-0.15, +0.04], 3 seeds; table3_ablations.md); on for
+# consistency with the other envs, where it lifts lfl.
 learner:
   ros__parameters:
     env_id: Reacher-v5

@@ -36,7 +36,7 @@ from lfl_nodes.bench.experiment import (
 )
 from lfl_nodes.bench.lfl_mujoco import run_seeds
 from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
-from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, prob_improvement, summary
+from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, not_as_now, prob_improvement, summary
 
 
 def load_ablations(path: str | Path) -> dict:
@@ -122,9 +122,10 @@ def same_learner(a: dict, b: dict) -> bool:
 
 
 def ran(record: dict, cfg) -> list[str]:
-    """Where a saved record's experiment is not ``cfg`` (an ExperimentConfig); the PPO arms run
-    beside it do not count (each fit and PPO run seeds itself)."""
-    return [f for f in config_diff(record.get("config", {}), json.loads(json.dumps(asdict(cfg))), cfg) if f != "arms"]
+    """Where a saved record's experiment is not ``cfg`` (an ExperimentConfig); the PPO arms and the
+    oracle run beside it do not count (each fit and PPO run seeds itself)."""
+    diff = config_diff(record.get("config", {}), json.loads(json.dumps(asdict(cfg))), cfg)
+    return [f for f in diff if f not in ("arms", "oracle")]
 
 
 def same_learner_references(records: list[dict], pool: list[dict], base_cfgs: dict[int, object]) -> list:
@@ -135,8 +136,12 @@ def same_learner_references(records: list[dict], pool: list[dict], base_cfgs: di
     for r in records:
         seed = r["result"]["seed"]
         cfg = base_cfgs.get(seed)
-        found = (b for b in pool if b is not r and b["result"]["seed"] == seed and same_learner(r, b))
-        out.append(next((b for b in found if cfg is not None and not ran(b, cfg)), None))
+        found = [b for b in pool if b is not r and b["result"]["seed"] == seed and cfg is not None and not ran(b, cfg)]
+        found = [b for b in found if same_learner(r, b)]
+        # Equal configs on one learner run give equal results; still, prefer the run of the record's
+        # own commit, then the newest.
+        found.sort(key=lambda b: (b.get("commit") == r.get("commit"), b.get("date", "")), reverse=True)
+        out.append(found[0] if found else None)
     return out
 
 
@@ -216,10 +221,12 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     if base_recs:
         rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
                                 base_recs, base_recs))  # fmt: skip
-        now = {s: experiment_from_params(repo_root() / spec["params_file"], s) for s in base_all}
-        rows[0]["stale"] = sorted({f for r in base_recs for f in ran(r, now[r["result"]["seed"]])})
-    saved = {name: load_seeds(out_dir / "table3_ablations" / env / name) for name in spec["variants"]}
-    pool = [*base_all.values(), *load_seeds(t3 / "superseded"), *(r for recs in saved.values() for r in recs)]
+        rows[0]["stale"] = sorted({f for r in base_recs for f in not_as_now(r)})
+    variants = out_dir / "table3_ablations" / env
+    saved = {name: load_seeds(variants / name) for name in spec["variants"]}
+    # References: every saved run of this env, current or superseded (a rerun keeps the old one).
+    pool = [*base_all.values(), *load_seeds(t3 / "superseded"), *(r for recs in saved.values() for r in recs),
+            *(r for name in spec["variants"] for r in load_seeds(variants / name / "superseded"))]  # fmt: skip
     not_run = []
     for name, v in spec["variants"].items():
         recs = saved[name]
@@ -254,10 +261,16 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
             f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
-    stale = [f"`{r['variant']}` ({', '.join(r['stale'])})" for r in rows if r.get("stale")]
+    stale = [
+        f"`{r['variant']}` ({', '.join(r['stale'])})" for r in rows if r.get("stale") and r["variant"] != "baseline"
+    ]
+    if rows and rows[0]["variant"] == "baseline" and rows[0]["stale"]:
+        why += (f"\n\nThe baseline is stale: Table 3's seeds are not `{spec['params_file']}` as it is now "
+                f"({', '.join(rows[0]['stale'])}; `scripts/bench_lfl_mujoco --params-file {spec['params_file']}` "
+                "reruns them).")  # fmt: skip
     if stale:
         why += ("\n\nStale (saved seeds that are not the variant as the files give it now, differing in the "
-                "fields named; rerunning the file reruns them): " + ", ".join(stale) + ".")  # fmt: skip
+                "fields named; rerunning this ablation file reruns them): " + ", ".join(stale) + ".")  # fmt: skip
     if not_run:
         why += (
             "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."

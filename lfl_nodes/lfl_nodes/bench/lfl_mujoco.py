@@ -28,7 +28,7 @@ from lfl_nodes.bench.experiment import (
     experiment_from_params,
     run_experiment,
 )
-from lfl_nodes.bench.params import parse_sets
+from lfl_nodes.bench.params import parse_sets, shown
 from lfl_nodes.bench.results import config_diff, repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
 
@@ -37,6 +37,22 @@ def same_config(saved: dict | None, config: dict, cfg) -> bool:
     """``saved`` is ``config`` (results.config_diff: a field added to the code since it was saved counts
     as saved at its default)."""
     return saved is not None and not config_diff(saved, config, cfg)
+
+
+def supersede(path: Path, metrics: Path, commit: str) -> Path:
+    """Move a saved seed of an earlier experiment (and its metrics) to superseded/ beside it, as
+    seed_<n>_<commit>[_<k>].json (never over another): an ablation row measured against that
+    experiment still needs it as its reference."""
+    base = path.parent / "superseded" / f"{path.stem}_{commit}"
+    keep, k = base.with_suffix(".json"), 1
+    while keep.exists():
+        keep, k = base.parent / f"{base.name}_{k}.json", k + 1
+    keep.parent.mkdir(exist_ok=True)
+    path.replace(keep)
+    if metrics.is_dir():
+        (keep.parent / "metrics").mkdir(exist_ok=True)
+        metrics.replace(keep.parent / "metrics" / keep.stem)
+    return keep
 
 
 def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = None,
@@ -58,10 +74,7 @@ def run_seeds(cfgs: list[ExperimentConfig], seed_dir: Path, meta: dict | None = 
                 logging.info(f"[seed {seed}] loaded from {path} (same experiment)")
                 results.append(saved["result"])
                 continue
-            # Kept, not overwritten: an ablation run against the earlier experiment still needs it.
-            keep = seed_dir / "superseded" / f"seed_{seed}_{saved.get('commit', 'unknown')}.json"
-            keep.parent.mkdir(exist_ok=True)
-            path.replace(keep)
+            keep = supersede(path, seed_dir / "metrics" / f"seed_{seed}", saved.get("commit", "unknown"))
             logging.info(f"[seed {seed}] {path} is from another experiment (kept as {keep}): rerunning")
         t0 = time.perf_counter()
         learner = learner_for(cfg) if learner_for is not None else None
@@ -108,7 +121,9 @@ def main(argv=None) -> int:
         raise SystemExit(f"error: {e}") from None
     env = cfgs[0].learner.env_id
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
-    run_seeds(cfgs, out_dir / "table3_seeds" / env, {"params_file": args.params_file, "overrides": overrides})
+    # The file as the repo names it (results are read again from other directories and machines).
+    meta = {"params_file": shown(args.params_file), "overrides": overrides}
+    run_seeds(cfgs, out_dir / "table3_seeds" / env, meta)
     readme = None if args.results_dir else repo_root() / "README.md"
     md = write_table3(out_dir, readme)
     print(md.read_text())

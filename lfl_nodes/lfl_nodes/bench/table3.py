@@ -151,7 +151,7 @@ def env_markdown(env: str, t: dict) -> str:
     if t.get("stale_seeds"):
         fields_ = sorted({f for d in t["stale_seeds"].values() for f in d})
         stale = (f"\n**Stale**: seed(s) {', '.join(t['stale_seeds'])} ran an experiment that is not "
-                 f"`{t['params_file']}`{sets} at this commit (it differs in {', '.join(fields_)}); rerunning "
+                 f"`{t['params_file']}`{sets} at this commit ({'; '.join(fields_)}); rerunning "
                  f"`scripts/bench_lfl_mujoco --params-file {t['params_file']}{sets} --seeds {t['seeds']}` "
                  "reruns those seeds.\n")  # fmt: skip
     return f"""## {env}: {t["seeds"]} seeds (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
