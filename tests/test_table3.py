@@ -208,11 +208,12 @@ def test_a_seed_from_before_its_params_file_changed_is_marked_stale(tmp_path):
     readme.write_text(f"{table3.README_BEGIN}\n{table3.README_END}\n")
     table3.write_table3(tmp_path, readme)
     env = json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]
-    assert env["stale_seeds"] == {"1": ["observer.norm_reward"]}
     md = (tmp_path / "table3.md").read_text()
-    assert f"**Stale**: seed(s) 1 ran an experiment that is not `{params}`" in md
-    assert "at this commit (observer.norm_reward); rerunning" in md
-    assert "| 2 (1 stale) |" in readme.read_text()
+    assert f"Seed(s) 1 are not counted: they ran an experiment that is not `{params}`" in md
+    assert "at this commit (observer.norm_reward); rerunning" in md and "## Hopper-v5: 1 seeds" in md
+    assert "| 1 (of 2) |" in readme.read_text()  # never a mix of two experiments
+    assert env["seeds"] == 1 and env["stale_excluded"] == {"1": ["observer.norm_reward"]}
+    assert env["stale_seeds"] == {}
     (d / "seed_1.json").unlink()
     table3.write_table3(tmp_path, None)
     assert json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"] == {}

@@ -81,6 +81,7 @@ def env_table(records: list[dict]) -> dict:
           for m in MODES if "lfl" in arms}  # fmt: skip
     return {
         "seeds": len(results),
+        "seed_list": [r["seed"] for r in results],
         "arms": raw,
         "normalized": norm,
         "learner_first": {m: summary([r["scores"]["learner_first"][m] for r in results]) for m in MODES},
@@ -143,11 +144,17 @@ def env_markdown(env: str, t: dict) -> str:
     corr = corr or "not measured"
     detail = "\n".join(
         f"- seed {i}: " + "; ".join(f"{k}: " + ", ".join(f"{s} {v:.2f}" for s, v in d.items()) for k, d in c.items())
-        for i, c in enumerate(t["reward_corr_detail"])
+        for i, c in zip(t.get("seed_list", range(t["seeds"])), t["reward_corr_detail"], strict=True)
     )  # fmt: skip
     checks = "; ".join(f"{k}: {'yes' if v else '**no**'}" for k, v in targets(t).items())
     sets = "".join(f" --set {k}={v}" for k, v in t["overrides"].items())
     stale = ""
+    if t.get("stale_excluded"):
+        fields_ = sorted({f for d in t["stale_excluded"].values() for f in d})
+        stale = (f"\nSeed(s) {', '.join(t['stale_excluded'])} are not counted: they ran an experiment that is not "
+                 f"`{t['params_file']}`{sets} at this commit ({'; '.join(fields_)}); rerunning "
+                 f"`scripts/bench_lfl_mujoco --params-file {t['params_file']}{sets} --seeds "
+                 f"{t['seeds'] + len(t['stale_excluded'])}` reruns them.\n")  # fmt: skip
     if t.get("stale_seeds"):
         fields_ = sorted({f for d in t["stale_seeds"].values() for f in d})
         stale = (f"\n**Stale**: seed(s) {', '.join(t['stale_seeds'])} ran an experiment that is not "
@@ -229,6 +236,7 @@ def readme_table(data: dict) -> str:
             f"{c[k]:.2f} ({ps.get(k, float('nan')):.2f})" if k in c else "-" for k in ("lfl", "trex_time")
         )
         seeds = f"{t['seeds']} ({len(t['stale_seeds'])} stale)" if t.get("stale_seeds") else t["seeds"]
+        seeds = f"{seeds} (of {t['seeds'] + len(t['stale_excluded'])})" if t.get("stale_excluded") else seeds
         rows.append(f"| {link} | {PAPER_TABLE3.get(env, '-')} | {seeds} | {n['lfl']['sampled']['iqm']:.2f} | "
                     f"{n['lfl']['mean_action']['iqm']:.2f} | {rival} | {corr} |")  # fmt: skip
     return "\n".join(rows)
@@ -251,7 +259,11 @@ def write_table3(results_dir: Path | None = None, readme: Path | None = None) ->
     found = sorted(p.name for p in seed_root.iterdir() if p.is_dir()) if seed_root.is_dir() else []
     for env in [e for e in ENVS if e in found] + [e for e in found if e not in ENVS]:
         records = load_seeds(seed_root / env)
-        if records:
+        stale = {r["result"]["seed"]: d for r in records if (d := not_as_now(r))}
+        fresh = [r for r in records if r["result"]["seed"] not in stale]
+        if fresh and stale:  # a rerun under way: the params file's seeds only, never a mix of two experiments
+            envs[env] = env_table(fresh) | {"stale_excluded": {str(s): d for s, d in stale.items()}}
+        elif records:
             envs[env] = env_table(records)
     data = {"envs": envs}
     body = ["# Table 3: does the recovered reward carry the task beyond the clone?", "",
