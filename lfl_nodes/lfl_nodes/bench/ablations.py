@@ -216,12 +216,15 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     t3 = out_dir / "table3_seeds" / env
     base_all = {r["result"]["seed"]: r for r in load_seeds(t3)}
     seeds = range(int(spec["seeds"]))
+    stale = {s: not_as_now(r) for s, r in base_all.items()}
     base_recs = [base_all[s] for s in seeds if s in base_all]
+    # Where Table 3 is being rerun, its seeds of the params file as it is now, not a mix of both.
+    base_recs = [r for r in base_recs if not stale[r["result"]["seed"]]] or base_recs
     rows = []
     if base_recs:
         rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
                                 base_recs, base_recs))  # fmt: skip
-        rows[0]["stale"] = sorted({f for r in base_recs for f in not_as_now(r)})
+        rows[0]["stale"] = sorted({f for r in base_recs for f in stale[r["result"]["seed"]]})
     variants = out_dir / "table3_ablations" / env
     saved = {name: load_seeds(variants / name) for name in spec["variants"]}
     # References: every saved run of this env, current or superseded (a rerun keeps the old one).
