@@ -264,16 +264,16 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
             f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
     why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
-    stale = [
+    stale_rows = [
         f"`{r['variant']}` ({', '.join(r['stale'])})" for r in rows if r.get("stale") and r["variant"] != "baseline"
     ]
     if rows and rows[0]["variant"] == "baseline" and rows[0]["stale"]:
         why += (f"\n\nThe baseline is stale: Table 3's seeds are not `{spec['params_file']}` as it is now "
                 f"({', '.join(rows[0]['stale'])}; `scripts/bench_lfl_mujoco --params-file {spec['params_file']}` "
                 "reruns them).")  # fmt: skip
-    if stale:
+    if stale_rows:
         why += ("\n\nStale (saved seeds that are not the variant as the files give it now, differing in the "
-                "fields named; rerunning this ablation file reruns them): " + ", ".join(stale) + ".")  # fmt: skip
+                "fields named; rerunning this ablation file reruns them): " + ", ".join(stale_rows) + ".")  # fmt: skip
     if not_run:
         why += (
             "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."
