@@ -28,12 +28,13 @@ def repo_root() -> Path:
 
 def git_commit() -> str:
     """The short commit of HEAD, with "-dirty" when tracked code differs from it; "unknown"
-    outside a git work tree. Committed results (docs/results) do not change the code that writes
-    them: a bench that resumes rewrites its own per-seed files and must not call its next seed
-    -dirty."""
+    outside a git work tree. Committed results (docs/results) and the README's generated results
+    table do not change the code that writes them: a bench that resumes, or a second bench run in
+    the same tree, rewrites them and must not call its next result -dirty."""
     root = repo_root()
     head = _git("rev-parse", "--short", "HEAD", cwd=root)
     if not head:
         return "unknown"
-    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)docs/results", cwd=root)
+    results = (":(exclude)docs/results", ":(exclude)README.md")
+    dirty = _git("status", "--porcelain", "--untracked-files=no", "--", ".", *results, cwd=root)
     return head + ("-dirty" if dirty else "")
