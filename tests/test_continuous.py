@@ -15,6 +15,7 @@ from lfl_nodes.core.algorithm1 import (
     DriftGaussian,
     FitCancelled,
     RewardFunction,
+    clone_policy,
     fit_policies,
     fit_reward,
 )
@@ -257,12 +258,13 @@ def test_successor_states_are_found_in_the_shared_state_batch():
         assert torch.equal(states[k][index[k, : len(o2)]], torch.as_tensor(o2))
 
 
-@pytest.mark.parametrize("state_head", [0, 16])
-def test_reward_model_safetensors_round_trip_is_bit_identical(state_head):
+@pytest.mark.parametrize("kw", [{}, {"state_head": 16}, {"reward_input": "state"}])
+def test_reward_model_safetensors_round_trip_is_bit_identical(kw):
     trajs, _, _ = quadratic_bandit(1, n=256)
-    cfg = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20, state_head=state_head)
+    cfg = Algorithm1Config(policy_steps=20, reward_init_steps=20, consistency_steps=20, **kw)
     model = fit_reward(trajs, cfg)
-    assert any(k.startswith("state.") for k in model.reward_state) == bool(state_head)
+    assert any(k.startswith("state.") for k in model.reward_state) == bool(cfg.state_head)
+    assert any(k.startswith("nets.") for k in model.reward_state) == (cfg.reward_input == "state")
     tensors = {k: v.numpy() for k, v in model.reward_state.items()}
     data = encode_tensors(tensors)
     back = decode_tensors(data, sha256(data), "model")
@@ -812,3 +814,39 @@ def test_a_trust_region_learner_model_puts_the_rewards_peak_ahead_of_the_learner
     assert abs(means["paper"] - 1.0) < 0.1 and 0.4 < means["trust_region"] - means["paper"] < 1.0, means
     with pytest.raises(ValueError, match="beta_m"):
         Algorithm1Config(beta_m=-1.0)
+
+
+def linear_quadratic_improvement(seed, n=4096, q=1.0, gamma=0.9, alpha=0.3, k1=-0.5, std1=0.5):
+    """s' = s + a, r(s) = -q s^2 (state only), pi_1 = N(k1 s, std1^2). Its soft value is -P s^2 + c
+    with P = q / (1 - gamma (1 + k1)^2), so SPI(pi_1) is exactly N(-s, alpha / (2 gamma P))."""
+    rng = np.random.default_rng(seed)
+    P = q / (1 - gamma * (1 + k1) ** 2)
+    z = np.zeros(n, bool)
+    stats = dict(obs_mean=np.zeros(1), obs_var=np.ones(1), obs_count=1.0)
+    trajs = []
+    for k, (gain, std) in enumerate([(k1, std1), (-1.0, math.sqrt(alpha / (2 * gamma * P)))]):
+        s = rng.uniform(-1.5, 1.5, (n, 1)).astype(np.float32)
+        a = (gain * s + rng.normal(0, std, (n, 1))).astype(np.float32)
+        trajs.append(Trajectory(s, s + a, a, z, z, policy_index=k, **stats))
+    return trajs
+
+
+def test_state_only_recovery_finds_a_state_reward_that_ignores_the_action():
+    """Sec. 4.3: under deterministic dynamics the state-only R(s) of the consistency fit is the true
+    reward up to a constant (and alpha_m / alpha); the clone is the one the paper's reward starts from."""
+    trajs = linear_quadratic_improvement(0, n=2048)
+    cfg = Algorithm1Config(reward_input="state", policy_model="drift", gamma=0.9, policy_steps=500,
+                           consistency_steps=1000, seed=0)  # fmt: skip
+    model = fit_reward(trajs, cfg)
+    assert model.architecture["kind"] == "state_mlp"
+    r = RewardFunction(model.reward_state, model.architecture, model.norm)
+    s = np.linspace(-1.2, 1.2, 25, dtype=np.float32)[:, None]
+    a = np.random.default_rng(1).normal(size=(25, 1)).astype(np.float32)
+    assert np.array_equal(r(s, a), r(s, -a))
+    assert np.corrcoef(r(s, a), -(s[:, 0] ** 2))[0, 1] > 0.98
+    clone, _ = clone_policy(trajs, cfg)
+    assert all(torch.equal(v, clone[k]) for k, v in model.cloned_policy.items())
+    with pytest.raises(ValueError, match="reward_input"):
+        Algorithm1Config(reward_input="states")
+    with pytest.raises(ValueError, match="state_head and residual"):
+        Algorithm1Config(reward_input="state", state_head=16)

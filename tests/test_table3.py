@@ -125,7 +125,7 @@ def test_the_clone_reward_is_alpha_m_times_the_clones_log_density():
     # Through a checkpoint header as any reward model: the kind decides the network.
     back = RewardFunction(control.reward_state, json.loads(json.dumps(control.architecture)), norm)
     np.testing.assert_allclose(back(s, a), reward_function(control)(s, a))
-    with pytest.raises(ValueError, match="known: gaussian_log_density, trex_state"):
+    with pytest.raises(ValueError, match="known: gaussian_log_density, state_mlp, trex_state"):
         RewardFunction({}, {"kind": "gail"}, norm)
 
 

@@ -79,3 +79,9 @@ variants:
     arms: [lfl, clone_reward]
     why: the observer's PPO keeps the clone's std (ln std frozen), so that narrowing the action noise
       cannot pay and any sampled gain has to come from the mean action
+  state_only:
+    set: {observer.neural_reward_input: state}
+    arms: [lfl]
+    why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (equal
+      to the true reward up to a constant under deterministic dynamics). Like T-REX's reward it cannot
+      pay for acting like the clone, only for the states reached; the clone is the baseline's

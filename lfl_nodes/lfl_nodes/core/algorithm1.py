@@ -44,7 +44,7 @@ from lfl_nodes.core.policy_fits import (
     StopCheck,
     fit_policies,
 )
-from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult, RewardNet
+from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult, RewardNet, TrexNet
 from lfl_nodes.core.shaping import fit_consistency
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -110,6 +110,11 @@ class Algorithm1Config:
     # state, so the paper's reward cannot say which states are better; Theorem 2's r_bar can
     # (its KL term depends on s). c starts at 0, so the initialisation is still ln pi_phi.
     state_head: int = 0
+    # What the reward sees. "state_action": the paper's r_phi(s, a), initialised at ln pi_phi (step
+    # 3). "state": sec. 4.3's state-only recovery, a tanh MLP R(s) (two layers of policy_hidden,
+    # starting at 0) fitted by the same consistency step; under deterministic dynamics R equals the
+    # true reward up to a constant. It cannot reward acting like the clone, only reaching states.
+    reward_input: str = "state_action"
     # Publish r_phi minus its initialisation ln pi_phi: only what the consistency step (inverting the
     # improvements) changed, without the clone's log-density, whose maximiser is the clone's mean.
     # Off: the paper's reward.
@@ -160,6 +165,10 @@ class Algorithm1Config:
             raise ValueError(f"policy_std must be fixed or state, got {self.policy_std!r}")
         if self.policy_model not in ("independent", "drift"):
             raise ValueError(f"policy_model must be independent or drift, got {self.policy_model!r}")
+        if self.reward_input not in ("state_action", "state"):
+            raise ValueError(f"reward_input must be state_action or state, got {self.reward_input!r}")
+        if self.reward_input == "state" and (self.state_head or self.residual):
+            raise ValueError("state_head and residual act on ln pi_phi, which reward_input=state has not")
         if self.policy_model == "drift" and self.clone_pool_init:
             raise ValueError("clone_pool_init does not apply to policy_model=drift (its clone is the drift "
                              "model's last policy)")  # fmt: skip
@@ -230,7 +239,10 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     t0 = time.perf_counter()
     density = pols_member(clone_source, obs.K, hidden) if from_step1 else _step3_clone(obs, cfg, hidden, should_stop)
     fit_losses.update({f"clone_{k}": v for k, v in getattr(density, "fit_info", {}).items()})
-    reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
+    if cfg.reward_input == "state":
+        reward = TrexNet(1, d, cfg.policy_hidden, out_std=0.0).to(device)  # R(s) = 0 at the start
+    else:
+        reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     init_density = {k: v.detach().clone() for k, v in density.state_dict().items()}
     phase_done("reward_init", t0)
@@ -249,7 +261,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         with torch.no_grad():
             r = reward(s_last.reshape(1, -1, d), obs.acts[:K].reshape(1, -1, a_dim)).reshape(K, -1)
         absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
-    arch = {"kind": "gaussian_log_density", "obs_dim": d, "act_dim": a_dim, "hidden": hidden,
+    state_only = cfg.reward_input == "state"
+    arch = {"kind": "state_mlp" if state_only else "gaussian_log_density", "obs_dim": d, "act_dim": a_dim,
+            "hidden": cfg.policy_hidden if state_only else hidden, **({"ensemble": 1} if state_only else {}),
             "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": cfg.clip_obs, "improvements": K,
             "kl_target": cfg.kl_target, "policy_model": "given" if policies is not None else cfg.policy_model,
             "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing,

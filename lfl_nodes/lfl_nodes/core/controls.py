@@ -29,8 +29,8 @@ def clone_reward_model(model: RewardModelResult, trajectories: list[Trajectory],
     with torch.random.fork_rng(devices=[]):  # the network's (overwritten) init must not move the global RNG
         density = BatchedGaussian.from_actors([model.cloned_policy])
     state = {f"density.{k}": v.detach().clone() for k, v in density.state_dict().items()}
-    a = model.architecture
-    arch = {"kind": "gaussian_log_density", "obs_dim": a["obs_dim"], "act_dim": a["act_dim"], "hidden": a["hidden"],
+    a, hidden = model.architecture, density.mean.W[0].shape[2]  # the clone's width, whatever the reward's
+    arch = {"kind": "gaussian_log_density", "obs_dim": a["obs_dim"], "act_dim": a["act_dim"], "hidden": hidden,
             "clip_obs": a["clip_obs"], "state_head": 0, "reward_scale": alpha_m, "absorbing_reward": 0.0}  # fmt: skip
     if absorbing_quantile >= 0:
         fn = RewardFunction(state, arch, model.norm)

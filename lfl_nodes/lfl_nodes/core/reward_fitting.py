@@ -58,7 +58,8 @@ def fit_reward_model(
         architecture={**m.architecture, **settings},
         losses=m.losses, obs_mean=m.obs_mean.tolist(), obs_var=m.obs_var.tolist(), obs_count=m.obs_count,
         policy_architecture={"kind": "gaussian_actor", "obs_dim": m.architecture["obs_dim"],
-                             "act_dim": m.architecture["act_dim"], "hidden": m.architecture["hidden"]},
+                             "act_dim": m.architecture["act_dim"],
+                             "hidden": int(m.cloned_policy["mean.0.weight"].shape[0])},  # the clone's, not the reward's
         commit=git_commit(),
     )  # fmt: skip
     to_np = lambda d: {k: v.numpy() for k, v in d.items()}  # noqa: E731

@@ -1,6 +1,7 @@
 """The reward models the observer can learn, what a fit returns, and the runtime reward function
 the observer's PPO calls: Algorithm 1's r(s, a) = ln pi_phi(a|s) [+ c(s)] (kind
-``gaussian_log_density``) and T-REX's state-only ensemble (kind ``trex_state``)."""
+``gaussian_log_density``) or its state-only R(s) (kind ``state_mlp``, sec. 4.3), and T-REX's
+state-only ensemble (kind ``trex_state``)."""
 
 from __future__ import annotations
 
@@ -38,11 +39,12 @@ class RewardNet(nn.Module):
 
 
 class TrexNet(nn.Module):
-    """T-REX's reward: n state-only tanh nets; the reward is their mean."""
+    """A state-only reward: n tanh nets (two hidden layers); the reward is their mean. T-REX's
+    ensemble, and with n = 1 Algorithm 1's R(s) (``out_std`` 0: it starts at 0)."""
 
-    def __init__(self, n: int, obs_dim: int, hidden: int):
+    def __init__(self, n: int, obs_dim: int, hidden: int, out_std: float = 1.0):
         super().__init__()
-        self.nets = BatchedMLP(n, [obs_dim, hidden, hidden, 1])
+        self.nets = BatchedMLP(n, [obs_dim, hidden, hidden, 1], out_std=out_std)
 
     def members(self, obs: torch.Tensor) -> torch.Tensor:
         """(n, B, d) -> (n, B): each member's reward on its own rows."""
@@ -54,7 +56,7 @@ class TrexNet(nn.Module):
         return self.members(obs.expand(n, -1, -1)).mean(0, keepdim=True)
 
 
-REWARD_KINDS = ("gaussian_log_density", "trex_state")
+REWARD_KINDS = ("gaussian_log_density", "state_mlp", "trex_state")
 
 
 MAX_WIDTH, MAX_ENSEMBLE = 4096, 64  # a header from the network is refused before it sizes an allocation
@@ -83,7 +85,7 @@ def reward_net(a: dict) -> nn.Module:
             raise ValueError(f"architecture residual_scale must be a number in (0, 10], got {scale!r}")
         return RewardNet(1, a["obs_dim"], a["act_dim"], a["hidden"], int(a.get("state_head", 0)), residual=residual,
                          residual_scale=float(scale))  # fmt: skip
-    if a.get("kind") == "trex_state":
+    if a.get("kind") in ("trex_state", "state_mlp"):
         return TrexNet(int(a["ensemble"]), a["obs_dim"], a["hidden"])
     raise ValueError(f"unsupported reward architecture {a.get('kind')!r} (known: {', '.join(REWARD_KINDS)})")
 
