@@ -20,3 +20,10 @@ variants:
     arms: [lfl, clone_reward]
     why: the baseline's settings run again beside a variant measured on another machine (a seed's
       learner is the same run only on the same CPU model)
+  state_only:
+    set: {observer.neural_reward_input: state}
+    arms: [lfl]
+    why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (equal
+      to the true reward up to a constant under deterministic dynamics). It cannot pay for acting like
+      the clone, only for the states reached (Reacher's reward is the fingertip's distance to the
+      target, in the state, less a control cost); the clone is the baseline's
