@@ -85,3 +85,9 @@ variants:
     why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (equal
       to the true reward up to a constant under deterministic dynamics). Like T-REX's reward it cannot
       pay for acting like the clone, only for the states reached; the clone is the baseline's
+  spaced_window:
+    set: {learner.publish_from: 20, learner.publish_every: 2}
+    arms: [lfl, clone_reward]
+    why: every 2nd policy of 20..40 (11 policies, as the baseline), so that each observed improvement
+      is two of the learner's updates and its KL about twice the baseline's; the state_only and
+      residual rows suggest the inverted reward is limited by how little one update changes
