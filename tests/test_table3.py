@@ -210,7 +210,7 @@ def test_a_seed_from_before_its_params_file_changed_is_marked_stale(tmp_path):
     env = json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]
     md = (tmp_path / "table3.md").read_text()
     assert f"Seed(s) 1 are not counted: they ran an experiment that is not `{params}`" in md
-    assert "at this commit (observer.norm_reward); rerunning" in md and "## Hopper-v5: 1 seeds" in md
+    assert "at this commit (observer.norm_reward); rerunning" in md and "## Hopper-v5: 1 seed (paper" in md
     assert "| 1 (of 2) |" in readme.read_text()  # never a mix of two experiments
     assert env["seeds"] == 1 and env["stale_excluded"] == {"1": ["observer.norm_reward"]}
     assert env["stale_seeds"] == {}

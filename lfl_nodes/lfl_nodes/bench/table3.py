@@ -161,7 +161,8 @@ def env_markdown(env: str, t: dict) -> str:
                  f"`{t['params_file']}`{sets} at this commit ({'; '.join(fields_)}); rerunning "
                  f"`scripts/bench_lfl_mujoco --params-file {t['params_file']}{sets} --seeds {t['seeds']}` "
                  "reruns those seeds.\n")  # fmt: skip
-    return f"""## {env}: {t["seeds"]} seeds (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
+    n_seeds = f"{t['seeds']} seed{'' if t['seeds'] == 1 else 's'}"
+    return f"""## {env}: {n_seeds} (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
 
 `{t["params_file"]}`{sets}; seeds from commit(s) {", ".join(t["seed_commits"])}; {t["eval_episodes"]} evaluation
 episodes per policy (seeds {t["eval_seed"]}..), the same for every arm. ![{env}](table3_{env}.png)
