@@ -113,6 +113,10 @@ def targets(t: dict) -> dict[str, bool]:
     return out
 
 
+def seeds_text(n: int) -> str:
+    return f"{n} seed{'' if n == 1 else 's'}"
+
+
 def fmt_iqm(s: dict) -> str:
     return f"{s['iqm']:.2f} [{s['ci'][0]:.2f}, {s['ci'][1]:.2f}]"
 
@@ -161,8 +165,7 @@ def env_markdown(env: str, t: dict) -> str:
                  f"`{t['params_file']}`{sets} at this commit ({'; '.join(fields_)}); rerunning "
                  f"`scripts/bench_lfl_mujoco --params-file {t['params_file']}{sets} --seeds {t['seeds']}` "
                  "reruns those seeds.\n")  # fmt: skip
-    n_seeds = f"{t['seeds']} seed{'' if t['seeds'] == 1 else 's'}"
-    return f"""## {env}: {n_seeds} (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
+    return f"""## {env}: {seeds_text(t["seeds"])} (paper, sampled: {PAPER_TABLE3.get(env, "n/a")})
 
 `{t["params_file"]}`{sets}; seeds from commit(s) {", ".join(t["seed_commits"])}; {t["eval_episodes"]} evaluation
 episodes per policy (seeds {t["eval_seed"]}..), the same for every arm. ![{env}](table3_{env}.png)
@@ -195,7 +198,7 @@ def plot(data: dict, out_dir: Path) -> None:
         paper = PAPER_TABLE3.get(env, "")
         if mode == "sampled" and paper:
             ax.axhline(float(paper.split()[0]), color="C2", lw=0.8, label="paper (LfL, sampled)")
-        ax.set_title(f"{env}, {mode.replace('_', ' ')} ({t['seeds']} seeds)")
+        ax.set_title(f"{env}, {mode.replace('_', ' ')} ({seeds_text(t['seeds'])})")
         ax.set_ylabel("normalised score, IQM + 95 % CI")
         ax.tick_params(axis="x", rotation=45)
         ax.legend(fontsize=7)
