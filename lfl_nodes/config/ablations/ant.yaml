@@ -1,0 +1,16 @@
+# Table 3 ablations on Ant: scripts/bench_ablations lfl_nodes/config/ablations/ant.yaml
+# Each variant is mujoco_ant.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
+# PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
+# measured on where the file has changed since (applied before `set`; its runs are the reference).
+# Results: docs/results/table3_ablations.md
+params_file: lfl_nodes/config/mujoco_ant.yaml
+seeds: 3
+variants:
+  drift:
+    set: {observer.neural_policy_model: drift}
+    arms: [lfl, clone_reward]
+    why: step 1 as one time-conditioned policy model (HalfCheetah's and Reacher's setting) in place
+      of Hopper's independent fits. On Table 3's seed 0 the independent fits, 2048 pairs of Ant's
+      105-dim observations each, put the KL of each observed improvement at 3.5-3.9 where the
+      learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
+      policy (its sampled return 213 against 1096); the drift model's clone is its last policy
