@@ -176,6 +176,25 @@ def test_soft_objective_pays_entropy_and_a_frozen_std_stays_put():
         PPOConfig(soft_alpha=-0.1)
 
 
+def test_critic_warmup_fits_the_critic_alone_then_the_actor_learns():
+    """critic_warmup = 2 of 3 updates: the actor leaves the first two exactly as it started (the
+    same rollouts as without warm-up, none of the actor's losses) while the critic's loss falls;
+    the third update moves the actor. Without warm-up the first update already does."""
+    cfg = PPOConfig(env_id="Pendulum-v1", num_updates=3, seed=3, anneal=False, learning_rate=1e-3, **SMALL)
+    warm, plain = list(train(replace(cfg, critic_warmup=2))), list(train(cfg))
+    start = warm[0].policy.actor
+    for u in warm[:2]:
+        assert all(torch.equal(u.after.actor[k], start[k]) for k in start)
+        assert math.isnan(u.losses["policy_loss"]) and set(u.losses) == set(plain[0].losses)
+    assert warm[0].episode_returns == plain[0].episode_returns
+    assert warm[1].losses["value_loss"] < warm[0].losses["value_loss"]
+    assert not torch.equal(warm[2].after.actor["mean.0.weight"], start["mean.0.weight"])
+    assert not torch.equal(plain[0].after.actor["mean.0.weight"], start["mean.0.weight"])
+    assert math.isfinite(warm[2].losses["policy_loss"])
+    with pytest.raises(ValueError, match="critic_warmup"):
+        PPOConfig(num_updates=3, critic_warmup=3)  # no actor update left
+
+
 def test_recording_keeps_true_next_state_and_splits_termination_from_truncation():
     # Pendulum never terminates and is truncated at 200 steps.
     u = next(train(PPOConfig(env_id="Pendulum-v1", num_updates=1, seed=0, **SMALL)))

@@ -14,3 +14,10 @@ variants:
       105-dim observations each, put the KL of each observed improvement at 3.5-3.9 where the
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
+  critic_warmup:
+    set: {observer_policy.critic_warmup: 3}
+    arms: [lfl, clone_reward, true_reward]
+    why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone
+      held. On Table 3's seeds 0-1 even the true reward from the clone gains only 0.43-0.45 of the
+      learner's improvement in 30 updates (the learner, with a trained critic, gains all of it in
+      20); an untrained critic's first advantages are noise that the clone follows

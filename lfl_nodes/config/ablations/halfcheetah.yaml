@@ -91,3 +91,9 @@ variants:
     why: every 2nd policy of 20..40 (11 policies, as the baseline), so that each observed improvement
       is two of the learner's updates and its KL about twice the baseline's; the state_only and
       residual rows suggest the inverted reward is limited by how little one update changes
+  critic_warmup:
+    set: {observer_policy.critic_warmup: 3}
+    arms: [lfl, clone_reward, true_reward]
+    why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone
+      held (an untrained critic's first advantages are noise that the clone follows); Ant's row
+      says why

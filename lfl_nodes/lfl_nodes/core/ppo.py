@@ -18,6 +18,7 @@ epochs. Differences from CleanRL, each for LfL:
 from __future__ import annotations
 
 import copy
+import math
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -67,6 +68,10 @@ class PPOConfig:
     # state's reward).
     soft_alpha: float = 0.0
     learn_std: bool = True  # False freezes ln std at its initial (e.g. the cloned) value
+    # Updates at the start that fit the critic alone, the actor kept as it starts. An observer starts
+    # from a cloned actor beside an untrained critic, whose first advantages are noise the clone
+    # would follow. They count in num_updates (the same env steps). 0 = the paper's PPO.
+    critic_warmup: int = 0
     init_log_std: float = 0.0  # the actor's ln std before the first update (not with an init_actor)
     max_grad_norm: float = 0.5  # gradient-norm clip
     hidden: int = 64  # two tanh layers, actor and critic
@@ -98,6 +103,7 @@ class PPOConfig:
         check_range(self, "gamma gae_lambda", 0, 1)
         check_range(self, "soft_alpha env_workers vf_coef ent_coef torch_threads seed", 0)
         check_range(self, "record_env", -1, self.num_envs - 1)  # -1: none
+        check_range(self, "critic_warmup", 0, self.num_updates - 1)  # at least one actor update
         resolve_device(self.device)  # validates the name
         recorded_envs(self)  # validates publish_envs
 
@@ -291,6 +297,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         batch = T * N
         mb = batch // cfg.num_minibatches
         stats = {}
+        warmup = k < cfg.critic_warmup
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         params = list(agent.parameters())
 
@@ -305,6 +312,11 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
                 idx = perm[start : start + mb]
                 obs_mb = b_obs[idx]
                 opt.zero_grad(set_to_none=True)
+                if warmup:  # the actor has no gradient, so Adam leaves it as it is
+                    v_loss = value_step(obs_mb, b_ret[idx])
+                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+                    opt.step()
+                    continue
                 # The actor and the critic share no parameter: on the CPU the critic's forward and
                 # backward run on the second core while this thread does the actor's.
                 critic = pool.submit(value_step, obs_mb, b_ret[idx]) if pool is not None else None
@@ -322,6 +334,10 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
                 v_loss = critic.result() if critic is not None else value_step(obs_mb, b_ret[idx])
                 nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
                 opt.step()
+            if warmup:  # nan: no actor step (the metrics keep the same columns)
+                stats = {"policy_loss": math.nan, "value_loss": v_loss.item(), "approx_kl": math.nan,
+                         "clip_fraction": math.nan}  # fmt: skip
+                continue
             with torch.no_grad():
                 stats = {"policy_loss": pg.item(), "value_loss": v_loss.item(),
                          "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
