@@ -95,5 +95,6 @@ variants:
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
     why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone
-      held (an untrained critic's first advantages are noise that the clone follows); Ant's row
-      says why
+      held (an untrained critic's first advantages are noise that the clone follows). Measured here
+      first, where a seed costs 12 minutes, for Ant, where even the true reward gains under half of
+      the learner's improvement in 30 updates from the clone
