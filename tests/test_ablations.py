@@ -181,6 +181,8 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "`observer.neural_state_head=128`" in md and "0.70 [0.70, 0.70] (b)" in md
     assert "Not run yet: `all_envs` (`learner.publish_envs=all`)" in md
+    # what the file says was decided from a row is printed beside its reason
+    assert f"- `residual` (**{spec['variants']['residual']['verdict']}**): " in md
 
 
 def test_a_variant_is_compared_with_the_baseline_run_on_the_same_learner_run(tmp_path):
@@ -268,6 +270,7 @@ def test_a_bad_ablation_file_is_refused_with_its_name(tmp_path):
         "params_file: x\nvariants:\n  v: {arms: [bogus]}\n",
         "params_file: [\n",
         "params_file: x\nvariants:\n  v: {set: {}}\n",
+        "params_file: x\nvariants:\n  v: {set: {a: 1}, verdict: [lost]}\n",
     ):
         p.write_text(text)
         with pytest.raises(SystemExit, match=str(p)):

@@ -2,11 +2,12 @@
 # Each variant is mujoco_ant.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
 # PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
 # measured on where the file has changed since (applied before `set`; its runs are the reference).
-# Results: docs/results/table3_ablations.md
+# `verdict`: what the measured rows decided (kept, lost, open). Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_ant.yaml
 seeds: 3
 variants:
   drift:
+    verdict: not adopted on 2 of 3 seeds
     set: {observer.neural_policy_model: drift}
     arms: [lfl, clone_reward]
     why: step 1 as one time-conditioned policy model (HalfCheetah's and Reacher's setting) in place
@@ -15,6 +16,7 @@ variants:
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
   critic_warmup:
+    verdict: open, 1 of 3 seeds
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
     why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone

@@ -2,51 +2,59 @@
 # Each variant is mujoco_halfcheetah.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
 # PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
 # measured on where the file has changed since (applied before `set`; its runs are the reference).
-# Results: docs/results/table3_ablations.md
+# `verdict`: what the measured rows decided (kept, lost, open). Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_halfcheetah.yaml
 seeds: 3
 variants:
   state_head:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_state_head: 128}
     arms: [lfl]
     why: a state term c(s) in r, the part of Theorem 2's r_bar that can rank states (ln pi_phi with a
       state-independent std cannot)
   residual:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_residual: true}
     arms: [lfl]
     why: r_phi minus its initialisation ln pi_phi (what the consistency step changed), so that nothing
       pulls the observer onto the clone's mean
   soft_observer:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.soft_alpha: 0.7}
     arms: [lfl, clone_reward]
     why: the observer optimises the soft objective the reward was inverted under (r - alpha_m ln pi,
       alpha_m = 0.7), so narrowing the std no longer pays; clone_reward then holds the clone
   all_envs:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)
   window_20_40:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {learner.publish_from: 20}
     arms: [lfl, clone_reward]
     why: a longer window, policies 20..40 (21 policies, twice the pairs and improvements)
   residual_alpha:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
     arms: [lfl]
     why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's, so that the
       observer follows only what inverting the improvements added to step 3
   state_std:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer
   trust_region_5:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_beta_m: 3.5}
     arms: [lfl]
@@ -54,11 +62,13 @@ variants:
       PPO keeps near it) instead of a soft-greedy one; the inverted reward then peaks beta_m / alpha_m
       = 5 updates ahead of the learner
   trust_region_10:
+    verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer.neural_beta_m: 7.0}
     arms: [lfl]
     why: the same with beta_m = 7, a peak 10 updates (one observed window) ahead
   observer_norm_reward:
+    verdict: kept, the params-file default
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
@@ -75,23 +85,27 @@ variants:
       learner is the same run only on the same CPU (float rounding differs between CPU models), so
       a variant from another machine is compared with this row, not with the baseline's seeds
   frozen_std:
+    verdict: lost
     set: {observer_policy.learn_std: false}
     arms: [lfl, clone_reward]
     why: the observer's PPO keeps the clone's std (ln std frozen), so that narrowing the action noise
       cannot pay and any sampled gain has to come from the mean action
   state_only:
+    verdict: lost
     set: {observer.neural_reward_input: state}
     arms: [lfl]
     why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (equal
       to the true reward up to a constant under deterministic dynamics). Like T-REX's reward it cannot
       pay for acting like the clone, only for the states reached; the clone is the baseline's
   spaced_window:
+    verdict: lost
     set: {learner.publish_from: 20, learner.publish_every: 2}
     arms: [lfl, clone_reward]
     why: every 2nd policy of 20..40 (11 policies, as the baseline), so that each observed improvement
       is two of the learner's updates and its KL about twice the baseline's; the state_only and
       residual rows suggest the inverted reward is limited by how little one update changes
   critic_warmup:
+    verdict: lost
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
     why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone

@@ -2,11 +2,12 @@
 # Each variant is mujoco_reacher.yaml with `set` applied (as bench_lfl_mujoco --set) and runs the
 # PPO arms `arms`; the baseline row is Table 3's own seeds. `base`: the settings a variant was
 # measured on where the file has changed since (applied before `set`; its runs are the reference).
-# Results: docs/results/table3_ablations.md
+# `verdict`: what the measured rows decided (kept, lost, open). Results: docs/results/table3_ablations.md
 params_file: lfl_nodes/config/mujoco_reacher.yaml
 seeds: 3
 variants:
   observer_norm_reward:
+    verdict: kept, the params-file default (no change here)
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]

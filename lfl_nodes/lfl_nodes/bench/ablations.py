@@ -40,7 +40,8 @@ from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, not_as_now, prob_improve
 
 
 def load_ablations(path: str | Path) -> dict:
-    """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why"}}}.
+    """The ablation file, checked: {"params_file", "seeds", "variants": {name: {"set", "arms", "why",
+    "verdict"}}}. ``verdict`` (optional): what was decided from the measured rows, e.g. "kept" or "lost".
     A variant with an empty set is a control (``control: true``): the baseline rerun beside it. A
     variant's ``base`` (optional, as ``set``) is what it was measured against where that is not the
     params file as it is now (a setting changed in the file since): it runs base + set and is
@@ -57,6 +58,8 @@ def load_ablations(path: str | Path) -> dict:
             raise SystemExit(f"error: {path}: variant {name!r} needs a set mapping (and base, if any, a mapping)")
         if not v.get("set") and v.get("control") is not True:
             raise SystemExit(f"error: {path}: variant {name!r} changes nothing (a control says control: true)")
+        if not isinstance(v.get("verdict", ""), str):
+            raise SystemExit(f"error: {path}: variant {name!r}: verdict must be text")
         bad = set(v.get("arms", ["lfl"])) - set(PPO_ARMS)
         if bad or not str(name).isidentifier():
             raise SystemExit(f"error: {path}: variant {name!r}: unknown arms {sorted(bad)} or not a plain name")
@@ -156,7 +159,8 @@ def variant_row(name: str, v: dict, records: list[dict], refs: list) -> dict:
     the same) against the lfl of the same seeds' references (same_learner_references)."""
     seeds = [r["result"]["seed"] for r in records]
     base_recs = [b for b in refs if b is not None]
-    row = {"variant": name, "set": v.get("set", {}), "base": v.get("base", {}), "why": v.get("why", ""), "seeds": seeds,
+    row = {"variant": name, "set": v.get("set", {}), "base": v.get("base", {}), "why": v.get("why", ""),
+           "verdict": v.get("verdict", ""), "seeds": seeds,
            "commits": sorted({r.get("commit", "unknown") for r in records}),
            "cpus": sorted({cpu(r) for r in records})}  # fmt: skip
     for mode in MODES:
@@ -263,7 +267,11 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
             fmt(r["bc_mean_action"]), f"{r['reward_corr_learner']:.2f}", f"{r['reward_corr_all_per_step']:.2f}",
             f"{r['lfl_final_ln_std']:.2f}", ", ".join(r["cpus"]),
         ])  # fmt: skip
-    why = "\n".join(f"- `{r['variant']}`: {r['why']}" for r in rows if r["why"])
+    why = "\n".join(
+        f"- `{r['variant']}`" + (f" (**{r['verdict']}**)" if r.get("verdict") else "") + f": {r['why']}"
+        for r in rows
+        if r["why"]
+    )
     stale_rows = [
         f"`{r['variant']}` ({', '.join(r['stale'])})" for r in rows if r.get("stale") and r["variant"] != "baseline"
     ]
