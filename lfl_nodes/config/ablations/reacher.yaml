@@ -22,9 +22,17 @@ variants:
     why: the baseline's settings run again beside a variant measured on another machine (a seed's
       learner is the same run only on the same CPU model)
   state_only:
+    verdict: lost
     set: {observer.neural_reward_input: state}
     arms: [lfl]
     why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (equal
       to the true reward up to a constant under deterministic dynamics). It cannot pay for acting like
       the clone, only for the states reached (Reacher's reward is the fingertip's distance to the
       target, in the state, less a control cost); the clone is the baseline's
+  all_envs:
+    set: {learner.publish_envs: all}
+    arms: [lfl, clone_reward]
+    why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0). Each
+      50-step episode draws a new target, so env 0 shows each policy 41 targets; lfl's reward and
+      the clone that both arms start from are fitted on them, and lfl moves the mean away from a
+      good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
