@@ -72,11 +72,29 @@ def test_on_accept_runs_for_an_accepted_chunk_only_and_before_anything_changes()
     def disk_full():
         raise OSError("No space left on device")
 
-    with pytest.raises(OSError):
+    with pytest.raises(ChunkRejected, match="store_failed: .*No space left"):  # counted, not raised through
         buf.add("r", 0, True, traj(policy=1), on_accept=disk_full)
     assert buf.complete_policies() == [0] and buf.accepted_chunks == 1 and buf.run_id == "r"
+    assert buf.rejected["store_failed"] == 1
     buf.add("r", 0, True, traj(policy=1))  # the same chunk again, once it can be stored
     assert buf.complete_policies() == [0, 1]
+
+
+def test_a_chunk_with_other_statistics_than_its_policy_is_refused():
+    """One policy's chunks are cut from one trajectory: a chunk whose normalisation differs from
+    its first chunk's would be dropped silently when the pieces are joined, so it is refused."""
+    t = traj(10, policy=3)
+    t.obs_mean, t.obs_var, t.obs_count = np.zeros(3), np.ones(3), 5.0
+    parts = t.split(4)
+    buf = TrajectoryBuffer()
+    buf.add("r", 0, False, parts[0])
+    parts[1].obs_var = np.full(3, 2.0)
+    with pytest.raises(ChunkRejected, match="inconsistent_norm"):
+        buf.add("r", 1, False, parts[1])
+    assert buf.rejected["inconsistent_norm"] == 1 and buf.accepted_chunks == 1
+    parts[1].obs_var = np.ones(3)
+    buf.add("r", 1, False, parts[1])
+    assert buf.add("r", 2, True, parts[2]).obs_count == 5.0
 
 
 def test_duplicate_chunk_mid_trajectory():

@@ -143,6 +143,32 @@ def test_mistyped_header_fields_are_refused_and_a_version_is_never_overwritten(t
     assert (tmp_path / "reward_v0001.safetensors").read_bytes() == before
 
 
+@pytest.mark.parametrize("edit, problem", [
+    ({"obs_var": [1.0, -2.0]}, "obs_var >= 0"),
+    ({"obs_mean": [0.0, "1"]}, "finite numbers"),
+    ({"obs_mean": [0.0]}, "of one length"),
+])  # fmt: skip
+def test_a_re_signed_header_with_bad_statistics_is_refused(tmp_path, edit, problem):
+    """The digest proves the header is as written, not that it is sane: a re-signed header with a
+    negative variance would normalise every observation to NaN."""
+    from lfl_nodes.core.checkpoint import header_digest
+
+    path = save_checkpoint(tmp_path, header(), encode_tensors(tensors()))
+    fields = {k: v for k, v in json.loads(path.read_text()).items() if k != "header_sha256"} | edit
+    path.write_text(json.dumps({**fields, "header_sha256": header_digest(fields)}))
+    with pytest.raises(CheckpointError, match=problem):
+        load_checkpoint(path)
+
+
+def test_a_checkpoint_that_cannot_be_read_is_refused_naming_the_file(tmp_path):
+    (tmp_path / "reward_v0001.json").mkdir()  # a directory where the header should be
+    with pytest.raises(CheckpointError, match="reward_v0001.json: cannot be read"):
+        load_checkpoint(tmp_path / "reward_v0001.json")
+    (tmp_path / "reward_v0002.json").write_text("[" * 100000)  # nested past the parser's recursion limit
+    with pytest.raises(CheckpointError, match="reward_v0002.json: unreadable header"):
+        load_checkpoint(tmp_path / "reward_v0002.json")
+
+
 def test_a_stored_chunk_changed_on_disk_is_refused(tmp_path):
     from safetensors.numpy import load_file, save_file
     from test_buffer import traj

@@ -109,6 +109,7 @@ def _good_msg() -> TrajectoryChunk:
         (lambda m: setattr(m, "truncated", bytes([2] * 10)), "truncated"),
         (lambda m: setattr(m, "obs_mean", [0.0, 1.0]), "obs_mean"),
         (lambda m: setattr(m, "obs_count", float("nan")), "obs_count"),
+        (lambda m: (setattr(m, "obs_mean", [0.0] * 3), setattr(m, "obs_var", [1.0, -1.0, 1.0])), "obs_var"),
         (lambda m: setattr(m, "num_actions", 2), "actions"),
     ],
 )

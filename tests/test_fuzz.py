@@ -154,10 +154,17 @@ def mutated_models(draw, base):
 
     m = copy.deepcopy(base)
     arch = json.loads(m.architecture_json)
-    what = draw(st.sampled_from(["arch", "dims", "sizes", "weights_nan", "weights_bytes", "sha", "policy_shape",
-                                 "policy_nan", "policy_hidden", "norm", "indices", "losses", "version"]))  # fmt: skip
-    if what == "arch":
-        m.architecture_json = draw(st.sampled_from(["null", "[1]", "{", '{"kind": "gail"}', "{}", '"x"']))
+    what = draw(st.sampled_from(["arch", "dims", "sizes", "numbers", "weights_nan", "weights_bytes", "sha",
+                                 "policy_shape", "policy_nan", "policy_hidden", "norm", "indices", "losses",
+                                 "version"]))  # fmt: skip
+    if what == "arch":  # "[" * 100000: json.loads raises RecursionError, not a JSONDecodeError
+        m.architecture_json = draw(st.sampled_from(["null", "[1]", "{", '{"kind": "gail"}', "{}", '"x"', "[" * 100000,
+                                                    " " * (2**20 + 1)]))  # fmt: skip
+    elif what == "numbers":  # JSON admits NaN and Infinity; a string or a non-positive clip is no number here
+        key = draw(st.sampled_from(["reward_offset", "reward_scale", "absorbing_reward", "clip_obs"]))
+        bad = [float("nan"), float("inf"), "1", None, True] + [0, -1.0] * (key == "clip_obs")
+        arch[key] = draw(st.sampled_from(bad))
+        m.architecture_json = json.dumps(arch)
     elif what == "dims":
         arch[draw(st.sampled_from(["obs_dim", "act_dim"]))] = draw(st.sampled_from([0, 3, 17, -1, 2**40, "4", None]))
         m.architecture_json = json.dumps(arch)
@@ -187,9 +194,18 @@ def mutated_models(draw, base):
         p["hidden"] = draw(st.sampled_from([10**9, 0, "64", 32]))
         m.policy_architecture_json = json.dumps(p)
     elif what == "norm":
-        m.obs_mean = draw(st.sampled_from([[0.0] * 3, [float("nan")] * 4, [0.0] * 17]))
+        m.obs_mean, m.obs_var = draw(
+            st.sampled_from(
+                [
+                    ([0.0] * 3, m.obs_var),
+                    ([float("nan")] * 4, m.obs_var),
+                    ([0.0] * 17, m.obs_var),
+                    (m.obs_mean, [1.0, 1.0, -1e-3, 1.0]),
+                ]
+            )
+        )
     elif what == "indices":
-        m.policy_indices = []
+        m.policy_indices = draw(st.sampled_from([[], [3], [1, 0], [2, 2]]))
     elif what == "losses":
         m.loss_names = [*m.loss_names, "extra"]
     else:

@@ -121,6 +121,8 @@ NAN = float("nan")
     ("Algorithm1Config", "entropy_coef", -0.01), ("Algorithm1Config", "entropy_coef", NAN),
     ("Algorithm1Config", "clone_window", -1), ("Algorithm1Config", "absorbing_quantile", 1.5),
     ("Algorithm1Config", "seed", -1), ("TrexConfig", "seed", -1), ("TrexConfig", "absorbing_quantile", NAN),
+    *[(c, f, NAN) for c in ("Algorithm1Config", "TrexConfig") for f in ("learning_rate", "clip_obs")],
+    ("TrexConfig", "weight_decay", NAN),
     ("TabularAlgorithm1Config", "policy_prior", NAN), ("GridLearnerConfig", "seed", -1),
     ("GridLearnerConfig", "q_init", float("inf")),
     ("LearnerNodeConfig", "wait_for_subscribers", -1), ("LearnerNodeConfig", "wait_for_progress_subscribers", -1),

@@ -112,6 +112,41 @@ def test_faulty_chunks_are_counted_dropped_and_node_keeps_serving(graph, tmp_pat
     assert counts["malformed"] == 2 and counts["foreign_run"] == 1 and status.latest_version == 1
 
 
+def test_a_full_disk_drops_the_chunk_and_the_model_and_the_observer_keeps_serving(graph, tmp_path, monkeypatch):
+    """A chunk that cannot be stored is counted (store_failed) and not taken; a fitted model that
+    cannot be saved is not published (a restart could not restore it) and its version not used."""
+    import rclpy
+
+    import lfl_nodes.nodes.observer as observer_module
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    observer = graph.add(ObserverNode(context=graph.context, parameter_overrides=overrides(output_dir=str(tmp_path),
+                                                                                          fit_every=0)))  # fmt: skip
+    pub_node = graph.add(rclpy.create_node("full_disk_pub", context=graph.context))
+    pub = pub_node.create_publisher(TrajectoryChunk, TRAJECTORY_TOPIC, TRAJECTORY_QOS)
+    graph.wait_for(lambda: pub.get_subscription_count() > 0, 10, "discovery")
+    p0, p1 = _gridworld_chunks(policies=2)
+    with monkeypatch.context() as m:
+        m.setattr(observer_module, "save_chunk", disk_full)
+        pub.publish(p0[0])
+        graph.wait_for(lambda: observer.buffer.rejected["store_failed"] == 1, 10, "the unstored chunk counted")
+    assert observer.buffer.accepted_chunks == 0 and not list(tmp_path.rglob("*.safetensors"))
+    for msg in p0 + p1:  # the same chunk again, once the disk has room
+        pub.publish(msg)
+    graph.wait_for(lambda: observer.buffer.complete_policies() == [0, 1], 10, "two complete policies")
+    _, models = recorder(graph, RewardModel, REWARD_MODEL_TOPIC, LATCHED_QOS)
+    with monkeypatch.context() as m:
+        m.setattr(observer_module, "save_checkpoint", disk_full)
+        assert call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request()).accepted
+        graph.wait_for(lambda: observer.fits_started == 1 and observer.future is None, 20, "a fit that cannot be saved")
+    assert observer.version == 0 and not models and latest_checkpoint(tmp_path / "checkpoints") is None
+    assert call(graph, pub_node, TriggerInference, TRIGGER_SERVICE, TriggerInference.Request()).accepted
+    graph.wait_for(lambda: observer.version == 1 and models, 20, "the next fit saved and published as v1")
+    assert models[-1].version == 1 and load_checkpoint(latest_checkpoint(tmp_path / "checkpoints"))[0].version == 1
+
+
 def test_observer_restart_reloads_chunks_and_checkpoints(make_graph, tmp_path):
     import rclpy
 

@@ -154,6 +154,7 @@ class Algorithm1Config:
             raise ValueError("eval_every, policy_hidden and shaping_hidden must be >= 1 and clip_obs > 0")
         if self.batch_pairs < 0:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
+        check_range(self, "learning_rate clip_obs", above=0)  # the tests above let NaN through
         check_range(self, "entropy_coef clone_window seed beta_m", 0)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
         check_range(self, "residual_scale", high=10, above=0)

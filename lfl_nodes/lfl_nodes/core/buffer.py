@@ -10,10 +10,12 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from lfl_nodes.core.trajectory import ChunkLimits, Trajectory, TrajectoryError, check_run_id
 
 REJECT_REASONS = ("malformed", "foreign_run", "duplicate", "out_of_order", "inconsistent_dims", "wrong_env",
-                  "too_large")  # fmt: skip
+                  "too_large", "inconsistent_norm", "store_failed")  # fmt: skip
 
 
 class ChunkRejected(Exception):
@@ -107,8 +109,14 @@ class TrajectoryBuffer:
                 "out_of_order",
                 f"chunk {chunk_index} of policy {key[0]} env {key[1]}, expected {part.next_index}",
             )
+        if part.pieces and not _same_norm(part.pieces[0], piece):
+            raise ChunkRejected("inconsistent_norm", f"chunk {chunk_index} of policy {key[0]} env {key[1]} carries "
+                                "other normalisation statistics than its first chunk")  # fmt: skip
         if on_accept is not None:
-            on_accept()
+            try:
+                on_accept()
+            except OSError as e:  # a full or read-only disk: the chunk is not taken, the node goes on
+                raise ChunkRejected("store_failed", f"chunk {chunk_index} of policy {key[0]} not stored ({e})") from e
         # Accepted from here on.
         self.run_id = self.run_id or run_id
         self.dims = dims
@@ -147,3 +155,9 @@ class TrajectoryBuffer:
         return [
             Trajectory.concatenate([self.complete[k] for k in sorted(self.complete) if k[0] == p]) for p in policies
         ]
+
+
+def _same_norm(a: Trajectory, b: Trajectory) -> bool:
+    """One policy's chunks are cut from one trajectory and carry its statistics to the bit."""
+    same = np.array_equal(a.obs_mean, b.obs_mean) and np.array_equal(a.obs_var, b.obs_var)
+    return same and a.obs_count == b.obs_count

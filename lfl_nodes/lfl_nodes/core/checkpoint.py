@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 import tempfile
@@ -144,6 +145,10 @@ def _parse_header(path: Path, fields) -> RewardHeader:
     if fields["version"] < 1 or not all(isinstance(k, int) and not isinstance(k, bool)
                                         for k in fields.get("policy_indices", [])):  # fmt: skip
         raise CheckpointError(f"{path}: header version must be >= 1 and policy_indices integers")
+    mean, var = fields.get("obs_mean", []), fields.get("obs_var", [])
+    numbers = all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in mean + var)
+    if len(mean) != len(var) or not numbers or any(v < 0 for v in var):
+        raise CheckpointError(f"{path}: header obs_mean / obs_var must be finite numbers of one length, obs_var >= 0")
     return RewardHeader(**fields)
 
 
@@ -154,13 +159,17 @@ def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
         header = _parse_header(header_path, json.loads(header_path.read_text()))
     except FileNotFoundError:
         raise CheckpointError(f"{header_path}: missing") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise CheckpointError(f"{header_path}: unreadable header ({e})") from e
+    except (ValueError, RecursionError) as e:  # not JSON, not UTF-8, or nested too deep to parse
+        raise CheckpointError(f"{header_path}: unreadable header ({type(e).__name__}: {e})") from e
+    except OSError as e:  # a directory in its place, no permission
+        raise CheckpointError(f"{header_path}: cannot be read ({e})") from e
     weights_path = header_path.with_suffix(".safetensors")
     try:
         weights = weights_path.read_bytes()
     except FileNotFoundError:
         raise CheckpointError(f"{weights_path}: missing (header {header_path.name} names it)") from None
+    except OSError as e:
+        raise CheckpointError(f"{weights_path}: cannot be read ({e})") from e
     decode_tensors(weights, header.sha256, str(weights_path))
     policy = b""
     if header.policy_sha256:
@@ -169,6 +178,8 @@ def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
             policy = policy_path.read_bytes()
         except FileNotFoundError:
             raise CheckpointError(f"{policy_path}: missing (header {header_path.name} names it)") from None
+        except OSError as e:
+            raise CheckpointError(f"{policy_path}: cannot be read ({e})") from e
         decode_tensors(policy, header.policy_sha256, str(policy_path))
     return header, weights, policy
 

@@ -156,6 +156,8 @@ class Trajectory:
             raise TrajectoryError("obs_var", "obs_mean and obs_var lengths differ")
         if not (np.all(np.isfinite(self.obs_mean)) and np.all(np.isfinite(self.obs_var))):
             raise TrajectoryError("obs_mean", "normalisation statistics contain NaN or inf")
+        if np.any(self.obs_var < 0):
+            raise TrajectoryError("obs_var", "a variance is negative")
         return self
 
     def split(self, max_steps: int) -> list[Trajectory]:

@@ -58,7 +58,8 @@ class TrexConfig:
             raise ValueError("learning_rate and clip_obs must be > 0, weight_decay >= 0 and holdout in [0, 1)")
         if not self.absorbing_quantile <= 1:
             raise ValueError(f"absorbing_quantile must be <= 1 (or < 0 for off), got {self.absorbing_quantile}")
-        check_range(self, "seed", 0)
+        check_range(self, "seed weight_decay", 0)  # the tests above let NaN through
+        check_range(self, "learning_rate clip_obs", above=0)
 
 
 @dataclass

@@ -9,6 +9,7 @@ receive is a zero-copy view. Every received chunk is validated here: a bad one r
 from __future__ import annotations
 
 import array
+import itertools
 import json
 import math
 
@@ -17,6 +18,8 @@ import numpy as np
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
 from lfl_nodes.core.checkpoint import CheckpointError, RewardHeader, decode_tensors, sha256
 from lfl_nodes.core.trajectory import Trajectory, TrajectoryError
+
+MAX_JSON_CHARS = 1 << 20  # an architecture is a few hundred characters; refuse before parsing
 
 
 def _typed_array(x: np.ndarray, dtype, typecode: str) -> array.array:
@@ -148,18 +151,24 @@ def reward_model_to_msg(header: RewardHeader, weights: bytes, policy: bytes = b"
 def msg_to_reward_model(msg: RewardModel) -> tuple[RewardHeader, dict, dict]:
     """Verify checksums and decode. Raises CheckpointError naming the problem."""
     what = f"RewardModel v{msg.version} of run {msg.run_id!r}"
+    for name in ("architecture_json", "policy_architecture_json"):
+        if len(getattr(msg, name)) > MAX_JSON_CHARS:
+            raise CheckpointError(f"{what}: {name} is over {MAX_JSON_CHARS} characters")
     try:
         arch = json.loads(msg.architecture_json)
         policy_arch = json.loads(msg.policy_architecture_json) if msg.policy_architecture_json else {}
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{what}: architecture_json is not JSON ({e})") from e
+    except (ValueError, RecursionError) as e:  # deep nesting raises RecursionError, not a JSONDecodeError
+        raise CheckpointError(f"{what}: architecture_json is not JSON ({type(e).__name__})") from e
     if not isinstance(arch, dict) or not isinstance(policy_arch, dict):
         raise CheckpointError(f"{what}: architecture_json and policy_architecture_json must be JSON objects")
-    if not msg.policy_indices:
-        raise CheckpointError(f"{what}: no policy_indices (a model is fitted on at least 2 policies)")
+    indices = list(msg.policy_indices)
+    if len(indices) < 2 or any(b <= a for a, b in itertools.pairwise(indices)):
+        raise CheckpointError(f"{what}: policy_indices must be at least 2, strictly increasing (got {indices[:8]})")
     n = len(msg.obs_mean)
     if len(msg.obs_var) != n or not all(map(math.isfinite, [*msg.obs_mean, *msg.obs_var, msg.obs_count])):
         raise CheckpointError(f"{what}: obs_mean / obs_var must have the same length and be finite")
+    if any(v < 0 for v in msg.obs_var) or msg.obs_count < 0:
+        raise CheckpointError(f"{what}: obs_var and obs_count must be >= 0")
     if len(msg.loss_names) != len(msg.loss_values):
         raise CheckpointError(f"{what}: {len(msg.loss_names)} loss names but {len(msg.loss_values)} values")
     tensors = decode_tensors(bytes(msg.weights), msg.weights_sha256, what)

@@ -281,26 +281,36 @@ class ObserverNode(Node):
         except Exception as e:  # a failed fit must not take the node down
             self.get_logger().error(f"Algorithm 1 failed: {type(e).__name__}: {e}")
         else:
-            self.version += 1
-            header.version = self.version
-            path = save_checkpoint(self.ckpt_dir, header, weights, policy)
-            self.latest_msg = reward_model_to_msg(header, weights, policy)
-            self.latest_msg.header.stamp = self.get_clock().now().to_msg()
-            self.model_pub.publish(self.latest_msg)
-            self.fitted_on = tuple(header.policy_indices)
-            p = header.policy_indices
-            self.metrics.write(version=self.version, policies=f"{p[0]}..{p[-1]}", num_policies=len(p),
-                               seconds=time.monotonic() - self.fit_started, loss=header.losses,
-                               phase_seconds=dict(self.fit_seconds))  # fmt: skip
-            self.get_logger().info(
-                f"reward model v{self.version} on policies {header.policy_indices[0]}..{header.policy_indices[-1]} "
-                f"({len(header.policy_indices)}) in {time.monotonic() - self.fit_started:.2f} s, "
-                f"loss {header.losses}, saved {path.name}"
-            )
+            self._publish_fit(header, weights, policy)
         if self.pending_window is not None:
             # The queued fit starts before the request is cleared: a watcher never sees neither.
             self.request_fit(self.pending_window)  # (self.future is None here: it starts now)
             self.pending_window = None
+
+    def _publish_fit(self, header, weights, policy) -> None:
+        header.version = self.version + 1
+        try:
+            path = save_checkpoint(self.ckpt_dir, header, weights, policy)
+        except OSError as e:  # a full or read-only disk: nothing is published that could not be restored
+            self.get_logger().error(f"reward model v{header.version} not saved, so not published: {e}")
+            return
+        self.version = header.version
+        self.latest_msg = reward_model_to_msg(header, weights, policy)
+        self.latest_msg.header.stamp = self.get_clock().now().to_msg()
+        self.model_pub.publish(self.latest_msg)
+        self.fitted_on = tuple(header.policy_indices)
+        p = header.policy_indices
+        try:
+            self.metrics.write(version=self.version, policies=f"{p[0]}..{p[-1]}", num_policies=len(p),
+                               seconds=time.monotonic() - self.fit_started, loss=header.losses,
+                               phase_seconds=dict(self.fit_seconds))  # fmt: skip
+        except OSError as e:
+            self.get_logger().warning(f"metrics not written: {e}")
+        self.get_logger().info(
+            f"reward model v{self.version} on policies {header.policy_indices[0]}..{header.policy_indices[-1]} "
+            f"({len(header.policy_indices)}) in {time.monotonic() - self.fit_started:.2f} s, "
+            f"loss {header.losses}, saved {path.name}"
+        )
 
     # ---- services --------------------------------------------------------------------------
     def on_status(self, request, response):
