@@ -127,8 +127,10 @@ NAN = float("nan")
     ("GridLearnerConfig", "q_init", float("inf")),
     ("LearnerNodeConfig", "wait_for_subscribers", -1), ("LearnerNodeConfig", "wait_for_progress_subscribers", -1),
     ("LearnerNodeConfig", "eval_seed", -1), ("LearnerNodeConfig", "period_s", NAN),
-    ("ObserverNodeConfig", "fit_period_s", NAN), ("ObserverPolicyConfig", "eval_seed", -1),
-    ("RecorderConfig", "flush_period", NAN), ("ReplayConfig", "rate", NAN), ("ReplayConfig", "stop_policy", -2),
+    ("ObserverNodeConfig", "fit_period_s", NAN), ("ObserverNodeConfig", "fit_period_s", float("inf")),
+    ("ObserverPolicyConfig", "eval_seed", -1), ("RecorderConfig", "flush_period", NAN),
+    ("RecorderConfig", "flush_period", float("inf")), ("ReplayConfig", "rate", NAN),
+    ("ReplayConfig", "stop_policy", -2),
 ])  # fmt: skip
 def test_every_numeric_parameter_has_its_range_checked(config, field, value):
     """Each config refuses a value out of its field's range (NaN included) in __post_init__, naming

@@ -27,6 +27,7 @@ from lfl_nodes.nodes.bag_io import LFL_TOPICS, BagError, BagWriter, decoded_mess
 from lfl_nodes.nodes.bag_recovery import recover_bag
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
+    MAX_TIMER_S,
     PROGRESS_QOS,
     REWARD_MODEL_TOPIC,
     TRAJECTORY_QOS,
@@ -56,7 +57,7 @@ class RecorderConfig:
     def __post_init__(self):
         if self.storage not in ("mcap", "sqlite3"):
             raise ValueError(f"storage must be mcap or sqlite3, got {self.storage!r}")
-        check_range(self, "flush_period", 0)
+        check_range(self, "flush_period", 0, MAX_TIMER_S)  # a timer's period must fit in int64 nanoseconds
 
 
 class BagRecorder(Node):

@@ -146,6 +146,7 @@ def _default_of(f: dataclasses.Field):
 
 # The demo waits 30 s for a node to stop; tests shorten the grace through the environment.
 SHUTDOWN_GRACE_S = float(os.environ.get("LFL_SHUTDOWN_GRACE_S", "25"))
+MAX_TIMER_S = 1e9  # longest timer period a parameter may ask for (rclpy holds it in int64 nanoseconds)
 
 
 FASTDDS_PROFILE = Path(__file__).with_name("fastdds_profile.xml")

@@ -43,6 +43,7 @@ from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
+    MAX_TIMER_S,
     REWARD_MODEL_TOPIC,
     STATUS_SERVICE,
     TRAJECTORY_QOS,
@@ -73,7 +74,8 @@ class ObserverNodeConfig:
     algorithm: str = "lfl"
 
     def __post_init__(self):
-        check_range(self, "fit_every fit_period_s window min_policies", 0)
+        check_range(self, "fit_every window min_policies", 0)
+        check_range(self, "fit_period_s", 0, MAX_TIMER_S)  # a timer's period must fit in int64 nanoseconds
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
         if self.env_index < -1:
