@@ -590,6 +590,12 @@ def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_p
     with pytest.raises(BagError, match=f"{mcap.name}.*(?i:crc|checksum)") as e:
         list(read_bag(bag))
     assert f"the chunk at byte {start} " in str(e.value) and "\n" not in str(e.value), e.value
+    from lfl_nodes.nodes.bag_recovery import recover_bag
+
+    (bag / "metadata.yaml").unlink()  # as a killed recording leaves it: recovery checks the CRCs too
+    with pytest.raises(BagError, match=f"{mcap.name}: a chunk fails its CRC"):
+        recover_bag(bag, tmp_path / "recovered")
+    assert not (tmp_path / "recovered").exists()
 
 
 def test_a_sqlite3_bag_carries_a_crc_per_message_and_a_changed_value_is_refused(tmp_path):
@@ -621,6 +627,11 @@ def test_a_sqlite3_bag_carries_a_crc_per_message_and_a_changed_value_is_refused(
     with pytest.raises(BagError, match=f"{db.name}: unreadable: the message with id 4 .* fails its CRC") as e:
         list(read_bag(tmp_path / "bag"))
     assert "\n" not in str(e.value)
+    from lfl_nodes.nodes.bag_recovery import recover_bag
+
+    with pytest.raises(BagError, match=f"{db.name}: unreadable: the message with id 4 .* fails its CRC"):
+        recover_bag(tmp_path / "bag", tmp_path / "recovered", "sqlite3")  # not rewritten with fresh CRCs
+    assert not (tmp_path / "recovered").exists()
     shutil.copytree(tmp_path / "bag", tmp_path / "other")
     con = sqlite3.connect(tmp_path / "other" / db.name)
     con.execute("DROP TABLE lfl_message_crc")

@@ -236,7 +236,7 @@ def read_bag(path: Path | str, topics: list[str] | None = None) -> Iterator[BagM
             if unknown:
                 raise BagError(source, f"unknown message type(s) {unknown}")
             if source.suffix == ".db3":
-                _check_message_crcs(source)
+                check_message_crcs(source)
             for index, (conn, timestamp, raw) in enumerate(reader.messages()):  # indexed over every topic
                 if topics is None or conn.topic in topics:
                     yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(raw), source, conn.msgdef.data, index)
@@ -281,7 +281,7 @@ def _crc_failure(mcap_file: Path) -> str:
     return ""
 
 
-def _check_message_crcs(db: Path) -> None:
+def check_message_crcs(db: Path) -> None:
     """Raise BagError naming the first message of the sqlite3 bag ``db`` whose data does not give
     its stored CRC32 (by its id, its row in the messages table), or that has none."""
     con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
