@@ -741,6 +741,14 @@ def test_observer_train_makes_a_policy_from_a_checkpoint_with_no_dds(tmp_path, c
     with pytest.raises(SystemExit) as e:
         main([str(ckpt), "--out", str(tmp_path / "q")])
     assert e.value.code == 1 and "sha256 mismatch" in capsys.readouterr().err and not (tmp_path / "q").exists()
+    (tmp_path / "ckpt" / "reward_v0001.safetensors").write_bytes(weights)
+    for sets, problem in ((["env_id=Hopper-v5"], r"a reward for \(obs, act\) = \(4, 1\), Hopper-v5 has \(11, 3\)"),
+                          (["hidden=128"], "does not load for InvertedPendulum-v5 with hidden 128")):  # fmt: skip
+        with pytest.raises(SystemExit) as e:  # refused naming the file, before any output is made
+            main([str(ckpt), "--out", str(tmp_path / "q"), *[x for s in sets for x in ("--set", s)]])
+        err = capsys.readouterr().err
+        assert e.value.code == 1 and re.search(problem, err) and str(ckpt) in err, err
+        assert not (tmp_path / "q").exists()
 
 
 def test_a_learner_without_normalisation_is_standardised_by_its_data_not_clipped_raw():

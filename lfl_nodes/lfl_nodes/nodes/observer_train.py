@@ -23,6 +23,7 @@ import time
 from dataclasses import asdict, fields, replace
 from pathlib import Path
 
+import gymnasium as gym
 import torch
 
 from lfl_nodes.core.checkpoint import (
@@ -32,10 +33,11 @@ from lfl_nodes.core.checkpoint import (
 )
 from lfl_nodes.core.metrics import MetricsLog, eta_s, ppo_row
 from lfl_nodes.core.observer import SwappableReward, observer_ppo
-from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.policy import evaluate_both, load_actor
 from lfl_nodes.core.policy_file import write_policy
 from lfl_nodes.core.ppo import PPOConfig
 from lfl_nodes.core.reward_model import REWARD_KINDS, RewardFunction
+from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import apply_network_rule
 from lfl_nodes.nodes.observer_policy import PPO_DEFAULTS, ObserverPolicyConfig
 from lfl_nodes.nodes.params import ParamsFileError, build_config, params_section
@@ -65,11 +67,11 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
         raise CheckpointError(f"{checkpoint}: needs a neural reward with its cloned policy")
     env_id = node_cfg.env_id if node_cfg.env_id != "gridworld" else header.env_id
     as_torch = lambda d: {k: torch.as_tensor(v) for k, v in d.items()}  # noqa: E731
-    reward = RewardFunction(as_torch(decode_tensors(weights, header.sha256, str(checkpoint))), header.architecture,
-                            header.norm)  # fmt: skip
+    reward_state = as_torch(decode_tensors(weights, header.sha256, str(checkpoint)))
     actor = as_torch(decode_tensors(policy_bytes, header.policy_sha256, f"{checkpoint} policy"))
-    stats = header.norm
     cfg = replace(ppo, env_id=env_id, record_env=-1, publish_envs="")
+    reward = _checked_reward(checkpoint, header, reward_state, actor, env_id, cfg.hidden)
+    stats = header.norm
 
     def score(a) -> dict[str, float]:
         s = evaluate_both(a, stats, env_id, node_cfg.eval_episodes, node_cfg.eval_seed, cfg.hidden, cfg.clip_obs)
@@ -101,6 +103,31 @@ def train_policy(checkpoint: str | Path, out: str | Path, node_cfg: ObserverPoli
                  reward_commit=header.commit)  # fmt: skip
     _plot(curve, out / "curve.png", env_id)
     return curve
+
+
+def _checked_reward(checkpoint, header, reward_state, actor, env_id: str, hidden: int) -> RewardFunction:
+    """The checkpoint's reward, once its reward and clone are known to fit ``env_id`` (the checks
+    the observer_policy node makes on a model): CheckpointError naming the file otherwise, before
+    any output is made."""
+    try:
+        check_env_id(env_id)
+        probe = gym.make(env_id)
+        dims = (probe.observation_space.shape[0], probe.action_space.shape[0])
+        probe.close()
+    except (ValueError, IndexError, TypeError, gym.error.Error) as e:
+        raise CheckpointError(f"{checkpoint}: no continuous Gymnasium env {env_id!r} to train on ({e})") from None
+    arch = header.architecture
+    if (arch.get("obs_dim"), arch.get("act_dim")) != dims:
+        raise CheckpointError(f"{checkpoint}: a reward for (obs, act) = ({arch.get('obs_dim')}, "
+                              f"{arch.get('act_dim')}), {env_id} has {dims}")  # fmt: skip
+    if not all(torch.isfinite(v).all() for v in (*reward_state.values(), *actor.values())):
+        raise CheckpointError(f"{checkpoint}: weights that are not finite (NaN or Inf)")
+    try:
+        load_actor(actor, *dims, hidden)
+        return RewardFunction(reward_state, arch, header.norm)
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        raise CheckpointError(f"{checkpoint}: does not load for {env_id} with hidden {hidden} "
+                              f"({type(e).__name__}: {str(e).splitlines()[0]})") from None  # fmt: skip
 
 
 def _plot(curve: list[dict], path: Path, env_id: str) -> None:
