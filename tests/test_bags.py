@@ -540,6 +540,9 @@ def test_bag_export_import_round_trip_is_bit_identical(recorded, tmp_path):
     # The imported bag is a dataset like any other: the offline observer fits on it. It has no
     # learner_progress: discrete trajectories are the grid world's, continuous ones need --env-id.
     assert load_checkpoint(offline_observer(str(tmp_path / "bag2"), str(tmp_path / "fit")))[0].env_id == "gridworld"
+    with pytest.raises(BagError, match=r"\(1, 1, 25, 4\), InvertedPendulum-v5 has \(4, 1, 0, 0\)"):  # as live
+        offline_observer(str(tmp_path / "bag2"), str(tmp_path / "fit2"), env_id="InvertedPendulum-v5")
+    assert not (tmp_path / "fit2").exists()
 
 
 def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):

@@ -31,6 +31,21 @@ def make_sync_envs(env_id: str, n: int) -> gym.vector.VectorEnv:
                         vector_kwargs={"autoreset_mode": AutoresetMode.SAME_STEP})  # fmt: skip
 
 
+def env_dims(env_id: str) -> tuple[int, int, int, int]:
+    """(obs_dim, act_dim, num_states, num_actions) that chunks of ``env_id`` carry (the grid world:
+    one discrete state and action index). Raises what gym.make raises for an env that does not build."""
+    if env_id == "gridworld":
+        from lfl_nodes.core.gridworld import make_gridworld
+
+        w = make_gridworld()
+        return (1, 1, w.num_states, w.num_actions)
+    env = gym.make(env_id)
+    try:
+        return (int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), 0, 0)
+    finally:
+        env.close()
+
+
 def check_env_id(env_id: str) -> None:
     """ValueError unless ``env_id`` is ``gridworld`` or a Gymnasium id registered here (a
     ``module:Env-v0`` id imports its module first, as gym.make does), found at a node's start

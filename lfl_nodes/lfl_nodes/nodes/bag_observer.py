@@ -16,7 +16,7 @@ from lfl_nodes.core.config_help import field_help
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError, check_run_id
 from lfl_nodes.core.trex import TrexConfig
-from lfl_nodes.core.vector_env import check_env_id
+from lfl_nodes.core.vector_env import check_env_id, env_dims
 from lfl_nodes.nodes.bag_io import BagError, built_atomically, decoded_messages
 from lfl_nodes.nodes.common import LEARNER_PROGRESS_TOPIC, TRAJECTORY_TOPIC, apply_network_rule
 from lfl_nodes.nodes.conversions import chunk_to_trajectory
@@ -77,6 +77,16 @@ def offline_observer(
     env_id = env_id or found or ("gridworld" if trajectories[0].num_states else "")
     if not env_id:
         raise BagError(bag, f"no env_id: the bag has no learner_progress of run {buffer.run_id!r}; pass --env-id")
+    try:  # the live observer pins its chunks' dims to its env; here the env is known only now
+        check_env_id(env_id)
+        dims = env_dims(env_id)
+    except ValueError as e:
+        raise BagError(bag, str(e)) from None
+    except Exception:  # a registered env that does not build here: the chunks decide, as live
+        dims = None
+    if dims is not None and buffer.dims != dims:
+        raise BagError(bag, f"run {buffer.run_id!r}: chunks of (obs, act, states, actions) {buffer.dims}, "
+                       f"{env_id} has {dims}")  # fmt: skip
     header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural,
                                                algorithm=algorithm, trex=trex)  # fmt: skip
     header.version = 1

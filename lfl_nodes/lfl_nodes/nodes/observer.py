@@ -15,8 +15,6 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
 from rclpy.node import Node
 
 from lfl_msgs.msg import RewardModel, TrajectoryChunk
@@ -34,13 +32,12 @@ from lfl_nodes.core.checkpoint import (
 )
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.faults import kill_point
-from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
 from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.core.trex import TrexConfig
-from lfl_nodes.core.vector_env import check_env_id
+from lfl_nodes.core.vector_env import check_env_id, env_dims
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     MAX_TIMER_S,
@@ -135,18 +132,12 @@ class ObserverNode(Node):
         """(obs_dim, act_dim, num_states, num_actions) of env_id: a chunk of another shape is refused
         (inconsistent_dims) before it can size a fit. None for a registered env that does not build
         here (an unknown env_id is refused at start, by the config)."""
-        if self.cfg.env_id == "gridworld":
-            w = make_gridworld()
-            return (1, 1, w.num_states, w.num_actions)
         try:
-            env = gym.make(self.cfg.env_id)
+            return env_dims(self.cfg.env_id)
         except Exception as e:  # a missing dependency, ...: the first chunk decides
             self.get_logger().warning(f"cannot make {self.cfg.env_id} ({type(e).__name__}); its dims come from "
                                       f"the first chunk")  # fmt: skip
             return None
-        dims = (int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape)), 0, 0)
-        env.close()
-        return dims
 
     # ---- restart ---------------------------------------------------------------------------
     def _restore(self) -> None:
