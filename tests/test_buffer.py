@@ -170,6 +170,25 @@ def test_absurd_sizes_are_refused_before_they_fix_the_runs_dims():
     assert buf.dims == (1, 1, 25, 4) and buf.complete_policies() == [0]
 
 
+def test_a_stream_that_never_ends_its_trajectories_is_bounded():
+    """Each chunk may be small and still a publisher could grow one trajectory, or open ever more,
+    without end: past max_trajectory_steps or max_open_trajectories chunks are too_large."""
+    from lfl_nodes.core.trajectory import ChunkLimits
+
+    buf = TrajectoryBuffer(limits=ChunkLimits(max_trajectory_steps=25, max_open_trajectories=2))
+    for i, piece in enumerate(traj(t=30, policy=0).split(10)):
+        if i < 2:
+            buf.add("r", i, False, piece)
+        else:
+            with pytest.raises(ChunkRejected, match="30 steps, over max_trajectory_steps 25"):
+                buf.add("r", i, True, piece)
+    buf.add("r", 0, False, traj(t=5, policy=1))
+    with pytest.raises(ChunkRejected, match="2 trajectories in progress"):
+        buf.add("r", 0, False, traj(t=5, policy=2))
+    assert buf.rejected == {"too_large": 2} and buf.partial_policies() == [0, 1]
+    assert buf.add("r", 0, True, traj(t=5, policy=3)).num_steps == 5  # a whole one in one chunk opens nothing
+
+
 def test_the_size_limits_are_the_observers_parameters():
     """num_states 20000 (whose tabular fit would hold 12 GiB) passes only where max_states says so;
     chunks over max_steps or max_chunk_bytes are refused, counted as too_large, and bind nothing."""

@@ -109,6 +109,13 @@ class TrajectoryBuffer:
                 "out_of_order",
                 f"chunk {chunk_index} of policy {key[0]} env {key[1]}, expected {part.next_index}",
             )
+        steps = sum(p.num_steps for p in part.pieces) + piece.num_steps
+        if steps > self.limits.max_trajectory_steps:  # a stream that never ends its trajectory
+            raise ChunkRejected("too_large", f"policy {key[0]} env {key[1]} would have {steps} steps, over "
+                                f"max_trajectory_steps {self.limits.max_trajectory_steps}")  # fmt: skip
+        if not part.pieces and not last_chunk and len(self.partial) >= self.limits.max_open_trajectories:
+            raise ChunkRejected("too_large", f"{len(self.partial)} trajectories in progress, the most this observer "
+                                f"holds (max_open_trajectories)")  # fmt: skip
         if part.pieces and not _same_norm(part.pieces[0], piece):
             raise ChunkRejected("inconsistent_norm", f"chunk {chunk_index} of policy {key[0]} env {key[1]} carries "
                                 "other normalisation statistics than its first chunk")  # fmt: skip

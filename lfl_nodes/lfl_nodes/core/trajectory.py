@@ -40,9 +40,14 @@ class ChunkLimits:
     max_states: int = 1024
     max_actions: int = 64  # most discrete actions of a chunk (the grid world: 4)
     max_chunk_bytes: int = 268_435_456  # most bytes of arrays in one chunk (256 MiB)
+    # Over a policy's chunks: most steps of one (policy, env) trajectory (the learner sends 2048),
+    # and most trajectories in progress at once (one per env of a policy: the learner has 32).
+    max_trajectory_steps: int = 16_777_216
+    max_open_trajectories: int = 4096
 
     def __post_init__(self):
-        for name in ("max_obs_dim", "max_act_dim", "max_steps", "max_states", "max_actions", "max_chunk_bytes"):
+        for name in ("max_obs_dim", "max_act_dim", "max_steps", "max_states", "max_actions", "max_chunk_bytes",
+                     "max_trajectory_steps", "max_open_trajectories"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
