@@ -44,7 +44,7 @@ from lfl_nodes.core.policy_fits import (
     StopCheck,
     fit_policies,
 )
-from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult, RewardNet, TrexNet
+from lfl_nodes.core.reward_model import MAX_WIDTH, RewardFunction, RewardModelResult, RewardNet, TrexNet
 from lfl_nodes.core.shaping import fit_consistency
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -155,6 +155,7 @@ class Algorithm1Config:
         if self.batch_pairs < 0:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
         check_range(self, "learning_rate clip_obs", above=0)  # the tests above let NaN through
+        check_range(self, "policy_hidden state_head", high=MAX_WIDTH)  # wider: a model every observer refuses
         check_range(self, "entropy_coef clone_window seed beta_m", 0)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
         check_range(self, "residual_scale", high=10, above=0)

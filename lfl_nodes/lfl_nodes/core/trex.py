@@ -26,7 +26,7 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
 from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.policy_fits import FitStep, Progress, check_stop
-from lfl_nodes.core.reward_model import RewardModelResult, TrexNet
+from lfl_nodes.core.reward_model import MAX_ENSEMBLE, MAX_WIDTH, RewardModelResult, TrexNet
 from lfl_nodes.core.trajectory import Trajectory
 
 
@@ -60,6 +60,8 @@ class TrexConfig:
             raise ValueError(f"absorbing_quantile must be <= 1 (or < 0 for off), got {self.absorbing_quantile}")
         check_range(self, "seed weight_decay", 0)  # the tests above let NaN through
         check_range(self, "learning_rate clip_obs", above=0)
+        check_range(self, "hidden", high=MAX_WIDTH)  # wider, or a larger ensemble: a model every observer refuses
+        check_range(self, "ensemble", high=MAX_ENSEMBLE)
 
 
 @dataclass
