@@ -23,3 +23,9 @@ variants:
       held. On Table 3's seeds 0-1 even the true reward from the clone gains only 0.43-0.45 of the
       learner's improvement in 30 updates (the learner, with a trained critic, gains all of it in
       20); an untrained critic's first advantages are noise that the clone follows
+  budget_60:
+    set: {observer_policy.num_updates: 60}
+    arms: [lfl, clone_reward, true_reward]
+    why: the observer's PPO for 60 updates in place of 30 (every arm, the same budget for each). In
+      30 updates from the clone even the true reward gains 0.43-0.66 of the learner's improvement on
+      the mean action, so a reward better than the clone's may show only with a longer budget
