@@ -16,7 +16,7 @@ variants:
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
   critic_warmup:
-    verdict: open, 1 of 3 seeds
+    verdict: not adopted on 2 of 3 seeds
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
     why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone
