@@ -61,7 +61,7 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
     [
         ("observer", ["fit_evry:=3"], "observer has no parameter(s) fit_evry"),
         ("observer", ["fit_every:=abc"], "parameter fit_every: expected a int (default 1), got 'abc'"),
-        ("observer", ["fit_period_s:=-1.0"], "fit_period_s must be >= 0"),
+        ("observer", ["fit_period_s:=-1.0"], "fit_period_s must be in [0, "),
         ("observer", ["env_id:=HalfCheetah-v5", "neural_alpha_m:=-1.0"], "alpha_m must be > 0"),
         ("learner", ["chunk_steps:=0"], "chunk_steps must be >= 1"),
         ("learner", ["env_id:=HalfCheetah-v5", "num_updates:=5", "anneal_updates:=3"], "anneal_updates must be 0"),

@@ -117,14 +117,14 @@ class RewardFunction:
 
     def __init__(self, reward_state: dict[str, torch.Tensor], architecture: dict, norm: RunningMeanStd):
         a = architecture
+        self.net = reward_net(a)
+        self.net.load_state_dict(reward_state)
         for key in ("reward_offset", "reward_scale", "absorbing_reward", "clip_obs"):
             v = a.get(key, 1.0)  # JSON admits NaN, Infinity and strings where a finite number belongs
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise ValueError(f"architecture {key} must be a finite number, got {v!r}")
         if not a["clip_obs"] > 0:
             raise ValueError(f"architecture clip_obs must be > 0, got {a['clip_obs']}")
-        self.net = reward_net(a)
-        self.net.load_state_dict(reward_state)
         self.offset, self.scale = float(a.get("reward_offset", 0.0)), float(a.get("reward_scale", 1.0))
         if norm.mean.shape != (a["obs_dim"],):
             raise ValueError(f"normalisation of {norm.mean.shape[0]} dims for a reward of obs_dim {a['obs_dim']}")

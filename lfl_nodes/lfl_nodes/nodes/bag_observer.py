@@ -77,9 +77,11 @@ def offline_observer(
     env_id = env_id or found or ("gridworld" if trajectories[0].num_states else "")
     if not env_id:
         raise BagError(bag, f"no env_id: the bag has no learner_progress of run {buffer.run_id!r}; pass --env-id")
-    try:  # the live observer pins its chunks' dims to its env; here the env is known only now
+    # The live observer pins its chunks' dims to its env; here the env is known only now. Not the
+    # grid world's: a discrete bag is fitted at its own size (up to max_states), whoever recorded it.
+    try:
         check_env_id(env_id)
-        dims = env_dims(env_id)
+        dims = env_dims(env_id) if env_id != "gridworld" else None
     except ValueError as e:
         raise BagError(bag, str(e)) from None
     except Exception:  # a registered env that does not build here: the chunks decide, as live
