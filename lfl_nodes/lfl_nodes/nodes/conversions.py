@@ -158,7 +158,7 @@ def msg_to_reward_model(msg: RewardModel) -> tuple[RewardHeader, dict, dict]:
         arch = json.loads(msg.architecture_json)
         policy_arch = json.loads(msg.policy_architecture_json) if msg.policy_architecture_json else {}
     except (ValueError, RecursionError) as e:  # deep nesting raises RecursionError, not a JSONDecodeError
-        raise CheckpointError(f"{what}: architecture_json is not JSON ({type(e).__name__})") from e
+        raise CheckpointError(f"{what}: architecture_json is not JSON ({type(e).__name__}: {e})") from e
     if not isinstance(arch, dict) or not isinstance(policy_arch, dict):
         raise CheckpointError(f"{what}: architecture_json and policy_architecture_json must be JSON objects")
     indices = list(msg.policy_indices)
