@@ -344,6 +344,30 @@ def test_a_fit_stops_when_asked_to():
     assert len(calls) == 9 + 9 + 8
 
 
+def test_a_neural_fit_padded_past_its_memory_limit_is_refused_before_it_pads():
+    import tracemalloc
+
+    from lfl_nodes.core.observed import fit_bytes
+
+    trajs = drifting_policies(means=(0.0,) * 10 + (1.0,), n=100)
+    long = drifting_policies(means=(1.0,), n=50_000)[0]
+    long.policy_index = 10
+    cfg = Algorithm1Config(policy_steps=2, reward_init_steps=2, consistency_steps=2, eval_every=1, max_fit_mib=64)
+    assert fit_bytes([100] * 11, 2, 1, cfg) < 2**20 < 64 * 2**20 < fit_bytes([100] * 10 + [50_000], 2, 1, cfg)
+    tracemalloc.start()
+    try:
+        for fit in (fit_reward, clone_policy):
+            with pytest.raises(ValueError, match=r"11 policies padded to 50000 steps each .* the shortest has 100\) "
+                                                 r"needs about \d+ MiB, over max_fit_mib 64"):  # fmt: skip
+                fit(trajs[:10] + [long], cfg)
+        assert tracemalloc.get_traced_memory()[1] < 2**20  # nothing padded was allocated
+    finally:
+        tracemalloc.stop()
+    assert fit_reward(trajs, cfg).policy_indices == list(range(11))  # the same policies, evened: fitted
+    with pytest.raises(ValueError, match="max_fit_mib"):
+        Algorithm1Config(max_fit_mib=0)
+
+
 def drifting_policies(means=(0.0, 0.5, 1.0), std=0.5, n=1024):
     """Consecutive state-independent Gaussian policies whose mean drifts: KL(pi_k || pi_k+1) = 0.5."""
     rng = np.random.default_rng(4)

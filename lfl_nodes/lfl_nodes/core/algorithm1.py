@@ -138,6 +138,9 @@ class Algorithm1Config:
     # once; the results come back on the CPU. The random draws (init, held-out pairs, batches) are
     # made on the CPU, so a cuda fit starts from the same networks and data as a cpu one.
     device: str = "cpu"
+    # Refuse a fit that would need more than about this (MiB) before anything is padded: step 1
+    # pads every policy to the longest trajectory, so one long policy multiplies the whole fit.
+    max_fit_mib: int = 8192
 
     def __post_init__(self):
         resolve_device(self.device)  # validates the name (and that cuda exists if asked for)
@@ -158,6 +161,7 @@ class Algorithm1Config:
         check_range(self, "policy_hidden state_head", high=MAX_WIDTH)  # wider: a model every observer refuses
         check_range(self, "entropy_coef clone_window seed beta_m", 0)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
+        check_range(self, "max_fit_mib", 1)
         check_range(self, "residual_scale", high=10, above=0)
         # Checked here, not at fit time: an observer node learns of a bad value when it starts,
         # not after it has waited for K + 1 policies.

@@ -69,8 +69,23 @@ class Observed:
         return _stack(arrays, self.device, rows=self.mask.shape[1])[0]
 
 
+def fit_bytes(lengths: list[int], obs_dim: int, act_dim: int, cfg) -> int:
+    """About the most memory a neural fit holds, in bytes: every policy padded to the longest
+    trajectory, a few float32 copies of its observations (each normalisation the targets need) and
+    actions, and the hidden layers' activations over all of them (measured within 30 % on
+    HalfCheetah, Ant and Pendulum sizes)."""
+    rows = len(lengths) * max(lengths)
+    return rows * (8 * (2 * obs_dim + act_dim) + 4 * (cfg.policy_hidden + cfg.shaping_hidden))
+
+
 def observe(trajectories: list[Trajectory], cfg, device: torch.device, given: bool = False
              ) -> Observed:  # fmt: skip
+    lengths = [len(t.observations) for t in trajectories]
+    need = fit_bytes(lengths, trajectories[0].obs_dim, trajectories[0].act_dim, cfg)
+    if need > cfg.max_fit_mib * 2**20:
+        raise ValueError(f"neural Algorithm 1 on {len(lengths)} policies padded to {max(lengths)} steps each (the "
+                         f"longest trajectory; the shortest has {min(lengths)}) needs about {need / 2**20:.0f} MiB, "
+                         f"over max_fit_mib {cfg.max_fit_mib} (raise it, or fit on evener trajectories)")  # fmt: skip
     norms = _norms(trajectories, given)
     own, mask = _stack([nm.normalize(t.observations, cfg.clip_obs) for nm, t in zip(norms, trajectories, strict=True)],
                        device)  # fmt: skip
