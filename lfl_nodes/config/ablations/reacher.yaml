@@ -37,3 +37,16 @@ variants:
       50-step episode draws a new target, so env 0 shows each policy 41 targets; lfl's reward and
       the clone that both arms start from are fitted on them, and lfl moves the mean away from a
       good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
+  residual_alpha:
+    set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
+    arms: [lfl]
+    why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's. Here lfl's
+      reward ranks segments well (correlation 0.96) but is dominated by the action term, which ranks
+      policies by how close they act to the clone; this keeps only what inverting the improvements
+      added to step 3. On HalfCheetah it lost (3 seeds, before reward scaling)
+  state_std:
+    set: {observer.neural_policy_std: state}
+    arms: [lfl]
+    why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
+      targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer (a
+      Reacher policy near its target narrows there first). On HalfCheetah it lost (3 seeds)
