@@ -30,7 +30,7 @@ variants:
       the clone, only for the states reached (Reacher's reward is the fingertip's distance to the
       target, in the state, less a control cost); the clone is the baseline's
   all_envs:
-    verdict: open, 1 of 3 seeds
+    verdict: not adopted, 3 seeds (the clone rises to 0.90, both PPO arms fall from it)
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0). Each
