@@ -38,6 +38,7 @@ variants:
       the clone that both arms start from are fitted on them, and lfl moves the mean away from a
       good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
   residual_alpha:
+    verdict: lost
     set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
     arms: [lfl]
     why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's. Here lfl's
