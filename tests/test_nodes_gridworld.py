@@ -1,6 +1,7 @@
 """The three nodes in one process on one executor: the grid-world LfL pipeline end to end."""
 
 import re
+import signal
 from collections import Counter
 
 import numpy as np
@@ -421,6 +422,15 @@ def test_wrong_parameters_are_refused_with_a_clear_error(graph):
         from lfl_nodes.nodes.bag_tools import BagReplay
 
         BagReplay(context=graph.context)
+
+
+def test_a_ctrl_c_during_shutdown_does_not_cut_the_cleanup_short(processes):
+    p = processes.python("slow_close_node.py")
+    processes.wait_for_line(p, "closing")
+    p.send_signal(signal.SIGINT)
+    assert processes.wait(p, timeout=60) == 0, processes.log(p)
+    log = processes.log(p)
+    assert "closed cleanly" in log and "shutdown complete" in log and "Traceback" not in log, log
 
 
 def test_a_shutdown_that_hangs_ends_the_process_with_its_stacks(processes):

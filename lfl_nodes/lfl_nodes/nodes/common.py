@@ -232,6 +232,11 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
         # C thread, so it fires even while the hang holds the GIL, until faulthandler itself is
         # finalised late in interpreter exit (C++ static destructors after that are not covered).
         faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
+        if threading.current_thread() is threading.main_thread():
+            # rclpy's handler shuts the context down at once, Python's KeyboardInterrupt comes when
+            # the main thread next checks: on a loaded host that can be mid-cleanup or after it (a
+            # traceback at exit). Cleanup is bounded by the watchdog above, so ignore it from here.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
             name = node.get_name()
             print(f"[lfl] {name}: shutting down", flush=True)
