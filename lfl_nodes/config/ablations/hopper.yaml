@@ -21,3 +21,9 @@ variants:
     arms: [lfl, clone_reward]
     why: the baseline's settings run again beside a variant measured on another machine (a seed's
       learner is the same run only on the same CPU model)
+  state_std:
+    set: {observer.neural_policy_std: state}
+    arms: [lfl]
+    why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
+      targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer. The one
+      lever that lifted lfl on Reacher (2 of 3 seeds); on HalfCheetah it lost
