@@ -52,3 +52,17 @@ variants:
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer (a
       Reacher policy near its target narrows there first). On HalfCheetah it lost (3 seeds)
+  trust_region_5:
+    set: {observer.neural_beta_m: 3.5}
+    arms: [lfl]
+    why: the learner modelled as a trust-region step (KL penalty beta_m = 3.5 to its last policy, as
+      PPO keeps near it) instead of a soft-greedy one; the inverted reward then peaks beta_m / alpha_m
+      = 5 updates ahead of the learner. Reacher's learner moves by a KL of about 0.011 an update, so
+      the soft-greedy model reads each small step as the whole of what the reward asks. On
+      HalfCheetah it changed nothing (paired -0.01, 3 seeds, before reward scaling)
+  spaced_window:
+    set: {learner.num_updates: 31, learner.publish_every: 2}
+    arms: [lfl, clone_reward]
+    why: every 2nd policy of 10..30 (11 policies, as the baseline), so that each observed improvement
+      is two of the learner's updates and its KL about twice the baseline's. On HalfCheetah it lost
+      (3 seeds)
