@@ -46,7 +46,7 @@ variants:
       policies by how close they act to the clone; this keeps only what inverting the improvements
       added to step 3. On HalfCheetah it lost (3 seeds, before reward scaling)
   state_std:
-    verdict: open, paired +0.13 [-0.03, +0.23] on 3 seeds, still below clone_reward
+    verdict: wins, paired +0.12 [+0.01, +0.22] on 5 seeds (still below clone_reward); the default once Table 3's Reacher seeds are rerun with it
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
