@@ -185,3 +185,31 @@ def test_a_node_whose_dds_teardown_hung_after_it_closed_is_a_warning_not_a_failu
     assert shutdown_verdict(1, "[lfl] observer: shutting down\nTimeout (0:00:25)!\n") == "failed"  # close() hung
     assert shutdown_verdict(1, "Traceback (most recent call last):\n") == "failed"
     assert shutdown_verdict(2, closed) == "failed"
+
+
+def test_a_node_that_lost_its_first_sigint_is_stopped_by_the_next():
+    """A node still importing when the demo's Ctrl-C came can lose it (a library's bare except) and
+    then spin on; the demo sends SIGINT again while it waits, and only a node deaf to all of them is
+    reported as not stopping."""
+    import signal
+
+    from lfl_nodes.nodes.demo import wait_interrupting
+
+    deaf_to_first = ("import signal, sys, time\n"
+                     "seen = []\n"
+                     "signal.signal(signal.SIGINT, lambda *a: sys.exit(130) if seen else seen.append(1))\n"
+                     "print('ready', flush=True)\n"
+                     "while True: time.sleep(0.05)\n")  # fmt: skip
+    deaf = ("import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+            "print('ready', flush=True)\ntime.sleep(60)\n")  # fmt: skip
+    for script, stops in ((deaf_to_first, True), (deaf, False)):
+        p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+        try:
+            assert p.stdout.readline().strip() == "ready"
+            p.send_signal(signal.SIGINT)
+            assert wait_interrupting(p, 3, every=0.5) is stops
+            assert (p.returncode == 130) if stops else (p.poll() is None)
+        finally:
+            p.kill()
+            p.wait()
+            p.stdout.close()

@@ -149,6 +149,21 @@ class Watcher:
         self.node.destroy_node()
 
 
+def wait_interrupting(p: subprocess.Popen, timeout: float, every: float = 5.0) -> bool:
+    """Wait up to ``timeout`` s for ``p`` to exit, sending SIGINT again every ``every`` s. A node still
+    importing when the first one came can lose it (seen in CI: the observer then spun on, deaf);
+    a node already in its cleanup ignores the repeats (spin_node)."""
+    end = time.monotonic() + timeout
+    while True:
+        try:
+            p.wait(timeout=max(0.0, min(every, end - time.monotonic())))
+            return True
+        except subprocess.TimeoutExpired:
+            if time.monotonic() >= end:
+                return False
+            p.send_signal(signal.SIGINT)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params-file", default=str(DEFAULT_PARAMS),
@@ -269,9 +284,7 @@ def main(argv=None) -> int:
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
         for name, p in procs.items():
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
+            if not wait_interrupting(p, 30):
                 print(f"warning: {name} did not stop within 30 s of SIGINT; its stacks (SIGUSR1) and log end:",
                       file=sys.stderr)  # fmt: skip
                 p.send_signal(signal.SIGUSR1)  # spin_node registered faulthandler for it
