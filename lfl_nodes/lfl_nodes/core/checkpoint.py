@@ -163,25 +163,24 @@ def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
         raise CheckpointError(f"{header_path}: unreadable header ({type(e).__name__}: {e})") from e
     except OSError as e:  # a directory in its place, no permission
         raise CheckpointError(f"{header_path}: cannot be read ({e})") from e
-    weights_path = header_path.with_suffix(".safetensors")
-    try:
-        weights = weights_path.read_bytes()
-    except FileNotFoundError:
-        raise CheckpointError(f"{weights_path}: missing (header {header_path.name} names it)") from None
-    except OSError as e:
-        raise CheckpointError(f"{weights_path}: cannot be read ({e})") from e
-    decode_tensors(weights, header.sha256, str(weights_path))
+    weights = _read_tensors(header_path.with_suffix(".safetensors"), header.sha256, header_path)
     policy = b""
     if header.policy_sha256:
         policy_path = header_path.with_name(header_path.stem + "_policy.safetensors")
-        try:
-            policy = policy_path.read_bytes()
-        except FileNotFoundError:
-            raise CheckpointError(f"{policy_path}: missing (header {header_path.name} names it)") from None
-        except OSError as e:
-            raise CheckpointError(f"{policy_path}: cannot be read ({e})") from e
-        decode_tensors(policy, header.policy_sha256, str(policy_path))
+        policy = _read_tensors(policy_path, header.policy_sha256, header_path)
     return header, weights, policy
+
+
+def _read_tensors(path: Path, sha256: str, header_path: Path) -> bytes:
+    """The safetensors file a header names, checked against the header's sha256."""
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: missing (header {header_path.name} names it)") from None
+    except OSError as e:
+        raise CheckpointError(f"{path}: cannot be read ({e})") from e
+    decode_tensors(data, sha256, str(path))
+    return data
 
 
 def checkpoint_headers(directory: Path) -> list[Path]:
