@@ -8,6 +8,10 @@
 # unscaled, the critic's loss is in the thousands and the shared gradient-norm clip starves the actor. Here the loss is
 # small and it changed nothing (paired -0.05 [-0.15, +0.04], 3 seeds; table3_ablations.md); on for
 # consistency with the other envs, where it lifts lfl.
+# Not the paper's: step 1's policies have a state-dependent std (neural_policy_std state; pi_phi
+# keeps the learner's fixed-std class), so that the improvement targets can say where the learner
+# grew surer. Paired on the same learner runs, lfl's mean-action score +0.12 [+0.01, +0.22] over
+# 5 seeds (table3_ablations.md); on HalfCheetah it changed nothing.
 learner:
   ros__parameters:
     env_id: Reacher-v5
@@ -32,6 +36,7 @@ observer:
     neural_consistency_steps: 1000
     neural_clone_window: 0
     neural_policy_model: drift
+    neural_policy_std: state   # step 1's std a function of the state (table3_ablations.md)
 observer_policy:
   ros__parameters:
     env_id: Reacher-v5

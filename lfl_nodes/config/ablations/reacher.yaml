@@ -8,20 +8,21 @@ seeds: 3
 variants:
   observer_norm_reward:
     verdict: kept, the params-file default (no change here)
-    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
+    base: {observer_policy.norm_reward: false, observer.neural_policy_std: fixed}  # measured before the observer's reward scaling and step 1's state-dependent std
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
     why: the observer's PPO scales its reward by the running std of the discounted return
       (VecNormalize's reward scaling). On HalfCheetah (3 seeds) it lifted both lfl and clone_reward
       on the mean action, lfl to about clone_reward's level
   baseline_rerun:
-    base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling
+    base: {observer_policy.norm_reward: false, observer.neural_policy_std: fixed}  # measured before the observer's reward scaling and step 1's state-dependent std
     set: {}
     control: true
     arms: [lfl, clone_reward]
     why: the baseline's settings run again beside a variant measured on another machine (a seed's
       learner is the same run only on the same CPU model)
   state_only:
+    base: {observer.neural_policy_std: fixed}  # measured before step 1's state-dependent std
     verdict: lost
     set: {observer.neural_reward_input: state}
     arms: [lfl]
@@ -30,6 +31,7 @@ variants:
       the clone, only for the states reached (Reacher's reward is the fingertip's distance to the
       target, in the state, less a control cost); the clone is the baseline's
   all_envs:
+    base: {observer.neural_policy_std: fixed}  # measured before step 1's state-dependent std
     verdict: not adopted, 3 seeds (the clone rises to 0.90, both PPO arms fall from it)
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
@@ -38,6 +40,7 @@ variants:
       the clone that both arms start from are fitted on them, and lfl moves the mean away from a
       good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
   residual_alpha:
+    base: {observer.neural_policy_std: fixed}  # measured before step 1's state-dependent std
     verdict: lost
     set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
     arms: [lfl]
@@ -46,7 +49,8 @@ variants:
       policies by how close they act to the clone; this keeps only what inverting the improvements
       added to step 3. On HalfCheetah it lost (3 seeds, before reward scaling)
   state_std:
-    verdict: open, paired +0.13 [-0.03, +0.23] on 3 seeds, still below clone_reward
+    verdict: kept, the params-file default (paired +0.12 [+0.01, +0.22] on 5 seeds, still below clone_reward)
+    base: {observer.neural_policy_std: fixed}  # measured before it was the default
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
