@@ -636,13 +636,14 @@ def _reward_corr(model, m, c):
 @pytest.mark.slow
 def test_minibatches_are_the_full_batch_when_they_cover_the_data_and_still_recover_the_reward():
     trajs, m, c = quadratic_bandit(0)
-    cfg = Algorithm1Config(gamma=0.0, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, seed=0)
-    full = fit_reward(trajs, cfg)
-    covered = fit_reward(trajs, replace(cfg, batch_pairs=4096))  # 2048 pairs per policy: the full batch
+    short = Algorithm1Config(gamma=0.0, policy_steps=100, reward_init_steps=100, consistency_steps=50, seed=0)
+    full = fit_reward(trajs, short)
+    covered = fit_reward(trajs, replace(short, batch_pairs=4096))  # 2048 pairs per policy: the full batch
     assert all(torch.equal(full.reward_state[k], covered.reward_state[k]) for k in full.reward_state)
-    mini = fit_reward(trajs, replace(cfg, batch_pairs=256))
+    mini = fit_reward(trajs, replace(short, batch_pairs=256))
     assert not all(torch.equal(full.reward_state[k], mini.reward_state[k]) for k in full.reward_state)
-    assert _reward_corr(mini, m, c) > 0.98
+    cfg = replace(short, policy_steps=1500, reward_init_steps=1500, consistency_steps=500, batch_pairs=256)
+    assert _reward_corr(fit_reward(trajs, cfg), m, c) > 0.98
     with pytest.raises(ValueError, match="batch_pairs"):
         Algorithm1Config(batch_pairs=-1)
 

@@ -97,17 +97,14 @@ def test_demo_mujoco_tiny_processes(processes, tmp_path):
     assert names[0] == "algorithm1.csv" and names[1].startswith("learner_") and names[2] == "observer_policy.csv"
 
 
-@pytest.mark.slow
-def test_demo_with_a_stable_baselines3_learner(processes, tmp_path):
-    out = tmp_path / "demo"
-    p = processes.start([sys.executable, "-m", "lfl_nodes.nodes.demo", "--params-file", str(CONFIG / "demo_tiny.yaml"),
-                         "--learner", "sb3", "--out", str(out), "--timeout", "240"], "demo")  # fmt: skip
-    assert processes.wait(p, timeout=300) == 0, processes.log(p)
-    results = json.loads((out / "results.json").read_text())
-    assert results["learner"] == "sb3" and results["config"]["learner"]["backend"] == "sb3"
-    assert results["observed_policies"] == 2 and all(results[k] > 0 for k in ("learner_first", "observer", "bc"))
-    assert "-sb3-" in (out / "learner.log").read_text() and (out / "curves.png").exists()
-    assert results["learner_first_mean_action"] > 0 and results["normalized_mean_action"] is not None
+def test_the_command_lines_learner_and_seed_override_the_params_file():
+    from lfl_nodes.nodes.demo import experiment, flag_sets
+
+    sets = flag_sets(["observer_policy.num_updates=5"], "sb3", 3)
+    assert sets == {"learner": {"backend": "sb3", "seed": 3}, "observer_policy": {"num_updates": 5, "seed": 4}}
+    run = experiment(CONFIG / "demo_tiny.yaml", sets)
+    assert run["learner"] == "sb3" and run["sections"]["learner"]["seed"] == 3
+    assert flag_sets([]) == {} and experiment(CONFIG / "demo_tiny.yaml", {})["learner"] == "ppo"
 
 
 def test_demo_ctrl_c_stops_every_node(processes, tmp_path):
@@ -162,6 +159,11 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
         assert c["sampled"] > 0 and c["normalized_mean_action"] == pytest.approx((c["mean_action"] - lo) / (hi - lo))
         read_policy(tmp_path / "work" / "InvertedPendulum-v5" / "seed_0" / arm)  # the arm's policy, checked
     assert (tmp_path / "results" / "sb3_learner.png").stat().st_size > 10_000
+    demo = tmp_path / "work" / "InvertedPendulum-v5" / "seed_0"  # the run is the demo's, with SB3 as its learner
+    results = json.loads((demo / "results.json").read_text())
+    assert results["learner"] == "sb3" and results["config"]["learner"]["backend"] == "sb3"
+    assert results["observed_policies"] == 2 and "-sb3-" in (demo / "learner.log").read_text()
+    assert (demo / "curves.png").exists()
     kept = tmp_path / "results" / "sb3_learner" / "InvertedPendulum-v5" / "metrics" / "seed_0"
     names = sorted(f.name for f in kept.glob("*.csv"))  # the run's metrics beside its result
     assert names[:2] == ["algorithm1.csv", "clone_reward.csv"] and names[2].startswith("learner_")

@@ -164,6 +164,17 @@ def wait_interrupting(p: subprocess.Popen, timeout: float, every: float = 5.0) -
             p.send_signal(signal.SIGINT)
 
 
+def flag_sets(sets: list[str], learner: str = "ppo", seed: int | None = None) -> dict:
+    """The command line's overrides of the params file: each --set, then --learner and --seed."""
+    out = parse_sets(sets)
+    if learner == "sb3":
+        out.setdefault("learner", {})["backend"] = "sb3"
+    if seed is not None:
+        out.setdefault("learner", {})["seed"] = seed
+        out.setdefault("observer_policy", {})["seed"] = seed + 1
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params-file", default=str(DEFAULT_PARAMS),
@@ -190,12 +201,7 @@ def main(argv=None) -> int:
     from lfl_nodes.nodes.params import ParamsFileError
 
     try:
-        sets = parse_sets(args.set)
-        if args.learner == "sb3":
-            sets.setdefault("learner", {})["backend"] = "sb3"
-        if args.seed is not None:
-            sets.setdefault("learner", {})["seed"] = args.seed
-            sets.setdefault("observer_policy", {})["seed"] = args.seed + 1
+        sets = flag_sets(args.set, args.learner, args.seed)
         run = experiment(Path(args.params_file), sets)
     except (ParamsFileError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
