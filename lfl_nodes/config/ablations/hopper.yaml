@@ -22,6 +22,7 @@ variants:
     why: the baseline's settings run again beside a variant measured on another machine (a seed's
       learner is the same run only on the same CPU model)
   state_std:
+    verdict: kept, to be the params-file default once Table 3's Hopper seeds are rerun with it
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
