@@ -175,6 +175,27 @@ def test_bench_sb3_learner_writes_both_modes_and_resumes(processes, tmp_path):
     assert "the controls" not in processes.log(p)
 
 
+def test_the_console_echoes_each_reward_fits_progress_and_only_whole_lines(tmp_path, capsys):
+    from lfl_nodes.nodes.demo_console import LogEcho
+
+    log = tmp_path / "observer.log"
+    log.write_text("[INFO] [1.5] [observer]: T-REX on 11 policies: preferences running, 3.0 s\n"
+                   "[INFO] [1.6] [observer]: buffered policy 3\n"
+                   "[INFO] [1.7] [observer]: Algorithm 1 on 11 policies: consistency done in 9.0 s\n"
+                   "[ERROR] [1.8] [observer]: T-REX fail")  # fmt: skip
+    echo = LogEcho({"observer": log})
+    echo.poll()
+    shown = capsys.readouterr().out.splitlines()
+    assert [line.split("[observer] ")[1] for line in shown] == [
+        "T-REX on 11 policies: preferences running, 3.0 s",
+        "Algorithm 1 on 11 policies: consistency done in 9.0 s",
+    ]
+    with open(log, "a") as f:
+        f.write("ed: ValueError: no pairs\n")  # the line being written when the last poll came
+    echo.poll()
+    assert capsys.readouterr().out.split("[observer] ")[1] == "T-REX failed: ValueError: no pairs\n"
+
+
 def test_a_node_whose_dds_teardown_hung_after_it_closed_is_a_warning_not_a_failure():
     """spin_node's watchdog ends a node whose destroy_node hangs in DDS teardown (a loaded host) with
     exit code 1: after "closed" everything it owns is on disk, so the demo warns and goes on; a

@@ -162,8 +162,10 @@ def mutated_models(draw, base):
                                                     " " * (2**20 + 1)]))  # fmt: skip
     elif what == "numbers":  # JSON admits NaN and Infinity; a string or a non-positive clip is no number here
         key = draw(st.sampled_from(["reward_offset", "reward_scale", "absorbing_reward", "clip_obs"]))
-        bad = [float("nan"), float("inf"), "1", None, True] + [0, -1.0] * (key == "clip_obs")
+        bad = [float("nan"), float("inf"), "1", None, True] + [0, -1.0, "<absent>"] * (key == "clip_obs")
         arch[key] = draw(st.sampled_from(bad))
+        if arch[key] == "<absent>":  # the one with no default
+            del arch[key]
         m.architecture_json = json.dumps(arch)
     elif what == "dims":
         arch[draw(st.sampled_from(["obs_dim", "act_dim"]))] = draw(st.sampled_from([0, 3, 17, -1, 2**40, "4", None]))

@@ -55,6 +55,28 @@ def test_parallel_envs_leave_no_shared_file_and_no_process():
     assert after == before
 
 
+def test_a_worker_that_cannot_start_leaves_no_process_pipe_or_file(monkeypatch):
+    """A failed start (here the second worker's Popen) raises, and what the first one opened is freed."""
+    import os
+    import subprocess
+
+    real, started = subprocess.Popen, []
+
+    def popen_once(*args, **kwargs):
+        if started:
+            raise OSError("no more processes")
+        started.append(real(*args, **kwargs))
+        return started[-1]
+
+    shm = lambda: set(Path("/dev/shm").glob("lfl_vecenv_*")) if Path("/dev/shm").is_dir() else set()  # noqa: E731
+    fds, files = set(os.listdir("/proc/self/fd")), shm()
+    monkeypatch.setattr(subprocess, "Popen", popen_once)
+    with pytest.raises(OSError, match="no more processes"):
+        ParallelVectorEnv("Pendulum-v1", 6, 3)
+    assert len(started) == 1 and started[0].poll() is not None  # the first worker was stopped
+    assert set(os.listdir("/proc/self/fd")) <= fds and shm() == files
+
+
 @pytest.mark.parametrize("threads", [0, 1])
 def test_ppo_is_the_same_with_env_workers_and_deterministic_for_a_seed(threads):
     """With env workers the minibatch updates run the critic's forward and backward on a second

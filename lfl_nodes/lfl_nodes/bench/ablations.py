@@ -37,6 +37,7 @@ from lfl_nodes.bench.experiment import (
 from lfl_nodes.bench.lfl_mujoco import run_seeds
 from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
 from lfl_nodes.bench.table3 import fmt_iqm, load_seeds, not_as_now, prob_improvement, summary
+from lfl_nodes.core.provenance import shown_path
 
 
 def load_ablations(path: str | Path) -> dict:
@@ -310,12 +311,6 @@ def table_specs(path: str) -> tuple[dict, list[dict]]:
     specs.sort(key=lambda s: Path(s["_path"]).name)
     one_file_per_env(specs)
     return spec, specs
-
-
-def shown_path(path: str | Path) -> str:
-    """The path as the table shows it: relative to the repo where it is in it."""
-    p = Path(path).resolve()
-    return str(p.relative_to(repo_root())) if p.is_relative_to(repo_root()) else str(p)
 
 
 def write_ablations(specs: list[dict], out_dir: Path) -> Path:

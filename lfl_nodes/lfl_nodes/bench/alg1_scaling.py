@@ -25,6 +25,7 @@ import torch
 from lfl_nodes.bench.experiment import experiment_from_params
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
+from lfl_nodes.core.metrics import eta_s
 from lfl_nodes.core.ppo import PPOConfig, resolve_device, train
 from lfl_nodes.core.trajectory import Trajectory
 
@@ -46,7 +47,7 @@ def record(learner: PPOConfig, policies: int, path: Path) -> None:
         t0_ = u.trajectories[0]
         arrays[f"{u.policy_index}/stats"] = np.concatenate([t0_.obs_mean, t0_.obs_var, [t0_.obs_count]])
         done = u.policy_index + 1
-        eta = (policies - done) * (time.monotonic() - t0) / done
+        eta = eta_s(done, policies, time.monotonic() - t0)
         print(f"  learner policy {done}/{policies}: {u.steps_per_second:.0f} steps/s, ETA {eta:.0f} s", flush=True)
     np.savez(path, **arrays)
 

@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 from rclpy.serialization import serialize_message
 
-from lfl_nodes.bench.params import add_params_args, env_dims, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.bench.ros_overhead import (
     SUBSCRIBER,
@@ -40,7 +40,9 @@ from lfl_nodes.bench.ros_overhead import (
     side_by_side,
 )
 from lfl_nodes.core.ppo import PPOConfig
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.vector_env import env_dims
 from lfl_nodes.nodes.bag_io import BagWriter, read_bag
 from lfl_nodes.nodes.common import TRAJECTORY_TOPIC
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
@@ -129,7 +131,7 @@ def parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     cfg, node = settings(args)
-    obs_dim, act_dim = env_dims(cfg.env_id)
+    obs_dim, act_dim = env_dims(cfg.env_id)[:2]
     placements = [dict(zip(("plain", "recorded"), c, strict=True)) if c else None
                   for c in core_pairs(args.rounds, not args.no_pin)]  # fmt: skip
     tmp = Path(tempfile.mkdtemp(prefix="lfl_bench_bags_"))
@@ -184,7 +186,7 @@ def main(argv=None) -> int:
         "chunk_mb": mb,
         "chunks": args.chunks,
         "chunk_steps": node.chunk_steps,
-        "params_file": shown(args.params_file),
+        "params_file": shown_path(args.params_file),
         "learner_ppo": asdict(cfg),
     }
     table = markdown_table(["what", "MB/s", "env steps/s"], [

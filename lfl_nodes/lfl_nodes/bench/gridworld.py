@@ -16,13 +16,14 @@ import numpy as np
 from tqdm import tqdm
 
 from lfl_nodes.bench.gridworld_experiments import PAPER_TABLE1, PAPER_TABLE2, table1, table2_run
-from lfl_nodes.bench.params import add_params_args, flag_help, parse_sets, read_sections, section_config, shown
+from lfl_nodes.bench.params import add_params_args, flag_help, parse_sets, read_sections, section_config
 from lfl_nodes.bench.results import markdown_table, repo_root, write_results
 from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.evaluation import grid_ceiling, grid_observer_score, grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import LEARNERS, GridLearnerConfig, run_learner
 from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.core.soft_mdp import log_policy
 
 # svi settings compared in the bench: the default (last) against plain soft value iteration
@@ -47,7 +48,7 @@ def _summary(rows) -> dict:
             "learner_worst_drop": max(r.learner_worst_drop for r in rows), "runs": len(rows)}  # fmt: skip
 
 
-def _plot(table2: dict, ceiling: float, optimal: float, path: Path) -> None:
+def _plot(table2: dict, ceiling: float, alpha_m: float, optimal: float, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -62,7 +63,7 @@ def _plot(table2: dict, ceiling: float, optimal: float, path: Path) -> None:
     ax.bar(x - 0.2, lm, 0.4, yerr=ls, capsize=3, label="learner (last observed policy)")
     ax.bar(x + 0.2, om, 0.4, yerr=os_, capsize=3, label="observer (LfL)")
     ax.axhline(optimal, color="k", ls="--", lw=1, label=f"optimal soft policy ({optimal:.2f})")
-    ax.axhline(ceiling, color="gray", ls=":", lw=1, label=f"perfect inversion at alpha_m=0.7 ({ceiling:.2f})")
+    ax.axhline(ceiling, color="gray", ls=":", lw=1, label=f"perfect inversion at alpha_m={alpha_m:g} ({ceiling:.2f})")
     ax.set_xticks(x, [f"{k} (K={v['k']})" for k, v in table2.items()])
     ax.set_ylabel("soft score J (true reward)")
     ax.set_title("Grid world, Table 2: learner vs observer")
@@ -89,7 +90,7 @@ def settings(args: argparse.Namespace) -> tuple[dict[str, GridLearnerConfig], Ta
                 raise ValueError(f"{path}: its learner is {cfg.learner}, not {name}")
             learners[name] = dataclasses.replace(cfg, learner=name)  # one file for all: each its own learner
             observers[name] = section_config(sections, "observer", TabularAlgorithm1Config)
-            files[name] = shown(path)
+            files[name] = shown_path(path)
     except ValueError as e:  # ParamsFileError is one
         raise SystemExit(f"error: {e}") from None
     for what, values in (("observer", observers), ("trajectory_length", {n: c.trajectory_length
@@ -194,12 +195,14 @@ def main(argv=None) -> int:
     svi_cols = ["setting", "learner score", "observer score", "seeds observer >= learner", "seeds learner improving",
                 "... from its second policy on", "largest drop between consecutive policies"]  # fmt: skip
     metrics.close()
-    _plot(table2, ceiling, t1["optimal"], out_dir / "gridworld.png")
+    _plot(table2, ceiling, obs_cfg.alpha_m, t1["optimal"], out_dir / "gridworld.png")
     q_above = table2["qlearning"]["learner_above_ceiling_in"]
+    am = obs_cfg.alpha_m
+    paper_random = PAPER_TABLE2["random"]["observer"].split()[0]
     body = f"""# Grid world (paper sec. 6.1): Tables 1 and 2
 
-5x5 grid, gamma = 0.96, learner alpha = 0.3, observer alpha_m = 0.7. Score J = soft value of the
-start state under the true reward. Produced by `scripts/bench_gridworld` in {wall:.1f} s.
+5x5 grid, gamma = {world.gamma:g}, learner alpha = {world.alpha:g}, observer alpha_m = {am:g}. Score J = soft
+value of the start state under the true reward. Produced by `scripts/bench_gridworld` in {wall:.1f} s.
 
 ## Table 1: exact inversion (pi_1 uniform, pi_2 = SPI(pi_1))
 
@@ -231,9 +234,9 @@ of the state-only observer: {t1["optimal"] - t1["observer_state_only"]:.1e}.
 
 ![Table 2](gridworld.png)
 
-Perfect-inversion score: inverting with alpha_m = 0.7 recovers (0.7 / 0.3) r up to shaping, and
-acting soft-optimally on that at alpha = 0.3 is acting at temperature 0.13 on r: it scores
-**{ceiling:.3f}** (optimal: {t1["optimal"]:.3f}). A learner above this line can be matched only
+Perfect-inversion score: inverting with alpha_m = {am:g} recovers ({am:g} / {world.alpha:g}) r up to shaping,
+and acting soft-optimally on that at alpha = {world.alpha:g} is acting at temperature {world.alpha**2 / am:.2f} on r:
+it scores **{ceiling:.3f}** (optimal: {t1["optimal"]:.3f}). A learner above this line can be matched only
 through estimation errors that happen to shrink the reward's scale, never by a better inversion.
 
 ## Settings (the paper gives none for svi, qlearning, random)
@@ -255,7 +258,8 @@ through estimation errors that happen to shrink the reward's scale, never by a b
         table2["random"]["observer_beats_learner_in"]
     } of {args.seeds} seeds.
   Our random learner (mixtures of uniform and optimal, see Settings) scores below the paper's
-  and so does our observer on it (2.9 against 3.95): the paper's interpolation is not given.
+  and so does our observer on it ({table2["random"]["observer_mean"]:.1f} against {paper_random}): the paper's
+  interpolation is not given.
 - svi: the observer beats the learner on the mean and in {svi_default["observer_beats_learner_in"]} of {args.seeds}
   seeds, with learner and observer near the paper's (3.59 and 4.73 +- 0.61). That depends on the
   learner's step (see "Which SVI"): a faster learner (eta 0.3 or 0.4) ends near or above the
@@ -270,7 +274,7 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   temperature and lands just below it.
 - qlearning, the bound: for a stationary learner the inversion has one answer. pi_{{k+1}} = pi_k makes
   the KL term vanish and Theorem 2 gives r = alpha_m ln pi_last up to shaping; acting on that exact
-  reward (the learner's true last policy, no sampling, no estimation) at alpha = 0.3 scores
+  reward (the learner's true last policy, no sampling, no estimation) at alpha = {world.alpha:g} scores
   {q_exact["observer_mean"]:.3f} against the learner's {q_exact["learner_mean"]:.3f}, below it in
   {q_exact["observer_below_learner_in"]} of {q_exact["runs"]} seeds. Our observer
   ({table2["qlearning"]["observer_mean"]:.2f}) sits at this bound: what keeps it below the learner is this learner's
@@ -292,8 +296,8 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 
 {markdown_table(len_cols, rows_len)}
 
-With alpha_m = alpha = 0.3 a perfect inversion reaches the optimum, and the gap falls with data
-(the test `test_regret_falls_with_trajectory_length` pins this). With alpha_m = 0.7 the target is
+With alpha_m = alpha = {world.alpha:g} a perfect inversion reaches the optimum, and the gap falls with data
+(the test `test_regret_falls_with_trajectory_length` pins this). With alpha_m = {am:g} the target is
 the perfect-inversion score; at 1000 pairs estimation errors that shrink the reward's scale put the
 observer above it, and more data does not close the gap. At either temperature the estimate
 converges slowly: SPI's second policy runs to the (4,0) cell and stays there, so most states are

@@ -22,10 +22,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-from lfl_nodes.bench.params import add_params_args, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.provenance import shown_path
 
 
 def zero_action_return(env_id: str, episodes: int, seed: int) -> float:
@@ -137,8 +138,8 @@ def main(argv: list[str] | None = None) -> None:
     lines = [
         f"# {cfg.env_id}: the learner's true return over its run",
         "",
-        f"`scripts/bench_learner_curve --params-file {shown(args.params_file)}{sets}{extend}`: the learner section's "
-        f"PPO ({cfg.num_envs} envs x {cfg.num_steps} steps, lr / clip decay over "
+        f"`scripts/bench_learner_curve --params-file {shown_path(args.params_file)}{sets}{extend}`: the learner "
+        f"section's PPO ({cfg.num_envs} envs x {cfg.num_steps} steps, lr / clip decay over "
         f"{cfg.anneal_updates or cfg.num_updates} updates), {episodes} evaluation episodes from seed "
         f"{node.eval_seed}.",
         "",
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> None:
     for mode, x in v.items():
         lines.append(f"- {mode}: first observed {x['first']:.1f}, last {x['last']:.1f}; above the zero "
                      f"action: {yes(x['above_zero_action'])}; rising: {yes(x['rising'])}")  # fmt: skip
-    md = write_results(name, {"env_id": cfg.env_id, "params_file": shown(args.params_file), "sets": args.set,
+    md = write_results(name, {"env_id": cfg.env_id, "params_file": shown_path(args.params_file), "sets": args.set,
                               "zero_action": zero, "observed": observed, "rows": rows, "verdict": v},
                        "\n".join([*lines, "", table, "", f"![curve]({name}.png)"]), out)  # fmt: skip
     plot(rows, zero, observed, md.with_suffix(".png"), cfg.env_id)

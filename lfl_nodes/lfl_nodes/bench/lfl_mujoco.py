@@ -28,9 +28,10 @@ from lfl_nodes.bench.experiment import (
     experiment_from_params,
     run_experiment,
 )
-from lfl_nodes.bench.params import parse_sets, shown
+from lfl_nodes.bench.params import parse_sets
 from lfl_nodes.bench.results import config_diff, repo_root, stamp
 from lfl_nodes.bench.table3 import write_table3
+from lfl_nodes.core.provenance import shown_path
 
 
 def same_config(saved: dict | None, config: dict, cfg) -> bool:
@@ -122,7 +123,7 @@ def main(argv=None) -> int:
     env = cfgs[0].learner.env_id
     out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
     # The file as the repo names it (results are read again from other directories and machines).
-    meta = {"params_file": shown(args.params_file), "overrides": overrides}
+    meta = {"params_file": shown_path(args.params_file), "overrides": overrides}
     run_seeds(cfgs, out_dir / "table3_seeds" / env, meta)
     readme = None if args.results_dir else repo_root() / "README.md"
     md = write_table3(out_dir, readme)

@@ -19,10 +19,12 @@ import numpy as np
 import rclpy
 from rclpy.context import Context
 
-from lfl_nodes.bench.params import add_params_args, env_dims, flag_help, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.vector_env import env_dims
 from lfl_nodes.nodes.common import overrides
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
 from lfl_nodes.nodes.observer import ObserverNode, ObserverNodeConfig
@@ -83,7 +85,7 @@ def settings(args: argparse.Namespace) -> tuple[Sizes, int]:
     window = section_config(sections, "observer", ObserverNodeConfig).window if args.window is None else args.window
     if window < 1:
         raise SystemExit("error: the window must be >= 1 (0 keeps every policy: the control, run anyway)")
-    return Sizes(learner.env_id, learner.num_steps, *env_dims(learner.env_id)), window
+    return Sizes(learner.env_id, learner.num_steps, *env_dims(learner.env_id)[:2]), window
 
 
 def parser() -> argparse.ArgumentParser:
@@ -117,7 +119,7 @@ def main(argv=None) -> int:
             "policies": n,
             "data_mb_per_policy": per_policy_mb, "rss_mb": {str(w): c for w, c in curves.items()},
             "slope_mb_per_policy_after_window": slopes, "chunk_steps": args.chunk_steps,
-            "params_file": shown(args.params_file)}  # fmt: skip
+            "params_file": shown_path(args.params_file)}  # fmt: skip
     md = (f"# Observer memory while {n} policies arrive (window {window})\n\n"
           f"`scripts/bench_observer_memory`. {__doc__.split(chr(10), 2)[2].strip()}\n\n"
           f"Each policy is {args.envs} x {size.steps} steps, {per_policy_mb:.2f} MB of float32 data. RSS in MB after "

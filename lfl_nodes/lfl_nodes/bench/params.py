@@ -11,8 +11,8 @@ from pathlib import Path
 
 from lfl_nodes.core.config_help import field_help
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
-NODES = ("learner", "observer", "observer_policy")
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"  # the params files shipped with lfl_nodes
+NODES = ("learner", "observer", "observer_policy")  # the sections of an experiment's params file
 
 
 def declared(env_id: str) -> dict[str, set[str]]:
@@ -67,28 +67,9 @@ def section_config(sections: dict, node: str, cls, prefix: str = "", **fixed):
     return dataclasses.replace(build_config(cls, sections[node], prefix), **fixed)
 
 
-def env_dims(env_id: str) -> tuple[int, int]:
-    """(observation size, action size) of a Gymnasium env: the sizes of its TrajectoryChunks."""
-    import gymnasium as gym
-    import numpy as np
-
-    env = gym.make(env_id)
-    dims = int(np.prod(env.observation_space.shape)), int(np.prod(env.action_space.shape))
-    env.close()
-    return dims
-
-
 def flag_help(cls, name: str, note: str = "the params file's") -> str:
     """A flag's help that mirrors config field ``name``: the field's own help, then its default."""
     return f"{field_help(cls)[name]} (default: {note})"
-
-
-def shown(path: str | Path) -> str:
-    """A path inside the checkout relative to it (results name the file, not this machine)."""
-    try:
-        return str(Path(path).resolve().relative_to(CONFIG_DIR.parents[1]))
-    except ValueError:
-        return str(path)
 
 
 def add_params_args(ap: argparse.ArgumentParser, default: str, note: str = "") -> None:

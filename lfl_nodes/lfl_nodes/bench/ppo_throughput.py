@@ -15,9 +15,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.core.vector_env import auto_workers, available_cores, make_sync_envs
 
 PHASES = ("env", "policy", "reward", "gae", "update", "other")
@@ -149,7 +150,7 @@ def main(argv=None) -> int:
     data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": b, "ratio": ratio, "rounds": rounds,
             "breakdown": breakdown, "env_limit_1core": lim1, "env_limit_2core": lim2, "two_core_bound": bound,
             "ours_vs_bound": a / bound, "hyperparameters": hp, "torch_threads_default": threads,
-            "updates_per_round": args.updates, "params_file": shown(args.params_file)}  # fmt: skip
+            "updates_per_round": args.updates, "params_file": shown_path(args.params_file)}  # fmt: skip
     import stable_baselines3
 
     total = sum(breakdown.values())

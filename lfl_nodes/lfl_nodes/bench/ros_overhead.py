@@ -30,9 +30,10 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 
-from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, flag_help, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.nodes.common import apply_network_rule, overrides
 
 SUBSCRIBER = """
@@ -246,7 +247,7 @@ def main(argv=None) -> int:
             "update_seconds": [{k: x[k]["update_seconds"] for k in x} for x in rounds], "env": cfg.env_id,
             "updates_per_arm": cfg.num_updates, "rounds": args.rounds, "node_process_cpu_share": node_cpu,
             "subscriber_cpu_share": sub_cpu, "pinned_cores": placements,
-            "params_file": shown(args.params_file), "learner_ppo": asdict(cfg)}  # fmt: skip
+            "params_file": shown_path(args.params_file), "learner_ppo": asdict(cfg)}  # fmt: skip
     where = lambda c: f"{c[0]} / {c[1]}" if c else "-"  # noqa: E731
     table = markdown_table(["round", "cores (core / node PPO)", "core PPO alone", "learner node, publishing",
                             "node / core"],

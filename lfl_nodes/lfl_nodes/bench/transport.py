@@ -23,9 +23,11 @@ import rclpy
 from rclpy.duration import Duration
 
 from lfl_msgs.msg import TrajectoryChunk
-from lfl_nodes.bench.params import add_params_args, env_dims, read_args, section_config, shown
+from lfl_nodes.bench.params import add_params_args, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
+from lfl_nodes.core.provenance import shown_path
 from lfl_nodes.core.trajectory import Trajectory
+from lfl_nodes.core.vector_env import env_dims
 from lfl_nodes.nodes.common import TRAJECTORY_QOS, apply_network_rule
 from lfl_nodes.nodes.conversions import trajectory_to_chunks
 from lfl_nodes.nodes.learner import LearnerNodeConfig
@@ -89,7 +91,7 @@ def settings(args: argparse.Namespace) -> tuple[str, int, int, int]:
     node = section_config(sections, "learner", LearnerNodeConfig)
     if node.env_id == "gridworld":
         raise SystemExit("error: the transport bench sends a MuJoCo learner's chunks; the file's env is the grid world")
-    return (node.env_id, node.chunk_steps, *env_dims(node.env_id))
+    return (node.env_id, node.chunk_steps, *env_dims(node.env_id)[:2])
 
 
 def parser() -> argparse.ArgumentParser:
@@ -163,7 +165,7 @@ def main(argv=None) -> int:
             "act_dim": act_dim,
             "chunk_steps": chunk_steps,
             "qos": "RELIABLE+KEEP_ALL",
-            "params_file": shown(args.params_file),
+            "params_file": shown_path(args.params_file),
         },
     }
     for k in ("role", "expect", "out", "results_dir"):

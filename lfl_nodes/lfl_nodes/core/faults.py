@@ -3,8 +3,9 @@
 ``LFL_KILL_AT=<point>:<n>`` in a process's environment makes the n-th pass through
 ``kill_point("<point>")`` SIGKILL that process: no cleanup, no flush, as a kill -9 from outside at
 that instant, but at a chosen place instead of a random one. Unset, it is one string comparison.
-Points: ``receive`` (a chunk arrived, nothing done with it yet), ``store_chunk`` and
-``checkpoint`` (the file is written to its temporary name, not yet renamed into place).
+Points: ``publish`` (the learner, before each chunk goes out), ``receive`` (a chunk arrived,
+nothing done with it yet), ``store_chunk`` and ``checkpoint`` (the file is written to its
+temporary name, not yet renamed into place).
 """
 
 from __future__ import annotations

@@ -106,8 +106,6 @@ def run_learner(world: GridWorld, cfg: GridLearnerConfig) -> Iterator[LearnerSte
             yield step(k, pi)
             pi = soft_policy_improvement(world.P, world.r, pi, world.alpha, world.gamma)
     elif cfg.learner == "svi":
-        if cfg.svi_model not in ("experience", "true"):
-            raise ValueError(f"svi_model must be experience or true, got {cfg.svi_model!r}")
         Q = np.zeros((S, A))
         C = np.zeros((S, A, S))  # transition counts over all of the learner's own trajectories
         reward_sum = np.zeros((S, A))

@@ -56,12 +56,6 @@ def reward_function(model: RewardModelResult) -> RewardFunction:
     return RewardFunction(model.reward_state, model.architecture, model.norm)
 
 
-def train_observer(model: RewardModelResult, cfg: PPOConfig, reward: SwappableReward | None = None
-                   ) -> Iterator[UpdateResult]:  # fmt: skip
-    """PPO on the recovered reward from the cloned policy; yields after each update."""
-    yield from train_from_clone(model, cfg, reward or SwappableReward(reward_function(model)))
-
-
 def train_from_clone(model: RewardModelResult, cfg: PPOConfig, reward_fn: Callable | None) -> Iterator[UpdateResult]:
     """PPO from ``model``'s cloned policy and normalisation on ``reward_fn`` (None: the environment's
     true reward, a reference no observer has); yields after each update. Every arm of the Table 3

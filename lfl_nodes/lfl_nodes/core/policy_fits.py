@@ -15,6 +15,7 @@ from torch import nn
 
 from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
+from lfl_nodes.core.metrics import eta_s
 
 if TYPE_CHECKING:
     from lfl_nodes.core.algorithm1 import Algorithm1Config
@@ -190,8 +191,7 @@ class StepTracker:
         if self.at is None:
             return None
         step, steps, bound, loss = self.at
-        eta = (steps - step) * (time.perf_counter() - self.t0) / step if step > 0 else math.nan
-        return FitStep(step, steps, eta, bound, loss)
+        return FitStep(step, steps, eta_s(step, steps, time.perf_counter() - self.t0), bound, loss)
 
 
 # progress(phase, seconds, done, at): a phase ended (done, its seconds) or is running (seconds so
@@ -213,7 +213,7 @@ def check_stop(should_stop: StopCheck, step: int, steps: int = 0, bound: bool = 
 
 
 def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = None) -> float:
-    """``steps`` full Adam steps on ``loss_fn()``; returns the last loss."""
+    """``steps`` Adam steps on ``loss_fn()`` (which draws its own batch, if any); returns the last loss."""
     retain_freed_memory()
     opt = torch.optim.Adam(params, lr=lr)
     loss = torch.zeros(())
@@ -227,9 +227,9 @@ def fit_loop(params, loss_fn, steps: int, lr: float, should_stop: StopCheck = No
 
 
 class Sampler:
-    """Row indices of one step: all rows when ``batch`` is 0 or covers them, else ``batch`` drawn
-    uniformly with replacement (randint, not a permutation of up to 1.4M rows per step). Drawn on
-    the CPU, so that every device sees the same batches."""
+    """Row indices of one sampled step: ``batch`` drawn uniformly with replacement (randint, not a
+    permutation of up to 1.4M rows per step), on the CPU, so that every device sees the same
+    batches. ``full`` (``batch`` 0 or covering every row): the callers take all rows, undrawn."""
 
     def __init__(self, rows: int, batch: int, seed: int, device: torch.device | None = None):
         self.rows, self.batch, self.device = rows, batch, device

@@ -31,7 +31,7 @@ from torch import nn
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.gaussian import gaussian_entropy, gaussian_log_prob
 from lfl_nodes.core.normalization import ReturnScaler, RunningMeanStd
-from lfl_nodes.core.policy import Agent, GaussianActor, PolicySnapshot, evaluate, layer, resolve_device
+from lfl_nodes.core.policy import Agent, GaussianActor, PolicySnapshot, Scores, evaluate, layer, resolve_device
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.vector_env import ParallelVectorEnv, auto_workers, make_envs
 
@@ -128,7 +128,7 @@ def recorded_envs(cfg: PPOConfig) -> list[int]:
 class UpdateResult:
     policy_index: int  # the policy that produced this rollout (0 = initial)
     trajectory: Trajectory | None  # its steps on the first recorded env
-    policy: PolicySnapshot
+    policy: PolicySnapshot | None  # None from a learner whose weights are not ours (nodes/sb3.py)
     env_steps: int  # all envs, including this rollout
     episode_returns: list[float]  # true returns of episodes that ended in this rollout
     steps_per_second: float
@@ -140,6 +140,7 @@ class UpdateResult:
     # reward (reward_fn), gae, update (minibatch epochs), other (copies, bookkeeping).
     timings: dict[str, float] = field(default_factory=dict)
     trajectories: list[Trajectory] = field(default_factory=list)  # one per recorded env (recorded_envs)
+    evaluation: Scores | None = None  # fixed-seed scores of ``policy``, where the learner node asks for them
 
 
 def train(
@@ -154,9 +155,7 @@ def train(
     for learning; it is called once per rollout with its T * N steps.
     init_actor: actor state dict to start from. obs_norm: the statistics to use, frozen.
     """
-    horizon = cfg.anneal_updates or cfg.num_updates
-    if horizon < cfg.num_updates:
-        raise ValueError(f"anneal_updates ({cfg.anneal_updates}) must be 0 or at least num_updates ({cfg.num_updates})")
+    horizon = cfg.anneal_updates or cfg.num_updates  # >= num_updates (__post_init__)
     # The caller's thread count is restored at the end. Results are reproducible for a seed and a
     # thread count; the orthogonal initialisation (a QR) differs in the last bits between counts.
     threads = torch.get_num_threads()

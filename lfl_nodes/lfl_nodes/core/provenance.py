@@ -26,6 +26,13 @@ def repo_root() -> Path:
     return Path(_git("rev-parse", "--show-toplevel", cwd=_HERE) or ".")
 
 
+def shown_path(path: str | Path) -> str:
+    """``path`` as results name it: relative to the checkout where it is inside it (a result names
+    the file, not this machine), else absolute."""
+    p, root = Path(path).resolve(), repo_root().resolve()
+    return str(p.relative_to(root)) if p.is_relative_to(root) else str(p)
+
+
 def git_commit() -> str:
     """The short commit of HEAD, with "-dirty" when tracked code differs from it; "unknown"
     outside a git work tree. Committed results (docs/results) and the README's generated results

@@ -93,10 +93,10 @@ def reward_net(a: dict) -> nn.Module:
 
 @dataclass
 class RewardModelResult:
-    reward_state: dict[str, torch.Tensor]  # a RewardNet(1, ...) state dict
+    reward_state: dict[str, torch.Tensor]  # a reward_net(architecture) state dict (RewardNet or TrexNet)
     architecture: dict
-    cloned_policy: dict[str, torch.Tensor]  # ppo.GaussianActor state dict of the fitted pi_{K+1}
-    obs_mean: np.ndarray  # normalisation of the reward model and the cloned policy (pi_{K+1}'s)
+    cloned_policy: dict[str, torch.Tensor]  # ppo.GaussianActor state dict of the fitted pi_K (pi_phi)
+    obs_mean: np.ndarray  # normalisation of the reward model and the cloned policy (pi_K's)
     obs_var: np.ndarray
     obs_count: float
     policy_indices: list[int]
@@ -119,6 +119,8 @@ class RewardFunction:
         a = architecture
         self.net = reward_net(a)
         self.net.load_state_dict(reward_state)
+        if "clip_obs" not in a:  # the one scalar with no default: the observations' clip range
+            raise ValueError("architecture has no clip_obs")
         for key in ("reward_offset", "reward_scale", "absorbing_reward", "clip_obs"):
             v = a.get(key, 1.0)  # JSON admits NaN, Infinity and strings where a finite number belongs
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):

@@ -25,6 +25,7 @@ import torch
 from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
 from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.config_help import check_range
+from lfl_nodes.core.metrics import eta_s
 from lfl_nodes.core.policy_fits import FitStep, Progress, check_stop
 from lfl_nodes.core.reward_model import MAX_ENSEMBLE, MAX_WIDTH, RewardModelResult, TrexNet
 from lfl_nodes.core.trajectory import Trajectory
@@ -188,7 +189,7 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
         if progress is not None and time.perf_counter() - last_report >= 5.0:
             last_report = time.perf_counter()
             done = step + 1
-            eta = (cfg.steps - done) * (last_report - t0) / done
+            eta = eta_s(done, cfg.steps, last_report - t0)
             progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta, loss=float(loss.detach())))
     with torch.no_grad():
         z = logits(idx[:, :n_held], mask[:, :n_held]) if n_held else None

@@ -170,7 +170,6 @@ class ParallelVectorEnv:
         shm = "/dev/shm" if os.path.isdir("/dev/shm") else None
         fd, path = tempfile.mkstemp(prefix="lfl_vecenv_", dir=shm)
         os.close(fd)
-        self._closed = True
         self._local = None
         self._conns: list[tuple[Connection, Connection]] = []
         self._procs: list[subprocess.Popen] = []
@@ -185,14 +184,16 @@ class ParallelVectorEnv:
             for lo, hi in self._slices[1:]:
                 cmd_r, cmd_w = os.pipe()
                 rep_r, rep_w = os.pipe()
+                # Our ends are owned before Popen can fail, so that close() frees them either way.
+                self._conns.append((Connection(cmd_w, readable=False), Connection(rep_r, writable=False)))
                 spec = {"env_id": env_id, "lo": lo, "hi": hi, "n": num_envs, "obs_dim": d, "act_dim": a,
                         "path": path, "cmd_fd": cmd_r, "reply_fd": rep_w}  # fmt: skip
-                self._procs.append(subprocess.Popen([sys.executable, "-m", __name__, json.dumps(spec)],
-                                                    pass_fds=(cmd_r, rep_w), env=env))  # fmt: skip
-                os.close(cmd_r)
-                os.close(rep_w)
-                self._conns.append((Connection(cmd_w, readable=False), Connection(rep_r, writable=False)))
-            self._closed = False
+                try:
+                    self._procs.append(subprocess.Popen([sys.executable, "-m", __name__, json.dumps(spec)],
+                                                        pass_fds=(cmd_r, rep_w), env=env))  # fmt: skip
+                finally:
+                    os.close(cmd_r)
+                    os.close(rep_w)
             self._wait()
         except BaseException:
             self.close()
@@ -240,9 +241,8 @@ class ParallelVectorEnv:
         return self._sh.obs.copy(), self._sh.rew.copy(), term, trunc, info
 
     def close(self) -> None:
-        if self._closed and not self._procs:
-            return
-        self._closed = True
+        if not (self._procs or self._conns) and self._local is None:
+            return  # closed already (close() is also __del__'s)
         for c, _ in self._conns:
             try:
                 c.send(("close", None))

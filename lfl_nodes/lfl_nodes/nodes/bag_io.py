@@ -166,8 +166,8 @@ class BagMessage:
     index: int = -1  # its offset in the bag: the message's position among all of the bag's, in time order, from 0
 
     def decode(self, path):
-        """Deserialise (rclpy's generated type where it imports, else the lfl typestore); BagError
-        (naming the storage file and the message's offset) on bytes that do not decode."""
+        """Deserialise with the lfl typestore, or rclpy's Fast CDR reader where that refuses; BagError
+        (naming the storage file and the message's offset) on bytes that neither decodes."""
         try:
             return lfl_typestore().deserialize_cdr(self.raw, self.msgtype)
         except Exception as e:  # rosbags raises assorted errors on bad CDR

@@ -22,8 +22,9 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from lfl_msgs.msg import LearnerProgress, ObserverProgress, RewardModel
+from lfl_nodes.bench.params import CONFIG_DIR, NODES
 from lfl_nodes.core.evaluation import normalized_score
-from lfl_nodes.core.provenance import git_commit
+from lfl_nodes.core.provenance import git_commit, shown_path
 from lfl_nodes.nodes.common import (
     LATCHED_QOS,
     LEARNER_PROGRESS_TOPIC,
@@ -34,9 +35,7 @@ from lfl_nodes.nodes.common import (
 )
 from lfl_nodes.nodes.demo_console import LogEcho, plot_curves, shutdown_verdict
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 DEFAULT_PARAMS = CONFIG_DIR / "demo_halfcheetah.yaml"
-NODES = ("learner", "observer", "observer_policy")
 
 
 def executable(name: str) -> str:
@@ -45,15 +44,6 @@ def executable(name: str) -> str:
         if p.exists():
             return str(p)
     raise FileNotFoundError(f"executable {name} not found: source scripts/env.sh first")
-
-
-def _shown(path: Path) -> str:
-    """A path inside the checkout relative to it (results.json names the file, not this machine)."""
-    root = Path(__file__).resolve().parents[3]
-    try:
-        return str(path.resolve().relative_to(root))
-    except ValueError:
-        return str(path)
 
 
 def _scores(returns: dict[str, float], suffix: str) -> dict:
@@ -334,7 +324,7 @@ def main(argv=None) -> int:
         "observed_policies": len(ks),
         "wall_seconds": wall,
         "seed": run["sections"]["learner"].get("seed", 0),
-        "params_file": _shown(Path(args.params_file)),
+        "params_file": shown_path(args.params_file),
         "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
         "run_params": demo_params,  # what of config the demo set for this run (paths, waits)
         "commit": git_commit(),

@@ -6,11 +6,11 @@ import re
 import time
 from pathlib import Path
 
-# Log lines worth echoing, by node: every learner update, each Algorithm 1 phase and model, every
+# Log lines worth echoing, by node: every learner update, each reward fit's phase and model, every
 # observer update. The rest stays in the node's log file.
 ECHO = {
     "learner": re.compile(r"\bupdate \d+/\d+ \(policy"),
-    "observer": re.compile(r"Algorithm 1 on|reward model v\d+ on|failed"),
+    "observer": re.compile(r"(Algorithm 1|T-REX) on|reward model v\d+ on|failed"),
     "observer_policy": re.compile(r"training PPO|observer update|switched to|failed"),
 }
 _PREFIX = re.compile(r"^\[(INFO|WARN|ERROR)\] \[[\d.]+\] \[[^\]]+\]: ")

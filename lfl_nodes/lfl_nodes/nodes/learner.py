@@ -29,7 +29,7 @@ from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.evaluation import grid_score
 from lfl_nodes.core.gridworld import make_gridworld
 from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
-from lfl_nodes.core.metrics import MetricsLog
+from lfl_nodes.core.metrics import MetricsLog, eta_s
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.core.vector_env import check_env_id
@@ -81,9 +81,8 @@ class GridBackend:
 
     def __init__(self, node: LearnerNode):
         self.cfg = declare_config(node, GridLearnerConfig)
-        self.cfg.k()  # validates the learner name
         self.world = make_gridworld()
-        self.total, self.name = self.cfg.k() + 1, self.cfg.learner
+        self.total, self.name = self.cfg.k() + 1, self.cfg.learner  # k() refuses an unknown learner
         self.steps: queue.Queue = queue.Queue(maxsize=4)
         self.stop = threading.Event()
         self.thread = threading.Thread(target=self._learn, name="learner", daemon=True)
@@ -158,8 +157,7 @@ class PPOBackend:
 
     def eta(self, policy_index: int, elapsed: float) -> float:
         """Seconds left of the run, at the mean pace of its updates so far."""
-        done = policy_index + 1
-        return (self.cfg.num_updates - done) * elapsed / done
+        return eta_s(policy_index + 1, self.cfg.num_updates, elapsed)
 
     def close(self) -> None:
         if self.proc.is_alive():

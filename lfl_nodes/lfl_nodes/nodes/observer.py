@@ -272,7 +272,8 @@ class ObserverNode(Node):
         try:
             header, weights, policy = future.result()
         except Exception as e:  # a failed fit must not take the node down
-            self.get_logger().error(f"Algorithm 1 failed: {type(e).__name__}: {e}")
+            name = "Algorithm 1" if self.cfg.algorithm == "lfl" else "T-REX"
+            self.get_logger().error(f"{name} failed: {type(e).__name__}: {e}")
         else:
             self._publish_fit(header, weights, policy)
         if self.pending_window is not None:

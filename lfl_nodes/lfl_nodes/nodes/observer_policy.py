@@ -88,7 +88,7 @@ class GridPolicy:
         self.node, self.world = node, make_gridworld()
         self.policy: np.ndarray | None = None
 
-    def take(self, msg, header, tensors, policy) -> tuple[str, str] | None:
+    def take(self, header, tensors, policy) -> tuple[str, str] | None:
         """Act on a verified model; (reason, why) when it does not fit."""
         S, A = self.world.num_states, self.world.num_actions
         arch = header.architecture
@@ -134,19 +134,17 @@ class PPOPolicy:
         probe.close()
         self.proc = None  # the PPO child, started by the first usable model
 
-    def take(self, msg, header, tensors, policy) -> tuple[str, str] | None:
+    def take(self, header, tensors, policy) -> tuple[str, str] | None:
         arch, dims, node = header.architecture, self.dims, self.node
         if arch.get("kind") not in REWARD_KINDS or (arch.get("obs_dim"), arch.get("act_dim")) != dims:
             return "wrong_env", f"architecture {arch} does not fit {node.cfg.env_id} (obs, act) = {dims}"
         model = WorkerModel(header.version, {k: np.asarray(v) for k, v in tensors.items()}, arch,
                             np.asarray(header.obs_mean), np.asarray(header.obs_var), header.obs_count,
                             header.run_id, header.sha256)  # fmt: skip
-        try:  # built here only to refuse a bad model; the child builds its own
+        try:  # built here only to refuse a bad model (normalisation of other dims too); the child builds its own
             model.reward()
         except (RuntimeError, KeyError, ValueError, TypeError) as e:
             return "wrong_env", f"reward tensors do not load ({type(e).__name__}: {e})"
-        if len(header.obs_mean) not in (0, dims[0]):
-            return "wrong_env", f"normalisation for {len(header.obs_mean)} dims, the env has {dims[0]}"
         if not all(np.isfinite(v).all() for v in (*tensors.values(), *policy.values())):
             return "not_finite", "weights that are not finite (NaN or Inf)"
         if policy:  # checked here, not by a crash of the child that would train from it
@@ -289,7 +287,7 @@ class ObserverPolicyNode(Node):
             header, tensors, policy = msg_to_reward_model(msg)
         except CheckpointError as e:
             return self._refuse(msg, "checksum" if isinstance(e, ChecksumMismatch) else "malformed", str(e))
-        refusal = self.backend.take(msg, header, tensors, policy)
+        refusal = self.backend.take(header, tensors, policy)
         if refusal is not None:
             return self._refuse(msg, *refusal)
         self.accepted_models += 1

@@ -135,7 +135,6 @@ class _WorkerCallback(LfLCallback):
         step = UpdateResult(policy_index=k, trajectory=trajs[0], policy=None, env_steps=self.num_timesteps,
                             episode_returns=returns, steps_per_second=rate, rollout_seconds=0.0, update_seconds=0.0,
                             trajectories=trajs)  # fmt: skip
-        step.evaluation = None
         if self.eval_episodes > 0:  # both modes, as the project's learner
             args = (self.model, self.env_id, self.eval_episodes, self.eval_seed)
             step.evaluation = Scores(*sb3_score(*args), sb3_score(*args, deterministic=True)[0])
