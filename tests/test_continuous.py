@@ -22,7 +22,7 @@ from lfl_nodes.core.algorithm1 import (
 from lfl_nodes.core.checkpoint import decode_tensors, encode_tensors, sha256
 from lfl_nodes.core.normalization import ReturnScaler, RunningMeanStd
 from lfl_nodes.core.policy import evaluate_both
-from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, train
+from lfl_nodes.core.ppo import GaussianActor, PPOConfig, evaluate, gae, train
 from lfl_nodes.core.shaping import _states_and_successors
 from lfl_nodes.core.trajectory import Trajectory
 from lfl_nodes.core.trex import TrexConfig
@@ -37,6 +37,17 @@ def test_ppo_improves_on_a_cheap_task():
     j0 = evaluate(first.actor, first.norm, cfg.env_id, episodes=5)[0]
     j1 = evaluate(last.actor, last.norm, cfg.env_id, episodes=5)[0]
     assert j1 > j0 + 15, (j0, j1)
+
+
+def test_gae_bootstraps_through_a_truncation_and_never_through_a_termination():
+    # Env 0 is truncated at step 1, env 1 terminates there; every successor is worth 10.
+    R, V, V2 = np.ones((3, 2), np.float32), np.zeros((3, 2), np.float32), np.full((3, 2), 10.0, np.float32)
+    term, trunc = np.zeros((3, 2), bool), np.zeros((3, 2), bool)
+    trunc[1, 0] = term[1, 1] = True
+    adv = gae(R, V, V2, term, trunc, gamma=0.9, lam=0.5)
+    # delta = 1 + 0.9 * 10 = 10 except where terminated (1); the sum stops at either end, so the
+    # step before an end adds gamma lambda = 0.45 of the end's delta only.
+    np.testing.assert_allclose(adv, [[10 + 0.45 * 10, 10 + 0.45 * 1], [10, 1], [10, 10]], rtol=1e-6)
 
 
 def test_ppo_is_deterministic_for_a_seed():

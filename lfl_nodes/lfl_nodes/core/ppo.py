@@ -178,6 +178,20 @@ def train(
         torch.set_num_threads(threads)
 
 
+def gae(R, V, V2, term, trunc, gamma: float, lam: float) -> np.ndarray:
+    """Generalised advantage estimates of a (T, N) rollout. V2 is the value of each step's own
+    successor (the final observation where an episode ended), so a truncated step bootstraps from
+    it and a terminated one does not; the sum over t stops at either."""
+    delta = R + gamma * V2 * (~term) - V
+    adv = np.zeros(R.shape, np.float32)
+    last = np.zeros(R.shape[1], np.float32)
+    carry = gamma * lam * ~(term | trunc)
+    for t in reversed(range(R.shape[0])):
+        last = delta[t] + carry[t] * last
+        adv[t] = last
+    return adv
+
+
 def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool) -> Iterator[UpdateResult]:
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
@@ -279,13 +293,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         with torch.no_grad():
             V = agent.value(b_obs).cpu().numpy().reshape(T, N)
             V2 = agent.value(normalize(flat(S2)).to(device)).cpu().numpy().reshape(T, N)
-        delta = R + cfg.gamma * V2 * (~TERM) - V
-        adv = np.zeros((T, N), np.float32)
-        last = np.zeros(N, np.float32)
-        carry = cfg.gamma * cfg.gae_lambda * ~(TERM | TRUNC)
-        for t in reversed(range(T)):
-            last = delta[t] + carry[t] * last
-            adv[t] = last
+        adv = gae(R, V, V2, TERM, TRUNC, cfg.gamma, cfg.gae_lambda)
         ret = adv + V
         t2 = time.perf_counter()
         timings["gae"] = t2 - t1
