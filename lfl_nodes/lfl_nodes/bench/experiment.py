@@ -354,9 +354,9 @@ def experiment_from_params(path: str | Path, seed: int | None = None, overrides:
                            oracle: bool = False, arms: tuple[str, ...] = PPO_ARMS) -> ExperimentConfig:  # fmt: skip
     """The experiment of a params file: the learner section's PPO and observed window (publish_from,
     publish_every, num_updates, anneal_updates as the planned run), the observer section's
-    Algorithm 1 (neural_*) and T-REX (trex_*), the observer_policy section's PPO. ``seed`` shifts the learner's, the
-    observer's and Algorithm 1's seeds by the same amount from the file's. ``overrides``:
-    {"section.key": value}, applied as if written in the file."""
+    Algorithm 1 (neural_*) and T-REX (trex_*), the observer_policy section's PPO. ``seed`` shifts the
+    learner's, the observer's, Algorithm 1's and T-REX's seeds by the same amount from the file's.
+    ``overrides``: {"section.key": value}, applied as if written in the file."""
     from lfl_nodes.bench.params import read_sections
     from lfl_nodes.nodes.learner import LearnerNodeConfig  # nodes import rclpy: only when asked
     from lfl_nodes.nodes.params import ParamsFileError, build_config
