@@ -165,7 +165,7 @@ def flag_sets(sets: list[str], learner: str = "ppo", seed: int | None = None) ->
     return out
 
 
-def main(argv=None) -> int:
+def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--params-file", default=str(DEFAULT_PARAMS),
                     help="the run: a params file with learner, observer and observer_policy sections "
@@ -186,7 +186,126 @@ def main(argv=None) -> int:
     ap.add_argument("--learner", choices=("ppo", "sb3"), default="ppo",
                     help="MuJoCo: ppo (this project's, the paper's settings) or sb3 (Stable-Baselines3's PPO with "
                          "SB3's defaults, one env: learner.backend=sb3)")  # fmt: skip
-    args = ap.parse_args(argv)
+    return ap
+
+
+def _stop(watcher: Watcher, procs: dict[str, subprocess.Popen], out: Path, code: int) -> int:
+    """SIGINT to every node, then wait for each (its stacks and log end where it does not stop);
+    ``code``, or 1 where a run that had gone well ends with a node that failed on shutdown."""
+    # Leave the graph first: the nodes then never wait on a subscriber that no longer spins.
+    watcher.close()
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    for name, p in procs.items():
+        if not wait_interrupting(p, 30):
+            print(f"warning: {name} did not stop within 30 s of SIGINT; its stacks (SIGUSR1) and log end:",
+                  file=sys.stderr)  # fmt: skip
+            p.send_signal(signal.SIGUSR1)  # spin_node registered faulthandler for it
+            time.sleep(2)
+            print("".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-60:]), file=sys.stderr)
+            print(f"warning: sending {name} SIGTERM", file=sys.stderr)
+            p.terminate()
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        verdict = shutdown_verdict(p.returncode, (out / f"{name}.log").read_text())
+        if verdict == "teardown_hung":  # after close(): what it owns is on disk
+            print(f"warning: {name}'s DDS teardown hung after it closed; its watchdog ended it (stacks in "
+                  f"{name}.log): nothing lost", file=sys.stderr)  # fmt: skip
+        if code == 0 and verdict == "failed":
+            tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
+            print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
+            code = 1
+    return code
+
+
+def _report(watcher: Watcher, run: dict, args, demo_params: dict, out: Path, wall: float) -> None:
+    """results.json, the curves and the console table of a run that ended well."""
+    grid = run["grid"]
+    final = watcher.final_progress(0 if grid else run["observer_updates"])
+    ks = sorted(watcher.learner)
+    first, last = watcher.learner[ks[0]], watcher.learner[ks[-1]]
+    # A narrower std alone wins sampled returns: the mean action says whether the policy is better.
+    # Each mode is normalised against the learner in the same mode (None: not measured, grid world).
+    sampled = {"learner_first": first.return_mean, "learner_last": last.return_mean,
+               "observer": final.return_mean, "bc": final.bc_return_mean}  # fmt: skip
+    mean_action = {"learner_first": first.mean_action_return_mean, "learner_last": last.mean_action_return_mean,
+                   "observer": final.mean_action_return_mean, "bc": final.bc_mean_action_return_mean}  # fmt: skip
+    results = {
+        "env": run["env"],
+        "learner": run["learner"],
+        **_scores(sampled, ""),
+        **_scores(mean_action, "_mean_action"),
+        "reward_model_version": final.reward_model_version,
+        "observed_policies": len(ks),
+        "wall_seconds": wall,
+        "seed": run["sections"]["learner"].get("seed", 0),
+        "params_file": shown_path(args.params_file),
+        "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
+        "run_params": demo_params,  # what of config the demo set for this run (paths, waits)
+        "commit": git_commit(),
+    }
+    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
+    fits = out / "observer" / "metrics" / "algorithm1.csv"
+    if fits.exists():  # every run's metrics in one place
+        (out / "metrics").mkdir(exist_ok=True)
+        shutil.copy(fits, out / "metrics" / "algorithm1.csv")
+    plot_curves(watcher, out / "curves.png", f"LfL on {run['env']} ({run['learner']} learner)", grid)
+    rclpy.try_shutdown()
+    names = {"learner_first": "learner, first observed policy", "learner_last": "learner, last observed policy",
+             "observer": "observer (LfL)", "bc": "behaviour cloning"}  # fmt: skip
+    heads = ("true score", "normalised") + (() if grid else ("mean action", "normalised"))
+    print("\n" + " " * 34 + "".join(f"{h:>12s}" for h in heads))
+    for k, name in names.items():
+        cells = [results[k], results["normalized" if k == "observer" else f"{k}_normalized"]]
+        if not grid:
+            cells += [results[f"{k}_mean_action"], results["normalized_mean_action" if k == "observer"
+                                                            else f"{k}_normalized_mean_action"]]  # fmt: skip
+        print(f"{name:34s}" + "".join(f"{_cell(v):>12s}" for v in cells))
+    print(f"\nresults: {out / 'results.json'}, plot: {out / 'curves.png'}; total time {wall:.1f} s")
+
+
+def _watch(watcher: Watcher, procs: dict[str, subprocess.Popen], run: dict, out: Path, timeout: float,
+           t0: float) -> int:  # fmt: skip
+    """Echo the nodes' progress until the final result is in and the learner has exited (0), or a
+    node failed or ``timeout`` passed (1)."""
+    grid = run["grid"]
+    shown = set()
+    echo = LogEcho({name: out / f"{name}.log" for name in procs})
+    while True:
+        watcher.spin(0.2)
+        echo.poll()
+        for k in sorted(set(watcher.learner) - shown):
+            p = watcher.learner[k]
+            print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
+            shown.add(k)
+        done = watcher.final_progress(0 if grid else run["observer_updates"])
+        learner_exited = procs["learner"].poll() is not None
+        if learner_exited and procs["learner"].returncode != 0:
+            print(f"error: learner exited with {procs['learner'].returncode}, see its log", file=sys.stderr)
+            return 1
+        if learner_exited and done is not None:
+            return 0
+        failed = [name for name in ("observer", "observer_policy") if procs[name].poll() is not None]
+        for name in failed:
+            print(f"error: {name} exited with {procs[name].returncode}, see its log", file=sys.stderr)
+        if failed:
+            return 1
+        if time.monotonic() - t0 > timeout:
+            print(f"error: no final result after {timeout:.0f} s (seen: learner policies "
+                  f"{sorted(watcher.learner)}, model versions {sorted(watcher.models)}, observer progress on "
+                  f"{[p.reward_model_version for p in watcher.observer]}; publishers: "
+                  f"{watcher.node.count_publishers(OBSERVER_PROGRESS_TOPIC)} observer progress, "
+                  f"{watcher.node.count_publishers(REWARD_MODEL_TOPIC)} reward model)",
+                  file=sys.stderr)  # fmt: skip
+            return 1
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
     apply_network_rule()  # localhost discovery, the project's DDS profile
     from lfl_nodes.nodes.params import ParamsFileError
 
@@ -236,117 +355,19 @@ def main(argv=None) -> int:
                   f"then publishes {len(obs)} ({obs[0]}..{obs[-1]}); the observer fits when its params file says "
                   f"(fit_every), the observer policy trains {run['observer_updates']} updates on each model",
                   flush=True)  # fmt: skip
-        shown = set()
-        echo = LogEcho({name: out / f"{name}.log" for name in procs})
-        while True:
-            watcher.spin(0.2)
-            echo.poll()
-            for k in sorted(set(watcher.learner) - shown):
-                p = watcher.learner[k]
-                print(f"  learner policy {k:3d}: score {p.return_mean:8.3f}  ({p.env_steps} env steps)", flush=True)
-                shown.add(k)
-            done = watcher.final_progress(0 if grid else run["observer_updates"])
-            learner_exited = procs["learner"].poll() is not None
-            if learner_exited and procs["learner"].returncode != 0:
-                print(f"error: learner exited with {procs['learner'].returncode}, see its log", file=sys.stderr)
-                code = 1
-                break
-            if learner_exited and done is not None:
-                break
-            for name in ("observer", "observer_policy"):
-                if procs[name].poll() is not None:
-                    print(f"error: {name} exited with {procs[name].returncode}, see its log", file=sys.stderr)
-                    code = 1
-            if code:
-                break
-            if time.monotonic() - t0 > args.timeout:
-                print(f"error: no final result after {args.timeout:.0f} s (seen: learner policies "
-                      f"{sorted(watcher.learner)}, model versions {sorted(watcher.models)}, observer progress on "
-                      f"{[p.reward_model_version for p in watcher.observer]}; publishers: "
-                      f"{watcher.node.count_publishers(OBSERVER_PROGRESS_TOPIC)} observer progress, "
-                      f"{watcher.node.count_publishers(REWARD_MODEL_TOPIC)} reward model)",
-                      file=sys.stderr)  # fmt: skip
-                code = 1
-                break
+        code = _watch(watcher, procs, run, out, args.timeout, t0)
     except (KeyboardInterrupt, ExternalShutdownException):
         # rclpy's SIGINT handler shuts the context down first; spin_once can then raise before the
         # KeyboardInterrupt arrives (seen on a loaded machine).
         print("\ninterrupted: stopping the nodes", file=sys.stderr)
         code = 130
     finally:
-        # Leave the graph first: the nodes then never wait on a subscriber that no longer spins.
-        watcher.close()
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        for name, p in procs.items():
-            if not wait_interrupting(p, 30):
-                print(f"warning: {name} did not stop within 30 s of SIGINT; its stacks (SIGUSR1) and log end:",
-                      file=sys.stderr)  # fmt: skip
-                p.send_signal(signal.SIGUSR1)  # spin_node registered faulthandler for it
-                time.sleep(2)
-                print("".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-60:]), file=sys.stderr)
-                print(f"warning: sending {name} SIGTERM", file=sys.stderr)
-                p.terminate()
-                try:
-                    p.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-            verdict = shutdown_verdict(p.returncode, (out / f"{name}.log").read_text())
-            if verdict == "teardown_hung":  # after close(): what it owns is on disk
-                print(f"warning: {name}'s DDS teardown hung after it closed; its watchdog ended it (stacks in "
-                      f"{name}.log): nothing lost", file=sys.stderr)  # fmt: skip
-            if code == 0 and verdict == "failed":
-                tail = "".join((out / f"{name}.log").read_text().splitlines(keepends=True)[-5:])
-                print(f"error: {name} exited with {p.returncode} on shutdown; its log ends:\n{tail}", file=sys.stderr)
-                code = 1
+        code = _stop(watcher, procs, out, code)
     if code:
         rclpy.try_shutdown()
         return code
 
-    final = watcher.final_progress(0 if grid else run["observer_updates"])
-    ks = sorted(watcher.learner)
-    first, last = watcher.learner[ks[0]], watcher.learner[ks[-1]]
-    wall = time.monotonic() - t0
-    # A narrower std alone wins sampled returns: the mean action says whether the policy is better.
-    # Each mode is normalised against the learner in the same mode (None: not measured, grid world).
-    sampled = {"learner_first": first.return_mean, "learner_last": last.return_mean,
-               "observer": final.return_mean, "bc": final.bc_return_mean}  # fmt: skip
-    mean_action = {"learner_first": first.mean_action_return_mean, "learner_last": last.mean_action_return_mean,
-                   "observer": final.mean_action_return_mean, "bc": final.bc_mean_action_return_mean}  # fmt: skip
-    results = {
-        "env": run["env"],
-        "learner": run["learner"],
-        **_scores(sampled, ""),
-        **_scores(mean_action, "_mean_action"),
-        "reward_model_version": final.reward_model_version,
-        "observed_policies": len(ks),
-        "wall_seconds": wall,
-        "seed": run["sections"]["learner"].get("seed", 0),
-        "params_file": shown_path(args.params_file),
-        "config": {n: {**run["sections"][n], **demo_params[n]} for n in NODES},  # as run: file, --set, the demo's
-        "run_params": demo_params,  # what of config the demo set for this run (paths, waits)
-        "commit": git_commit(),
-    }
-    (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
-    fits = out / "observer" / "metrics" / "algorithm1.csv"
-    if fits.exists():  # every run's metrics in one place
-        (out / "metrics").mkdir(exist_ok=True)
-        shutil.copy(fits, out / "metrics" / "algorithm1.csv")
-    plot_curves(watcher, out / "curves.png", f"LfL on {run['env']} ({run['learner']} learner)", grid)
-    rclpy.try_shutdown()
-    names = {"learner_first": "learner, first observed policy", "learner_last": "learner, last observed policy",
-             "observer": "observer (LfL)", "bc": "behaviour cloning"}  # fmt: skip
-    heads = ("true score", "normalised") + (() if grid else ("mean action", "normalised"))
-    print("\n" + " " * 34 + "".join(f"{h:>12s}" for h in heads))
-    for k, name in names.items():
-        cells = [results[k], results["normalized" if k == "observer" else f"{k}_normalized"]]
-        if not grid:
-            cells += [results[f"{k}_mean_action"], results["normalized_mean_action" if k == "observer"
-                                                            else f"{k}_normalized_mean_action"]]  # fmt: skip
-        print(f"{name:34s}" + "".join(f"{_cell(v):>12s}" for v in cells))
-    print(f"\nresults: {out / 'results.json'}, plot: {out / 'curves.png'}; total time {wall:.1f} s")
+    _report(watcher, run, args, demo_params, out, time.monotonic() - t0)
     return 0
 
 
