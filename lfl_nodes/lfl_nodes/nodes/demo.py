@@ -329,8 +329,8 @@ def main(argv=None) -> int:
     procs: dict[str, subprocess.Popen] = {}
     grid = run["grid"]
     watchers = 2 if args.record else 1
-    # Watchers (this process, and the recorder) must match before progress is published:
-    # transient-local history did not always reach late joiners here.
+    # Watchers (this process, and the recorder) must match before progress is published: progress
+    # is volatile (docs/ARCHITECTURE.md, late joiners).
     demo_params = {
         "observer": {"output_dir": str(out / "observer")},
         "observer_policy": {"wait_for_progress_subscribers": watchers, "metrics_dir": str(out / "metrics")},

@@ -10,7 +10,7 @@ true dynamics (alpha = 0.3), as in the paper; it takes milliseconds, so it runs 
 MuJoCo: PPO on the recovered reward (all PPOConfig fields are parameters; 30 updates by default)
 from the cloned last observed policy, in a spawned child process (in a thread of this one it ran at
 half speed: 4,000 against 7,500 env steps/s in the demo); a newer model goes to the child, which
-swaps the reward between two environment steps.
+swaps the reward between two rollouts.
 ObserverProgress then carries true-return evaluations on fixed seeds every ``eval_every`` updates.
 """
 
@@ -124,7 +124,7 @@ class GridPolicy:
 
 class PPOPolicy:
     """MuJoCo: PPO on the recovered reward from the cloned policy in a spawned child process; a
-    newer model goes to the child, which swaps it in between two environment steps."""
+    newer model goes to the child, which swaps it in between two rollouts."""
 
     def __init__(self, node: ObserverPolicyNode):
         self.node = node
@@ -270,8 +270,8 @@ class ObserverPolicyNode(Node):
         return response
 
     def _drain(self) -> None:
-        # Transient-local progress did not always reach a subscriber that matched after it was
-        # published (Fast DDS 2.14 here), so a demo can ask the node to wait for its watcher.
+        # Progress is volatile (transient-local history did not always reach a late subscriber with
+        # Fast DDS 2.14 here), so a demo can ask the node to wait for its watcher.
         if self.progress.get_subscription_count() < self.cfg.wait_for_progress_subscribers:
             return
         while self.pending:
