@@ -1,6 +1,6 @@
 # scripts/demo's default run: mujoco_halfcheetah.yaml (the paper's learner, observed updates 30..40,
-# Algorithm 1 with the drift policy model, the observer's reward scaling) with the observer's PPO
-# cut from 30 to 20 updates.
+# Algorithm 1 with the drift policy model) with the observer's PPO cut from 30 to 20 updates and
+# its reward unscaled (norm_reward off: the committed demo run, docs/results/demo/, is this file's).
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5
@@ -26,4 +26,3 @@ observer_policy:
     eval_every: 5
     eval_episodes: 10
     seed: 1
-    norm_reward: true    # rewards / running std of the discounted return (docs/results/table3_ablations.md)
