@@ -17,6 +17,7 @@ import json
 import logging
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -145,6 +146,124 @@ def run_learner(cfg: ExperimentConfig, progress=log.info, keep: set[int] | None 
     return LearnerRun(learner_key(cfg), trajs, snaps, time.perf_counter() - t0, rows)
 
 
+@dataclass
+class _Seed:
+    """What one seed's phases share: its settings, where its metrics go, its wall time per phase."""
+
+    cfg: ExperimentConfig
+    lc: PPOConfig  # the learner's PPO as run
+    progress: Callable[[str], None]
+    metrics_dir: Path | None
+    phases: dict[str, float] = field(default_factory=dict)
+
+    def metrics(self, name: str) -> MetricsLog:
+        return MetricsLog(Path(self.metrics_dir) / f"{name}.csv" if self.metrics_dir is not None else None)
+
+    def fit_progress(self, name: str):
+        """Algorithm 1's (T-REX's) phases as progress lines: each as it ends, the running one with its step and ETA."""
+
+        def report(phase: str, seconds: float, done: bool, at) -> None:
+            where = f" ({at})" if at is not None else ""
+            self.progress(f"{name}: {phase} {'done in' if done else 'running,'} {seconds:.1f} s{where}")
+
+        return report
+
+    def fit_row(self, name: str, m, seconds: float) -> None:
+        out = self.metrics(name)
+        kl = float(np.mean(m.kl_per_update)) if m.kl_per_update else math.nan  # the fitted policies' KL per update
+        observed = self.cfg.observed
+        out.write(policies=f"{min(observed)}..{max(observed)}", num_policies=len(observed),
+                  seconds=seconds, kl_mean=kl, loss=m.losses, phase_seconds=m.seconds)  # fmt: skip
+        out.close()
+
+    def score(self, snap: PolicySnapshot) -> dict[str, float]:
+        """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
+        whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
+        sampled score alone cannot tell a better mean action from a narrower std."""
+        cfg, lc = self.cfg, self.lc
+        s = evaluate_both(snap.actor, snap.norm, lc.env_id, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)
+        return {"sampled": s.sampled, "mean_action": s.mean_action}
+
+    def observe(self, oc: PPOConfig, start, reward_fn, name: str, log_name: str | None = None):
+        """PPO from ``start``'s clone on ``reward_fn``: (curve, final policy on the clone's normalisation)."""
+        curve, final, out, t0 = [], None, self.metrics(log_name or name), time.perf_counter()
+        for u in train_from_clone(start, oc, reward_fn):
+            k = u.policy_index + 1
+            final = PolicySnapshot(u.after.actor, start.obs_mean, start.obs_var, start.obs_count)
+            s = {"sampled": math.nan, "mean_action": math.nan}
+            if k % 10 == 0 or k == oc.num_updates:
+                # Both returns with the std: tells narrowing onto the clone's mean apart from a mean
+                # action that gets better.
+                s = self.score(final)
+                curve.append({"update": k, "return": s["sampled"], "mean_action_return": s["mean_action"],
+                              "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
+            out.write(**ppo_row(u, return_mean=s["sampled"], mean_action_return=s["mean_action"]))
+            self.progress(f"{name} update {k}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s, "
+                          f"ETA {eta_s(k, oc.num_updates, time.perf_counter() - t0):.0f} s")  # fmt: skip
+        out.close()
+        return curve, final
+
+
+def observer_config(cfg: ExperimentConfig) -> PPOConfig:
+    """Every PPO arm's settings: the observer's (or the learner's, seed + 1) with the arms' budget."""
+    if cfg.observer is not None:
+        return replace(cfg.observer, num_updates=cfg.observer_updates, anneal_updates=0, **cfg.observer_ppo)
+    return replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
+                   **cfg.observer_ppo)  # fmt: skip
+
+
+def _checked_learner(cfg: ExperimentConfig, learner: LearnerRun | None, progress) -> LearnerRun:
+    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
+        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
+                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
+    if learner is None:
+        return run_learner(cfg, progress)
+    if learner.key != learner_key(cfg):
+        raise ValueError("the learner run given is another experiment's")
+    missing = sorted((set(cfg.observed) | set(heldout_policies(cfg))) - set(learner.snaps))
+    if missing:
+        raise ValueError(f"the learner run given did not keep updates {missing}")
+    return learner
+
+
+def _fit_rewards(run: _Seed, observed: list[Trajectory]) -> tuple[dict, dict]:
+    """Algorithm 1's model (``lfl``) and the other learned rewards' models by arm, and T-REX's fit."""
+    cfg = run.cfg
+    t0 = time.perf_counter()
+    model = fit_reward(observed, cfg.algorithm1, progress=run.fit_progress("Algorithm 1"))
+    run.phases["algorithm1"] = time.perf_counter() - t0
+    run.fit_row("algorithm1", model, run.phases["algorithm1"])
+    models = {"lfl": model}
+    if "clone_reward" in cfg.arms:
+        models["clone_reward"] = clone_reward_model(model, observed, cfg.algorithm1.alpha_m,
+                                                    cfg.algorithm1.absorbing_quantile)  # fmt: skip
+    trex_info = {}
+    if "trex_time" in cfg.arms:
+        t0 = time.perf_counter()
+        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm),
+                                       progress=run.fit_progress("T-REX"))  # fmt: skip
+        run.phases["trex"] = time.perf_counter() - t0
+        run.fit_row("trex", models["trex_time"], run.phases["trex"])
+        trex_info = {"losses": models["trex_time"].losses, "seconds": run.phases["trex"]}
+        run.progress(f"T-REX in {run.phases['trex']:.1f} s: held-out preference accuracy "
+                     f"{models['trex_time'].losses['held_out_accuracy']:.3f}")  # fmt: skip
+    return models, trex_info
+
+
+def _oracle(run: _Seed, oc: PPOConfig, observed: list[Trajectory], snaps: dict, scores: dict) -> dict:
+    """Algorithm 1 given the learner's real policies, and the observer on its reward."""
+    t0 = time.perf_counter()
+    true_model = fit_reward(observed, run.cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()},
+                            progress=run.fit_progress("oracle Algorithm 1"))  # fmt: skip
+    run.fit_row("algorithm1_oracle", true_model, time.perf_counter() - t0)
+    o_curve, _ = run.observe(oc, true_model, reward_function(true_model), "oracle observer", "oracle")
+    run.phases["oracle"] = time.perf_counter() - t0
+    o = {"sampled": o_curve[-1]["return"], "mean_action": o_curve[-1]["mean_action_return"]}
+    normalized = {m: normalized_score(o[m], scores["learner_first"][m], scores["learner_last"][m]) for m in MODES}
+    return {"oracle": {"scores": o, "curve": o_curve, "alg1_seconds": sum(true_model.seconds.values()),
+                       "normalized": normalized, "kl": true_model.kl_per_update}}  # fmt: skip
+
+
 def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None,
                    metrics_dir: Path | None = None) -> dict:  # fmt: skip
     """One seed: every arm's true return in both modes, normalised against the learner's first and
@@ -154,121 +273,44 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     one <arm>.csv per PPO arm (a row per update: losses, KL, entropy, rate, the true returns where
     scored), algorithm1.csv (a row per fit: each phase's losses and seconds, the held-out NLL of the
     policy and clone fits), trex.csv, and with ``oracle`` algorithm1_oracle.csv and oracle.csv."""
-
-    def metrics(name: str) -> MetricsLog:
-        return MetricsLog(Path(metrics_dir) / f"{name}.csv" if metrics_dir is not None else None)
-
-    def fit_progress(name: str):
-        """Algorithm 1's (T-REX's) phases as progress lines: each as it ends, the running one with its step and ETA."""
-
-        def report(phase: str, seconds: float, done: bool, at) -> None:
-            where = f" ({at})" if at is not None else ""
-            progress(f"{name}: {phase} {'done in' if done else 'running,'} {seconds:.1f} s{where}")
-
-        return report
-
-    def fit_row(name: str, m, seconds: float) -> None:
-        out = metrics(name)
-        kl = float(np.mean(m.kl_per_update)) if m.kl_per_update else math.nan  # the fitted policies' KL per update
-        out.write(policies=f"{min(cfg.observed)}..{max(cfg.observed)}", num_policies=len(cfg.observed),
-                  seconds=seconds, kl_mean=kl, loss=m.losses, phase_seconds=m.seconds)  # fmt: skip
-        out.close()
-
-    if cfg.oracle and cfg.algorithm1.clip_obs != cfg.learner.clip_obs:
-        raise ValueError(f"oracle: Algorithm 1's clip_obs ({cfg.algorithm1.clip_obs}) must be the learner's "
-                         f"({cfg.learner.clip_obs}) to run its policies as they ran")  # fmt: skip
     lc = learner_config(cfg)
-    env = lc.env_id
     heldout = heldout_policies(cfg)
-    if learner is None:
-        learner = run_learner(cfg, progress)
-    elif learner.key != learner_key(cfg):
-        raise ValueError("the learner run given is another experiment's")
-    missing = sorted((set(cfg.observed) | set(heldout)) - set(learner.snaps))
-    if missing:
-        raise ValueError(f"the learner run given did not keep updates {missing}")
-    phases = {"learner": learner.seconds}
-    learner_log = metrics("learner")
+    learner = _checked_learner(cfg, learner, progress)
+    run = _Seed(cfg, lc, progress, metrics_dir, phases={"learner": learner.seconds})
+    learner_log = run.metrics("learner")
     for row in learner.metrics:
         learner_log.write(**row)
     learner_log.close()
     observed = [learner.trajectories[k] for k in cfg.observed]
     snaps = learner.snaps
 
-    def score(snap: PolicySnapshot) -> dict[str, float]:
-        """True return, sampled and on the mean action (SB3's evaluate_policy default). PPO on a reward
-        whose action term is alpha_m ln pi_phi(a|s) sharpens the clone towards its mean, so the
-        sampled score alone cannot tell a better mean action from a narrower std."""
-        s = evaluate_both(snap.actor, snap.norm, env, cfg.eval_episodes, cfg.eval_seed, lc.hidden, lc.clip_obs)
-        return {"sampled": s.sampled, "mean_action": s.mean_action}
-
     t0 = time.perf_counter()
     first, last = snaps[min(cfg.observed)], snaps[max(cfg.observed)]
-    scores = {"learner_first": score(first), "learner_last": score(last)}
-    phases["evaluation"] = time.perf_counter() - t0
+    scores = {"learner_first": run.score(first), "learner_last": run.score(last)}
+    run.phases["evaluation"] = time.perf_counter() - t0
     obs_snaps = [snaps[k] for k in cfg.observed]
     kl_true = [snapshot_kl(p, q, t.next_observations, lc.hidden, lc.clip_obs)
                for p, q, t in zip(obs_snaps[:-1], obs_snaps[1:], observed[:-1], strict=True)]  # fmt: skip
 
-    t0 = time.perf_counter()
-    model = fit_reward(observed, cfg.algorithm1, progress=fit_progress("Algorithm 1"))
-    phases["algorithm1"] = time.perf_counter() - t0
-    fit_row("algorithm1", model, phases["algorithm1"])
-    clone_snap = PolicySnapshot(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count)
-    scores["bc"] = score(clone_snap)
-    progress(f"Algorithm 1 in {phases['algorithm1']:.1f} s; learner first {scores['learner_first']['sampled']:.1f}, "
-             f"last {scores['learner_last']['sampled']:.1f}, BC {scores['bc']['sampled']:.1f}")  # fmt: skip
-    models = {"lfl": model}
-    if "clone_reward" in cfg.arms:
-        models["clone_reward"] = clone_reward_model(model, observed, cfg.algorithm1.alpha_m,
-                                                    cfg.algorithm1.absorbing_quantile)  # fmt: skip
-    trex_info = {}
-    if "trex_time" in cfg.arms:
-        t0 = time.perf_counter()
-        models["trex_time"] = fit_trex(observed, cfg.trex, clone=(model.cloned_policy, model.norm),
-                                       progress=fit_progress("T-REX"))  # fmt: skip
-        phases["trex"] = time.perf_counter() - t0
-        fit_row("trex", models["trex_time"], phases["trex"])
-        trex_info = {"losses": models["trex_time"].losses, "seconds": phases["trex"]}
-        progress(f"T-REX in {phases['trex']:.1f} s: held-out preference accuracy "
-                 f"{models['trex_time'].losses['held_out_accuracy']:.3f}")  # fmt: skip
+    models, trex_info = _fit_rewards(run, observed)
+    model = models["lfl"]
+    scores["bc"] = run.score(PolicySnapshot(model.cloned_policy, model.obs_mean, model.obs_var, model.obs_count))
+    progress(f"Algorithm 1 in {run.phases['algorithm1']:.1f} s; learner first "
+             f"{scores['learner_first']['sampled']:.1f}, last {scores['learner_last']['sampled']:.1f}, "
+             f"BC {scores['bc']['sampled']:.1f}")  # fmt: skip
     rewards = {a: reward_function(m) for a, m in models.items()}
     rewards |= {"zero_reward": zero_reward, "true_reward": None}
 
-    if cfg.observer is not None:
-        oc = replace(cfg.observer, num_updates=cfg.observer_updates, anneal_updates=0, **cfg.observer_ppo)
-    else:
-        oc = replace(cfg.learner, num_updates=cfg.observer_updates, anneal_updates=0, seed=cfg.learner.seed + 1,
-                     **cfg.observer_ppo)  # fmt: skip
-
-    def observe(start, reward_fn, name, log_name=None):
-        """PPO from ``start``'s clone on ``reward_fn``: (curve, final policy on the clone's normalisation)."""
-        curve, final, out, t0 = [], None, metrics(log_name or name), time.perf_counter()
-        for u in train_from_clone(start, oc, reward_fn):
-            k = u.policy_index + 1
-            final = PolicySnapshot(u.after.actor, start.obs_mean, start.obs_var, start.obs_count)
-            s = {"sampled": math.nan, "mean_action": math.nan}
-            if k % 10 == 0 or k == oc.num_updates:
-                # Both returns with the std: tells narrowing onto the clone's mean apart from a mean
-                # action that gets better.
-                s = score(final)
-                curve.append({"update": k, "return": s["sampled"], "mean_action_return": s["mean_action"],
-                              "ln_std": float(u.after.actor["log_std"].mean())})  # fmt: skip
-            out.write(**ppo_row(u, return_mean=s["sampled"], mean_action_return=s["mean_action"]))
-            progress(f"{name} update {k}/{oc.num_updates}: {u.steps_per_second:.0f} steps/s, "
-                     f"ETA {eta_s(k, oc.num_updates, time.perf_counter() - t0):.0f} s")  # fmt: skip
-        out.close()
-        return curve, final
-
+    oc = observer_config(cfg)
     curves, finals = {}, {}
     for arm in cfg.arms:
         t0 = time.perf_counter()
-        curves[arm], finals[arm] = observe(models.get(arm, model), rewards[arm], arm)
-        phases[arm] = time.perf_counter() - t0
+        curves[arm], finals[arm] = run.observe(oc, models.get(arm, model), rewards[arm], arm)
+        run.phases[arm] = time.perf_counter() - t0
         c = curves[arm][-1]
         scores[arm] = {"sampled": c["return"], "mean_action": c["mean_action_return"]}
         progress(f"{arm}: sampled {c['return']:.1f}, mean action {c['mean_action_return']:.1f} "
-                 f"in {phases[arm]:.0f} s")  # fmt: skip
+                 f"in {run.phases[arm]:.0f} s")  # fmt: skip
     normalized = {a: {m: normalized_score(s[m], scores["learner_first"][m], scores["learner_last"][m]) for m in MODES}
                   for a, s in scores.items() if a != "learner_first"}  # fmt: skip
 
@@ -276,20 +318,8 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     learned = {a: rewards[a] for a in ("lfl", "trex_time") if a in rewards}
     corr = reward_correlations(cfg, lc, {**{f"learner_{k}": snaps[k] for k in heldout},
                                          "learner_first": first, "learner_last": last}, finals, learned)  # fmt: skip
-    phases["correlation"] = time.perf_counter() - t0
-    oracle = {}
-    if cfg.oracle:
-        t0 = time.perf_counter()
-        true_model = fit_reward(observed, cfg.algorithm1, policies={k: s.actor for k, s in snaps.items()},
-                                progress=fit_progress("oracle Algorithm 1"))  # fmt: skip
-        fit_row("algorithm1_oracle", true_model, time.perf_counter() - t0)
-        o_curve, _ = observe(true_model, reward_function(true_model), "oracle observer", "oracle")
-        phases["oracle"] = time.perf_counter() - t0
-        o = {"sampled": o_curve[-1]["return"], "mean_action": o_curve[-1]["mean_action_return"]}
-        oracle = {"oracle": {"scores": o, "curve": o_curve, "alg1_seconds": sum(true_model.seconds.values()),
-                             "normalized": {m: normalized_score(o[m], scores["learner_first"][m],
-                                                                scores["learner_last"][m]) for m in MODES},
-                             "kl": true_model.kl_per_update}}  # fmt: skip
+    run.phases["correlation"] = time.perf_counter() - t0
+    oracle = _oracle(run, oc, observed, snaps, scores) if cfg.oracle else {}
     return {
         "seed": cfg.learner.seed,
         "scores": scores,  # true returns: learner_first and every arm, {"sampled", "mean_action"}
@@ -297,10 +327,10 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
         "curves": curves,
         "reward_corr": corr,
         "trex": trex_info,
-        "alg1_seconds": phases["algorithm1"],
+        "alg1_seconds": run.phases["algorithm1"],
         "alg1_phase_seconds": model.seconds,
         "absorbing_reward": model.architecture["absorbing_reward"],
-        "phase_seconds": phases,
+        "phase_seconds": run.phases,
         "kl_true": kl_true,  # KL(pi_k || pi_k+1) of the learner's real consecutive observed policies
         "kl_fitted": model.kl_per_update,  # the same, as Algorithm 1's fitted policies have it
         "heldout_policies": heldout,
