@@ -109,25 +109,17 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    learners, obs_cfg, files = settings(args)
-    args.trajectory_length = learners["spi"].trajectory_length  # one for all (settings checks)
+def _measure(learners: dict[str, GridLearnerConfig], obs_cfg: TabularAlgorithm1Config, world, seeds: int,
+             metrics: MetricsLog) -> dict:  # fmt: skip
+    """Every run the page reports: Table 2, the svi settings, Q-learning's exact stationary inversion
+    and its 10x data, SPI's regret against trajectory length."""
     at = lambda name, seed, **kw: dataclasses.replace(learners[name], seed=learners[name].seed + seed, **kw)  # noqa: E731
-    t0 = time.perf_counter()
-    world = make_gridworld()
-    t1 = table1(world)
+    trajectory_length = learners["spi"].trajectory_length  # one for all (settings checks)
     ceiling = grid_ceiling(world, obs_cfg.alpha_m)
-
-    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    # One row per Table 2 run as it ends (a run cut short keeps what it measured).
-    (out_dir / "gridworld_runs.csv").unlink(missing_ok=True)
-    metrics = MetricsLog(out_dir / "gridworld_runs.csv")
     table2, runs = {}, []
     for name in LEARNERS:
         rows = []
-        for seed in tqdm(range(args.seeds), desc=f"table 2: {name}", leave=False):
+        for seed in tqdm(range(seeds), desc=f"table 2: {name}", leave=False):
             rows.append(table2_run(at(name, seed), obs_cfg, world))
             metrics.write(**dataclasses.asdict(rows[-1]))
         runs += [dataclasses.asdict(r) for r in rows]
@@ -135,13 +127,13 @@ def main(argv=None) -> int:
         table2[name] = {"k": rows[0].k, **_summary(rows), "learner_above_ceiling_in": int((L > ceiling).sum())}
     svi = {}
     for label, kw in tqdm(SVI_VARIANTS, desc="svi settings", leave=False):
-        cfgs = [at("svi", seed, **kw) for seed in range(args.seeds)]
+        cfgs = [at("svi", seed, **kw) for seed in range(seeds)]
         rows = [table2_run(c, obs_cfg, world) for c in cfgs]
         svi[label] = {"settings": kw, **_summary(rows)}
     # Q-learning's policies stand still after a few updates; pi_{k+1} = pi_k means (Theorem 2, KL = 0)
     # r = alpha_m ln pi_last up to shaping. Score that exact inversion (true policy, no sampling).
     exact, settled = [], []
-    for seed in tqdm(range(args.seeds), desc="qlearning, exact stationary inversion", leave=False):
+    for seed in tqdm(range(seeds), desc="qlearning, exact stationary inversion", leave=False):
         pols = [s.policy for s in run_learner(world, at("qlearning", seed))]
         scores = np.array([grid_score(world, p) for p in pols])
         # the first policy from which every later one scores within 0.05 of the last
@@ -158,20 +150,30 @@ def main(argv=None) -> int:
         for length in tqdm(TRAJECTORY_LENGTHS, desc=f"spi, trajectory length, alpha_m {am}", leave=False):
             cold = dataclasses.replace(obs_cfg, alpha_m=am)
             o = np.array([table2_run(at("spi", seed, trajectory_length=length), cold, world).observer
-                          for seed in range(min(10, args.seeds))])  # fmt: skip
+                          for seed in range(min(10, seeds))])  # fmt: skip
             lengths[f"{am}/{length}"] = {"alpha_m": am, "trajectory_length": length, "perfect_inversion": ref,
                                          "observer_mean": float(o.mean()), "observer_min": float(o.min()),
                                          "mean_abs_gap": float(np.abs(o - ref).mean()), "runs": len(o)}  # fmt: skip
     # Q-learning: does more data per policy help the observer? (10x, first 5 seeds)
     more = [(table2_run(at("qlearning", seed), obs_cfg, world),
-             table2_run(at("qlearning", seed), obs_cfg, world, 10 * args.trajectory_length))
-            for seed in tqdm(range(min(5, args.seeds)), desc="qlearning, 10x data", leave=False)]  # fmt: skip
-    q_more = {"seeds": len(more), "trajectory_length": 10 * args.trajectory_length,
+             table2_run(at("qlearning", seed), obs_cfg, world, 10 * trajectory_length))
+            for seed in tqdm(range(min(5, seeds)), desc="qlearning, 10x data", leave=False)]  # fmt: skip
+    q_more = {"seeds": len(more), "trajectory_length": 10 * trajectory_length,
               "learner_mean": float(np.mean([a.learner_last for a, _ in more])),
               "observer_mean": float(np.mean([a.observer for a, _ in more])),
               "observer_more_data_mean": float(np.mean([b.observer for _, b in more])),
               "max_abs_change": float(max(abs(a.observer - b.observer) for a, b in more))}  # fmt: skip
-    wall = time.perf_counter() - t0
+    return {"table2": table2, "ceiling": ceiling, "qlearning_more_data": q_more,
+            "qlearning_exact_stationary_inversion": q_exact, "svi_settings": svi, "trajectory_length": lengths,
+            "runs": runs}  # fmt: skip
+
+
+def _body(data: dict, t1: dict, world, obs_cfg: TabularAlgorithm1Config) -> str:
+    """The page: its tables from ``data`` (what main writes to gridworld.json) and what they show."""
+    table2, svi, lengths, ceiling = data["table2"], data["svi_settings"], data["trajectory_length"], data["ceiling"]
+    q_exact, q_more = data["qlearning_exact_stationary_inversion"], data["qlearning_more_data"]
+    wall = data["wall_seconds"]
+    seeds, trajectory_length = data["settings"]["seeds"], data["settings"]["trajectory_length"]
 
     rows1 = [[k, t1[k], PAPER_TABLE1[k]] for k in PAPER_TABLE1]
     rows2 = []
@@ -194,12 +196,10 @@ def main(argv=None) -> int:
                  f"{v['observer_min']:.3f}", f"{v['mean_abs_gap']:.3f}"] for v in lengths.values()]  # fmt: skip
     svi_cols = ["setting", "learner score", "observer score", "seeds observer >= learner", "seeds learner improving",
                 "... from its second policy on", "largest drop between consecutive policies"]  # fmt: skip
-    metrics.close()
-    _plot(table2, ceiling, obs_cfg.alpha_m, t1["optimal"], out_dir / "gridworld.png")
     q_above = table2["qlearning"]["learner_above_ceiling_in"]
     am = obs_cfg.alpha_m
     paper_random = PAPER_TABLE2["random"]["observer"].split()[0]
-    body = f"""# Grid world (paper sec. 6.1): Tables 1 and 2
+    return f"""# Grid world (paper sec. 6.1): Tables 1 and 2
 
 5x5 grid, gamma = {world.gamma:g}, learner alpha = {world.alpha:g}, observer alpha_m = {am:g}. Score J = soft
 value of the start state under the true reward. Produced by `scripts/bench_gridworld` in {wall:.1f} s.
@@ -212,7 +212,7 @@ State-only reward vs true reward, after removing the mean: max deviation
 {t1["state_only_max_deviation"]:.2e}. Regret of the r_bar observer: {t1["optimal"] - t1["observer_r_bar"]:.1e};
 of the state-only observer: {t1["optimal"] - t1["observer_state_only"]:.1e}.
 
-## Table 2: Algorithm 1 from one trajectory of {args.trajectory_length} pairs per policy, {args.seeds} seeds
+## Table 2: Algorithm 1 from one trajectory of {trajectory_length} pairs per policy, {seeds} seeds
 
 {
         markdown_table(
@@ -256,18 +256,18 @@ through estimation errors that happen to shrink the reward's scale, never by a b
 ## Reading the table
 - spi and random: the observer beats the learner in {table2["spi"]["observer_beats_learner_in"]} and {
         table2["random"]["observer_beats_learner_in"]
-    } of {args.seeds} seeds.
+    } of {seeds} seeds.
   Our random learner (mixtures of uniform and optimal, see Settings) scores below the paper's
   and so does our observer on it ({table2["random"]["observer_mean"]:.1f} against {paper_random}): the paper's
   interpolation is not given.
-- svi: the observer beats the learner on the mean and in {svi_default["observer_beats_learner_in"]} of {args.seeds}
+- svi: the observer beats the learner on the mean and in {svi_default["observer_beats_learner_in"]} of {seeds}
   seeds, with learner and observer near the paper's (3.59 and 4.73 +- 0.61). That depends on the
   learner's step (see "Which SVI"): a faster learner (eta 0.3 or 0.4) ends near or above the
   perfect-inversion score and the observer no longer beats it.
 - qlearning: the learner's policies settle (every later one within 0.05 of the last) after a
   median of {q_exact["settled_at_median"]:.0f} of its 51 policies (at most {q_exact["settled_at_max"]}), and in {
         q_above
-    } of {args.seeds} seeds it ends
+    } of {seeds} seeds it ends
   above the perfect-inversion score. The stationary policies tell the observer "this policy is
   soft-optimal", so the recovered reward is essentially alpha_m ln pi_last: the observer
   reproduces the learner's own (partly suboptimal, partly unexplored) solution at a colder
@@ -280,7 +280,7 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   ({table2["qlearning"]["observer_mean"]:.2f}) sits at this bound: what keeps it below the learner is this learner's
   setting (nothing left to invert once it stands still), not the estimation.
 - qlearning, estimation or model? With {q_more["trajectory_length"]} fresh pairs per policy instead of
-  {args.trajectory_length} (first {q_more["seeds"]} seeds), the observer scores {q_more["observer_more_data_mean"]:.3f}
+  {trajectory_length} (first {q_more["seeds"]} seeds), the observer scores {q_more["observer_more_data_mean"]:.3f}
   against {q_more["observer_mean"]:.3f} (largest change in one seed {q_more["max_abs_change"]:.3f}; learner
   {q_more["learner_mean"]:.3f}): the shortfall is not sampling noise.
 - qlearning, other settings (measured outside this bench; numbers from
@@ -292,7 +292,7 @@ through estimation errors that happen to shrink the reward's scale, never by a b
   optimistic initial Q of 5 or 10 (the learner converges higher, 4.9 to 5.3, above the ceiling);
   acting at alpha_m instead of 0.3 (3.62 over 20 seeds). None gave an observer above this learner.
 
-## Regret against trajectory length (spi, {min(10, args.seeds)} seeds)
+## Regret against trajectory length (spi, {min(10, seeds)} seeds)
 
 {markdown_table(len_cols, rows_len)}
 
@@ -305,7 +305,7 @@ visited once by it, however long the trajectory, and the policy estimates there 
 estimates (with the true policies instead, seed 4 at 30000
 pairs and alpha_m = 0.3 scores 5.46 against 1.95 estimated; measured outside this bench).
 
-## Which SVI ({args.seeds} seeds each, K = 20)
+## Which SVI ({seeds} seeds each, K = 20)
 
 {markdown_table(svi_cols, rows_svi)}
 
@@ -319,15 +319,32 @@ random mixtures: at 0.25, on its own model (learning from its own experience, as
 does), the K = 20 policy scores what the paper's SVI learner does, 3.49 against 3.59. Faster
 learners end where this observer no longer beats them.
 """
-    data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": table2, "ceiling": ceiling,
-            "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": wall,
-            "qlearning_more_data": q_more, "qlearning_exact_stationary_inversion": q_exact, "svi_settings": svi,
-            "trajectory_length": lengths,
-            "settings": {"seeds": args.seeds, "trajectory_length": args.trajectory_length,
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    learners, obs_cfg, files = settings(args)
+    t0 = time.perf_counter()
+    world = make_gridworld()
+    t1 = table1(world)
+    out_dir = Path(args.results_dir) if args.results_dir else repo_root() / "docs" / "results"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    # One row per Table 2 run as it ends (a run cut short keeps what it measured).
+    (out_dir / "gridworld_runs.csv").unlink(missing_ok=True)
+    metrics = MetricsLog(out_dir / "gridworld_runs.csv")
+    measured = _measure(learners, obs_cfg, world, args.seeds, metrics)
+    metrics.close()
+    trajectory_length = learners["spi"].trajectory_length
+    data = {"table1": {k: t1[k] for k in PAPER_TABLE1}, "table2": measured["table2"], "ceiling": measured["ceiling"],
+            "state_only_max_deviation": t1["state_only_max_deviation"], "wall_seconds": time.perf_counter() - t0,
+            **{k: measured[k] for k in ("qlearning_more_data", "qlearning_exact_stationary_inversion", "svi_settings",
+                                        "trajectory_length")},
+            "settings": {"seeds": args.seeds, "trajectory_length": trajectory_length,
                          "observer": dataclasses.asdict(obs_cfg), "params_files": files,
                          "learners": {n: dataclasses.asdict(c) for n, c in learners.items()}},
-            "runs": runs}  # fmt: skip
-    md = write_results("gridworld", data, body, out_dir)
+            "runs": measured["runs"]}  # fmt: skip
+    _plot(data["table2"], data["ceiling"], obs_cfg.alpha_m, t1["optimal"], out_dir / "gridworld.png")
+    md = write_results("gridworld", data, _body(data, t1, world, obs_cfg), out_dir)
     print(md.read_text())
     return 0
 
