@@ -9,6 +9,10 @@
 # return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
 # loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on the
 # same learner runs, lfl's mean-action score +2.22 [+1.56, +2.88] over 2 seeds (table3_ablations.md).
+# Not the paper's: step 1's policies have a state-dependent std (neural_policy_std state; pi_phi
+# keeps the learner's fixed-std class), so that the improvement targets can say where the learner
+# grew surer. Paired on the same learner runs, lfl's mean-action score +0.90 [+0.12, +2.42] over
+# 3 seeds (table3_ablations.md), as on Reacher; on HalfCheetah it changed nothing.
 learner:
   ros__parameters:
     env_id: Hopper-v5
@@ -36,6 +40,7 @@ observer:
     neural_state_head: 128
     neural_absorbing_quantile: 0.0
     trex_absorbing_quantile: 0.0     # the rival's absorbing state as Algorithm 1's
+    neural_policy_std: state   # step 1's std a function of the state (table3_ablations.md)
 observer_policy:
   ros__parameters:
     env_id: Hopper-v5
