@@ -1,6 +1,6 @@
 # scripts/demo's default run: mujoco_halfcheetah.yaml (the paper's learner, observed updates 30..40,
-# Algorithm 1 with the drift policy model) with the observer's PPO cut from 30 to 20 updates and
-# its reward unscaled (norm_reward off: the committed demo run, docs/results/demo/, is this file's).
+# Algorithm 1 with the drift policy model) with the observer's PPO cut from 30 to 20 updates; its
+# reward scaled as in every mujoco file (norm_reward). The committed run, docs/results/demo/, is this file's.
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5
@@ -23,6 +23,7 @@ observer_policy:
     env_id: HalfCheetah-v5
     num_envs: 32
     num_updates: 20
+    norm_reward: true    # rewards / running std of the discounted return (docs/results/table3_ablations.md)
     eval_every: 5
     eval_episodes: 10
     seed: 1
