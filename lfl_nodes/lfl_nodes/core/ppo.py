@@ -1,7 +1,8 @@
 """PPO for continuous control (spec sec. 5), CleanRL-style, as an importable generator.
 
-Read top to bottom in the order it runs: rollout on N gymnasium vector envs, GAE, minibatch
-epochs. Differences from CleanRL, each for LfL:
+Read top to bottom in the order it runs: rollout on N gymnasium vector envs (``_collect``),
+GAE (``gae``), minibatch epochs (``_minibatch_epochs``); ``_train`` runs them once per update.
+Differences from CleanRL, each for LfL:
 - Observation normalisation statistics are frozen during a rollout and updated after it, so
   "policy k" is exactly (actor weights, statistics) and the observer can be told both.
 - terminated and truncated are kept apart (same-step autoreset gives the true s'):
@@ -178,6 +179,55 @@ def train(
         torch.set_num_threads(threads)
 
 
+@dataclass
+class _Rollout:
+    """Policy k's T steps on each of the N envs, (T, N, ...) arrays; R is the env's reward."""
+
+    S: np.ndarray
+    S2: np.ndarray  # the true s' of each step (the final observation where an episode ended)
+    A: np.ndarray
+    R: np.ndarray
+    TERM: np.ndarray
+    TRUNC: np.ndarray
+    LOGP: np.ndarray  # ln pi_k(a|s) of the sampled actions
+    finished: list[float]  # true returns of the episodes that ended in it
+
+
+def _collect(envs, actor, normalize, obs_raw, ep_true, T, timings) -> tuple[_Rollout, np.ndarray]:
+    """Step the envs T times with ``actor``; returns the rollout and the next observations.
+    ``ep_true`` (the running true return of each env) and ``timings`` are updated in place."""
+    N = envs.num_envs
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    low, high = envs.single_action_space.low, envs.single_action_space.high
+    ro = _Rollout(np.zeros((T, N, obs_dim), np.float32), np.zeros((T, N, obs_dim), np.float32),
+                  np.zeros((T, N, act_dim), np.float32), np.zeros((T, N), np.float32), np.zeros((T, N), bool),
+                  np.zeros((T, N), bool), np.zeros((T, N), np.float32), [])  # fmt: skip
+    std = actor.log_std.detach().exp()
+    for t in range(T):
+        ta = time.perf_counter()
+        with torch.no_grad():
+            mu = actor.mean(normalize(obs_raw))
+            a = torch.normal(mu, std.expand_as(mu))  # what torch.distributions.Normal.sample draws
+            ro.LOGP[t] = gaussian_log_prob(a, mu, actor.log_std).numpy()
+        a = a.numpy()
+        tb = time.perf_counter()
+        next_raw, r, term, trunc, info = envs.step(np.clip(a, low, high))
+        tc = time.perf_counter()
+        done = term | trunc
+        ro.S[t], ro.S2[t], ro.A[t], ro.TERM[t], ro.TRUNC[t], ro.R[t] = obs_raw, next_raw, a, term, trunc, r
+        if done.any():
+            ro.S2[t, done] = np.stack(info["final_obs"][done])
+        ep_true += r
+        for i in np.flatnonzero(done):
+            ro.finished.append(float(ep_true[i]))
+            ep_true[i] = 0.0
+        obs_raw = next_raw
+        timings["policy"] += tb - ta
+        timings["env"] += tc - tb
+    return ro, obs_raw
+
+
 def gae(R, V, V2, term, trunc, gamma: float, lam: float) -> np.ndarray:
     """Generalised advantage estimates of a (T, N) rollout. V2 is the value of each step's own
     successor (the final observation where an episode ended), so a truncated step bootstraps from
@@ -192,10 +242,63 @@ def gae(R, V, V2, term, trunc, gamma: float, lam: float) -> np.ndarray:
     return adv
 
 
+def _minibatch_epochs(cfg, agent, opt, pool, batch, clip, warmup, gen, device) -> dict[str, float]:
+    """cfg.update_epochs passes of clipped-surrogate and value minibatch steps over ``batch`` (flat
+    obs, actions, ln pi_k, advantages, returns); the critic alone while ``warmup``. Returns the last
+    minibatch's losses."""
+    b_obs, b_act, b_logp, b_adv, b_ret = batch
+    n = b_obs.shape[0]
+    mb = n // cfg.num_minibatches
+    stats = {}
+    params = list(agent.parameters())
+
+    def value_step(obs_mb: torch.Tensor, ret_mb: torch.Tensor) -> torch.Tensor:
+        v_loss = 0.5 * ((agent.value(obs_mb) - ret_mb) ** 2).mean()
+        (cfg.vf_coef * v_loss).backward()  # the critic's gradient of the summed loss, bit for bit
+        return v_loss.detach()
+
+    for _ in range(cfg.update_epochs):
+        perm = torch.randperm(n, generator=gen).to(device)
+        for start in range(0, n, mb):
+            idx = perm[start : start + mb]
+            obs_mb = b_obs[idx]
+            opt.zero_grad(set_to_none=True)
+            if warmup:  # the actor has no gradient, so Adam leaves it as it is
+                v_loss = value_step(obs_mb, b_ret[idx])
+                nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+                opt.step()
+                continue
+            # The actor and the critic share no parameter: on the CPU the critic's forward and
+            # backward run on the second core while this thread does the actor's.
+            critic = pool.submit(value_step, obs_mb, b_ret[idx]) if pool is not None else None
+            mu = agent.actor.mean(obs_mb)
+            logp = gaussian_log_prob(b_act[idx], mu, agent.actor.log_std)
+            log_ratio = logp - b_logp[idx]
+            ratio = log_ratio.exp()
+            a_mb = b_adv[idx]
+            a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
+            pg = torch.max(-a_mb * ratio, -a_mb * ratio.clamp(1 - clip, 1 + clip)).mean()
+            loss = pg
+            if cfg.ent_coef:  # state-independent std: the entropy does not depend on the batch
+                loss = loss - cfg.ent_coef * gaussian_entropy(agent.actor.log_std)
+            loss.backward()
+            v_loss = critic.result() if critic is not None else value_step(obs_mb, b_ret[idx])
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
+            opt.step()
+        if warmup:  # nan: no actor step (the metrics keep the same columns)
+            stats = {"policy_loss": math.nan, "value_loss": v_loss.item(), "approx_kl": math.nan,
+                     "clip_fraction": math.nan}  # fmt: skip
+            continue
+        with torch.no_grad():
+            stats = {"policy_loss": pg.item(), "value_loss": v_loss.item(),
+                     "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
+                     "clip_fraction": ((ratio - 1).abs() > clip).float().mean().item()}  # fmt: skip
+    return stats
+
+
 def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool) -> Iterator[UpdateResult]:
     obs_dim = envs.single_observation_space.shape[0]
     act_dim = envs.single_action_space.shape[0]
-    low, high = envs.single_action_space.low, envs.single_action_space.high
     agent = Agent(obs_dim, act_dim, cfg.hidden)
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
@@ -240,37 +343,10 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         if parallel:  # torch's idle threads spin and take the env workers' cores (4x slower rollout)
             torch.set_num_threads(1)
         timings = {"env": 0.0, "policy": 0.0, "reward": 0.0}
-        S = np.zeros((T, N, obs_dim), np.float32)
-        S2 = np.zeros((T, N, obs_dim), np.float32)
-        A = np.zeros((T, N, act_dim), np.float32)
-        R = np.zeros((T, N), np.float32)
-        TERM = np.zeros((T, N), bool)
-        TRUNC = np.zeros((T, N), bool)
-        LOGP = np.zeros((T, N), np.float32)
-        finished: list[float] = []
-        std = actor.log_std.detach().exp()
-        for t in range(T):
-            ta = time.perf_counter()
-            with torch.no_grad():
-                mu = actor.mean(normalize(obs_raw))
-                a = torch.normal(mu, std.expand_as(mu))  # what torch.distributions.Normal.sample draws
-                LOGP[t] = gaussian_log_prob(a, mu, actor.log_std).numpy()
-            a = a.numpy()
-            tb = time.perf_counter()
-            next_raw, r, term, trunc, info = envs.step(np.clip(a, low, high))
-            tc = time.perf_counter()
-            done = term | trunc
-            S[t], S2[t], A[t], TERM[t], TRUNC[t], R[t] = obs_raw, next_raw, a, term, trunc, r
-            if done.any():
-                S2[t, done] = np.stack(info["final_obs"][done])
-            ep_true += r
-            for i in np.flatnonzero(done):
-                finished.append(float(ep_true[i]))
-                ep_true[i] = 0.0
-            obs_raw = next_raw
-            timings["policy"] += tb - ta
-            timings["env"] += tc - tb
+        ro, obs_raw = _collect(envs, actor, normalize, obs_raw, ep_true, T, timings)
+        S, S2, A, TERM, TRUNC, LOGP = ro.S, ro.S2, ro.A, ro.TERM, ro.TRUNC, ro.LOGP
         env_steps += T * N
+        R = ro.R
         if reward_fn is not None:
             tr = time.perf_counter()
             R = np.asarray(reward_fn(flat(S), flat(A), flat(S2)), np.float32).reshape(T, N)
@@ -301,54 +377,9 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         # ---- minibatch epochs ----------------------------------------------------------------
         b_act = torch.as_tensor(flat(A)).to(device)
         b_logp, b_adv, b_ret = (torch.as_tensor(x.reshape(-1)).to(device) for x in (LOGP, adv, ret))
-        batch = T * N
-        mb = batch // cfg.num_minibatches
-        stats = {}
-        warmup = k < cfg.critic_warmup
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
-        params = list(agent.parameters())
-
-        def value_step(obs_mb: torch.Tensor, ret_mb: torch.Tensor) -> torch.Tensor:
-            v_loss = 0.5 * ((agent.value(obs_mb) - ret_mb) ** 2).mean()
-            (cfg.vf_coef * v_loss).backward()  # the critic's gradient of the summed loss, bit for bit
-            return v_loss.detach()
-
-        for _ in range(cfg.update_epochs):
-            perm = torch.randperm(batch, generator=gen).to(device)
-            for start in range(0, batch, mb):
-                idx = perm[start : start + mb]
-                obs_mb = b_obs[idx]
-                opt.zero_grad(set_to_none=True)
-                if warmup:  # the actor has no gradient, so Adam leaves it as it is
-                    v_loss = value_step(obs_mb, b_ret[idx])
-                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-                    opt.step()
-                    continue
-                # The actor and the critic share no parameter: on the CPU the critic's forward and
-                # backward run on the second core while this thread does the actor's.
-                critic = pool.submit(value_step, obs_mb, b_ret[idx]) if pool is not None else None
-                mu = agent.actor.mean(obs_mb)
-                logp = gaussian_log_prob(b_act[idx], mu, agent.actor.log_std)
-                log_ratio = logp - b_logp[idx]
-                ratio = log_ratio.exp()
-                a_mb = b_adv[idx]
-                a_mb = (a_mb - a_mb.mean()) / (a_mb.std() + 1e-8)
-                pg = torch.max(-a_mb * ratio, -a_mb * ratio.clamp(1 - clip, 1 + clip)).mean()
-                loss = pg
-                if cfg.ent_coef:  # state-independent std: the entropy does not depend on the batch
-                    loss = loss - cfg.ent_coef * gaussian_entropy(agent.actor.log_std)
-                loss.backward()
-                v_loss = critic.result() if critic is not None else value_step(obs_mb, b_ret[idx])
-                nn.utils.clip_grad_norm_(params, cfg.max_grad_norm, foreach=True)
-                opt.step()
-            if warmup:  # nan: no actor step (the metrics keep the same columns)
-                stats = {"policy_loss": math.nan, "value_loss": v_loss.item(), "approx_kl": math.nan,
-                         "clip_fraction": math.nan}  # fmt: skip
-                continue
-            with torch.no_grad():
-                stats = {"policy_loss": pg.item(), "value_loss": v_loss.item(),
-                         "approx_kl": ((ratio - 1) - log_ratio).mean().item(),
-                         "clip_fraction": ((ratio - 1).abs() > clip).float().mean().item()}  # fmt: skip
+        stats = _minibatch_epochs(cfg, agent, opt, pool, (b_obs, b_act, b_logp, b_adv, b_ret), clip,
+                                  k < cfg.critic_warmup, gen, device)  # fmt: skip
         stats["entropy"] = float(gaussian_entropy(agent.actor.log_std.detach()))
         if scale_rewards is not None:  # the learned values are in units of this std of the return
             stats["reward_std"] = scale_rewards.std
@@ -364,7 +395,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         timings["other"] = rollout_s + update_s - sum(timings.values())
         yield UpdateResult(
             policy_index=k, trajectory=trajs[0] if trajs else None, trajectories=trajs, policy=snapshot,
-            env_steps=env_steps, episode_returns=finished,
+            env_steps=env_steps, episode_returns=ro.finished,
             steps_per_second=T * N / (rollout_s + update_s), rollout_seconds=rollout_s, update_seconds=update_s,
             after=after, losses=stats, timings=timings,
         )  # fmt: skip
