@@ -57,6 +57,7 @@ variants:
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer (a
       Reacher policy near its target narrows there first). On HalfCheetah it lost (3 seeds)
   trust_region_5:
+    verdict: lost (paired -0.13 [-0.78, +0.25] on 3 seeds)
     set: {observer.neural_beta_m: 3.5}
     arms: [lfl]
     why: the learner modelled as a trust-region step (KL penalty beta_m = 3.5 to its last policy, as
