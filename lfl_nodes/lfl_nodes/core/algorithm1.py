@@ -180,6 +180,45 @@ class Algorithm1Config:
                              "model's last policy)")  # fmt: skip
 
 
+class _PhaseClock:
+    """Times Algorithm 1's four phases and tells ``progress`` as each ends and about every
+    PROGRESS_S seconds while one runs. Called every 25 steps by every fit loop (as its
+    ``should_stop``): True when the caller's ``should_stop`` is."""
+
+    def __init__(self, progress: Progress, caller_stop: StopCheck):
+        self.progress, self.caller_stop = progress, caller_stop
+        self.seconds: dict[str, float] = {}
+        self.phase = "policies"
+        self.t0 = self.told = time.perf_counter()
+        self.at_step = StepTracker()  # told by every fit loop where it is (policy_fits.check_stop)
+
+    def done(self, name: str) -> None:
+        self.seconds[name] = time.perf_counter() - self.t0
+        if self.progress is not None:
+            self.progress(name, self.seconds[name], True, None)
+        self.t0, self.phase = time.perf_counter(), _NEXT.get(name, "")
+        self.at_step.at = None
+
+    def __call__(self) -> bool:
+        now = time.perf_counter()
+        if self.progress is not None and now - self.told >= PROGRESS_S:
+            self.told = now
+            self.progress(self.phase, now - self.t0, False, self.at_step.now())
+        return bool(self.caller_stop is not None and self.caller_stop())
+
+
+def _architecture(cfg: Algorithm1Config, d: int, a_dim: int, hidden: int, K: int, absorbing: float,
+                  given: bool) -> dict:  # fmt: skip
+    """The checkpoint header's description of the fitted reward (reward_model.py rebuilds it)."""
+    state_only = cfg.reward_input == "state"
+    return {"kind": "state_mlp" if state_only else "gaussian_log_density", "obs_dim": d, "act_dim": a_dim,
+            "hidden": cfg.policy_hidden if state_only else hidden, **({"ensemble": 1} if state_only else {}),
+            "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": cfg.clip_obs, "improvements": K,
+            "kl_target": cfg.kl_target, "policy_model": "given" if given else cfg.policy_model,
+            "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing,
+            **({"residual_scale": cfg.residual_scale} if cfg.residual else {})}  # fmt: skip
+
+
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
                policies: dict[int, dict[str, torch.Tensor]] | None = None,
                progress: Progress = None) -> RewardModelResult:  # fmt: skip
@@ -203,29 +242,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         raise ValueError("discrete trajectories: use algorithm1_tabular")
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
-    seconds: dict[str, float] = {}
-    running = {"phase": "policies", "t0": time.perf_counter(), "told": time.perf_counter()}
-    tracker = StepTracker()  # told by every fit loop where it is (policy_fits.check_stop)
-
-    def phase_done(name: str, t0: float) -> None:
-        seconds[name] = time.perf_counter() - t0
-        if progress is not None:
-            progress(name, seconds[name], True, None)
-        running.update(t0=time.perf_counter(), phase=_NEXT.get(name, ""))
-        tracker.at = None
-
-    caller_stop = should_stop
-
-    def poll() -> bool:  # every fit loop polls this every 25 steps: it also reports progress
-        now = time.perf_counter()
-        if progress is not None and now - running["told"] >= PROGRESS_S:
-            running["told"] = now
-            progress(running["phase"], now - running["t0"], False, tracker.now())
-        return bool(caller_stop is not None and caller_stop())
-
-    poll.at_step = tracker
-    should_stop = poll
-    t0 = time.perf_counter()
+    clock = _PhaseClock(progress, should_stop)
+    should_stop = clock  # every fit loop polls it
     obs = observe(trajectories, cfg, device, given=policies is not None)
     pols, hidden, from_step1, info = _step1_policies(obs, _fixed_std(cfg), should_stop, policies)
     fit_losses = {f"policies_{k}": v for k, v in info.items()}
@@ -238,11 +256,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         pols, _, _, info = _step1_policies(obs, cfg, should_stop, None)
         torch.set_rng_state(rng)
         fit_losses.update({f"policies_state_std_{k}": v for k, v in info.items()})
-    phase_done("policies", t0)
-    t0 = time.perf_counter()
+    clock.done("policies")
     target, rho_next = improvement_targets(obs, pols, cfg)
-    phase_done("divergences", t0)
-    t0 = time.perf_counter()
+    clock.done("divergences")
     density = pols_member(clone_source, obs.K, hidden) if from_step1 else _step3_clone(obs, cfg, hidden, should_stop)
     fit_losses.update({f"clone_{k}": v for k, v in getattr(density, "fit_info", {}).items()})
     if cfg.reward_input == "state":
@@ -251,8 +267,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, density).to(device)
     cloned = density.member_state(0)  # pi_phi: the behaviour-cloned last policy, before step 4
     init_density = {k: v.detach().clone() for k, v in density.state_dict().items()}
-    phase_done("reward_init", t0)
-    t0 = time.perf_counter()
+    clock.done("reward_init")
     s_last = obs.normalized("observations", lambda k: obs.norms[-1], last=obs.K)
     final = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
     if cfg.residual:
@@ -260,31 +275,24 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, residual=True, residual_scale=cfg.residual_scale)
         reward = reward.to(device)
         reward.load_state_dict({**fitted.state_dict(), **{f"base.{k}": v for k, v in init_density.items()}})
-    phase_done("consistency", t0)
+    clock.done("consistency")
     K, mk = obs.K, obs.mask[: obs.K]
     absorbing = 0.0
     if cfg.absorbing_quantile >= 0:
         with torch.no_grad():
             r = reward(s_last.reshape(1, -1, d), obs.acts[:K].reshape(1, -1, a_dim)).reshape(K, -1)
         absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
-    state_only = cfg.reward_input == "state"
-    arch = {"kind": "state_mlp" if state_only else "gaussian_log_density", "obs_dim": d, "act_dim": a_dim,
-            "hidden": cfg.policy_hidden if state_only else hidden, **({"ensemble": 1} if state_only else {}),
-            "alpha_m": cfg.alpha_m, "gamma": cfg.gamma, "clip_obs": cfg.clip_obs, "improvements": K,
-            "kl_target": cfg.kl_target, "policy_model": "given" if policies is not None else cfg.policy_model,
-            "state_head": cfg.state_head, "residual": cfg.residual, "absorbing_reward": absorbing,
-            **({"residual_scale": cfg.residual_scale} if cfg.residual else {})}  # fmt: skip
     last = obs.norms[-1]
     return RewardModelResult(
         reward_state={k: v.detach().cpu().clone() for k, v in reward.state_dict().items()},
-        architecture=arch,
+        architecture=_architecture(cfg, d, a_dim, hidden, K, absorbing, given=policies is not None),
         cloned_policy={k: v.cpu() for k, v in cloned.items()},
         obs_mean=last.mean.copy(),
         obs_var=last.var.copy(),
         obs_count=float(last.count),
         policy_indices=[int(t.policy_index) for t in trajectories],
         losses={"consistency": final / K, **fit_losses},
-        seconds=seconds,
+        seconds=clock.seconds,
         kl_per_update=((rho_next * mk).sum(1) / mk.sum(1)).tolist(),
     )
 

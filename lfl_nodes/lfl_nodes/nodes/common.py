@@ -172,6 +172,39 @@ def help_requested(argv: list[str] | None = None) -> bool:
     return "--help" in user_args or "-h" in user_args
 
 
+def _read_params_files(argv: list[str]) -> None:
+    """Each --params-file must exist and parse: refused here, not by rcl's traceback (or its silence)."""
+    for path in params_files(argv):
+        if not Path(path).is_file():
+            raise ConfigError(f"{path}: params file not found")
+        try:
+            parameter_dict_from_yaml_file(path)
+        except (AttributeError, TypeError):  # rclpy's parser on a top level that is no mapping
+            raise ConfigError(f"{path}: not a params file (no node sections with ros__parameters)") from None
+        except Exception as e:  # yaml's errors for bad syntax, rclpy's for a malformed layout
+            raise ConfigError(f"{path}: cannot read params file: {e}") from None
+
+
+def _close_node(node, code: int) -> None:
+    """The node's close(), then destroy_node; each step logged so that a shutdown that hangs shows where
+    (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)."""
+    name = node.get_name()
+    print(f"[lfl] {name}: shutting down", flush=True)
+    close = getattr(node, "close", None)
+    if close is not None:
+        close()
+    print(f"[lfl] {name}: closed; destroying the node", flush=True)
+    # destroy_node can block forever in DDS teardown, deaf to SIGTERM (a loaded CI host).
+    # Everything it owns is already persisted (atomic files), so bound the wait and leave.
+    t = threading.Thread(target=node.destroy_node, daemon=True)
+    t.start()
+    t.join(timeout=10)
+    if t.is_alive():
+        print(f"[lfl] {name}: destroy_node did not return in 10 s; exiting without it", flush=True)
+        sys.stderr.flush()
+        os._exit(code)
+
+
 def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
     For a node's own process (its main): it arms an exit watchdog for the rest of the process.
@@ -184,15 +217,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     global _SPIN_ARGV
     _SPIN_ARGV = argv
     try:
-        for path in params_files(argv):  # refused here, not by rcl's traceback (or its silence)
-            if not Path(path).is_file():
-                raise ConfigError(f"{path}: params file not found")
-            try:
-                parameter_dict_from_yaml_file(path)
-            except (AttributeError, TypeError):  # rclpy's parser on a top level that is no mapping
-                raise ConfigError(f"{path}: not a params file (no node sections with ros__parameters)") from None
-            except Exception as e:  # yaml's errors for bad syntax, rclpy's for a malformed layout
-                raise ConfigError(f"{path}: cannot read params file: {e}") from None
+        _read_params_files(argv)
         rclpy.init(args=argv)  # RCLError on what rcl's parser alone refuses
     except (ConfigError, RCLError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
@@ -224,8 +249,6 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # Each step is logged so that a shutdown that hangs shows where.
-        # (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)
         # Whatever hangs from here on (close, DDS teardown, atexit), the process leaves after
         # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1. The nodes' files are
         # atomic; a recorder cut short leaves a bag that bag_recover reads. faulthandler's watchdog is a
@@ -238,21 +261,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
             # traceback at exit). Cleanup is bounded by the watchdog above, so ignore it from here.
             signal.signal(signal.SIGINT, signal.SIG_IGN)
         if node is not None:
-            name = node.get_name()
-            print(f"[lfl] {name}: shutting down", flush=True)
-            close = getattr(node, "close", None)
-            if close is not None:
-                close()
-            print(f"[lfl] {name}: closed; destroying the node", flush=True)
-            # destroy_node can block forever in DDS teardown, deaf to SIGTERM (a loaded CI host).
-            # Everything it owns is already persisted (atomic files), so bound the wait and leave.
-            t = threading.Thread(target=node.destroy_node, daemon=True)
-            t.start()
-            t.join(timeout=10)
-            if t.is_alive():
-                print(f"[lfl] {name}: destroy_node did not return in 10 s; exiting without it", flush=True)
-                sys.stderr.flush()
-                os._exit(code)
+            _close_node(node, code)
         if rclpy.ok():
             rclpy.shutdown()
         print("[lfl] shutdown complete", flush=True)
