@@ -66,6 +66,7 @@ variants:
       the soft-greedy model reads each small step as the whole of what the reward asks. On
       HalfCheetah it changed nothing (paired -0.01, 3 seeds, before reward scaling)
   spaced_window:
+    verdict: lost (lfl below clone_reward on 2 of 3 seeds, both below their clone)
     set: {learner.num_updates: 31, learner.publish_every: 2}
     arms: [lfl, clone_reward]
     why: every 2nd policy of 10..30 (11 policies, as the baseline), so that each observed improvement
