@@ -7,7 +7,7 @@ params_file: lfl_nodes/config/mujoco_hopper.yaml
 seeds: 3
 variants:
   observer_norm_reward:
-    verdict: kept, the params-file default
+    verdict: kept, the params-file default (paired +2.73 [+1.56, +3.75] on 3 seeds)
     base: {observer_policy.norm_reward: false, observer.neural_policy_std: fixed}  # measured before the observer's reward scaling and step 1's state-dependent std
     set: {observer_policy.norm_reward: true}
     arms: [lfl, clone_reward]
