@@ -128,6 +128,23 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _bag_rates(raw: bytes, chunks: int, bag: Path) -> tuple[float, float]:
+    """Seconds to write ``chunks`` copies of the serialised chunk ``raw`` to an MCAP bag and to
+    read and deserialise them back."""
+    t0 = time.perf_counter()
+    with BagWriter(bag) as w:
+        for i in range(chunks):
+            w.write(TRAJECTORY_TOPIC, i, raw)
+    write_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n = 0
+    for m in read_bag(bag):
+        m.decode(bag)
+        n += 1
+    assert n == chunks
+    return write_s, time.perf_counter() - t0
+
+
 def main(argv=None) -> int:
     args = parser().parse_args(argv)
     cfg, node = settings(args)
@@ -147,33 +164,20 @@ def main(argv=None) -> int:
             print(f"round {r + 1}/{args.rounds}: plain {p['rate']:.0f}, recorded {q['rate']:.0f} env steps/s "
                   f"(ratio {q['rate'] / p['rate']:.3f}); recorder CPU {100 * q['cpu_share']:.1f} % of a core",
                   flush=True)  # fmt: skip
-        plain = np.array([x["plain"]["rate"] for x in rounds])
-        recorded = np.array([x["recorded"]["rate"] for x in rounds])
-        ratio = float(np.median(recorded / plain))
-
         raw = _chunk_bytes(0, node.chunk_steps, obs_dim, act_dim)
-        mb = len(raw) / 1e6
-        t0 = time.perf_counter()
-        with BagWriter(tmp / "bag") as w:
-            for i in range(args.chunks):
-                w.write(TRAJECTORY_TOPIC, i, raw)
-        write_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        n = 0
-        for m in read_bag(tmp / "bag"):
-            m.decode(tmp / "bag")
-            n += 1
-        read_s = time.perf_counter() - t0
-        assert n == args.chunks
+        write_s, read_s = _bag_rates(raw, args.chunks, tmp / "bag")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+    plain = np.array([x["plain"]["rate"] for x in rounds])
+    recorded = np.array([x["recorded"]["rate"] for x in rounds])
+    mb = len(raw) / 1e6
     data = {
         "pinned_cores": placements,
         "write_mb_per_s": args.chunks * mb / write_s,
         "read_mb_per_s": args.chunks * mb / read_s,
         "steps_per_s_write": args.chunks * node.chunk_steps / write_s,
         "steps_per_s_read": args.chunks * node.chunk_steps / read_s,
-        "learner_ratio_with_recording": ratio,
+        "learner_ratio_with_recording": float(np.median(recorded / plain)),
         "learner_ratio_rounds": (recorded / plain).tolist(),
         "learner_ratio_of_means": float(recorded.mean() / plain.mean()),
         "learner_steps_per_s_plain": float(plain.mean()),
@@ -189,6 +193,18 @@ def main(argv=None) -> int:
         "params_file": shown_path(args.params_file),
         "learner_ppo": asdict(cfg),
     }
+    md = write_results(
+        "bags", data, _page(data, rounds, cfg, args), Path(args.results_dir) if args.results_dir else None
+    )
+    print(md.read_text())
+    return 0
+
+
+def _page(data: dict, rounds: list[dict], cfg: PPOConfig, args: argparse.Namespace) -> str:
+    """The markdown page of ``data`` (what main writes to bags.json) and its ``rounds``."""
+    placements, ratio, mb = data["pinned_cores"], data["learner_ratio_with_recording"], data["chunk_mb"]
+    plain = [x["plain"]["rate"] for x in rounds]
+    recorded = [x["recorded"]["rate"] for x in rounds]
     table = markdown_table(["what", "MB/s", "env steps/s"], [
         ["write (MCAP, rosbags)", data["write_mb_per_s"], data["steps_per_s_write"]],
         ["read + deserialise", data["read_mb_per_s"], data["steps_per_s_read"]],
@@ -201,8 +217,8 @@ def main(argv=None) -> int:
           100 * x["recorded"]["cpu_share"]] for r, x in enumerate(rounds)],
     )  # fmt: skip
     placement = placement_text(placements)
-    head = f"{args.chunks} chunks of {node.chunk_steps} {cfg.env_id} steps, {mb:.3f} MB each"
-    body = f"""# Bags: TrajectoryChunk throughput ({head})
+    head = f"{args.chunks} chunks of {data['chunk_steps']} {cfg.env_id} steps, {mb:.3f} MB each"
+    return f"""# Bags: TrajectoryChunk throughput ({head})
 
 {table}
 
@@ -222,9 +238,6 @@ CPU between the first and the last update (median over rounds): `bag_record`
 {100 * data["subscriber_cpu_share"]:.2f} %; the machine ({os.cpu_count()} cores) was
 {100 * data["machine_idle_share"]:.0f} % idle.
 """
-    md = write_results("bags", data, body, Path(args.results_dir) if args.results_dir else None)
-    print(md.read_text())
-    return 0
 
 
 if __name__ == "__main__":

@@ -112,17 +112,12 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    cfg = ppo_config(args)
-    args.env = cfg.env_id
+def _rounds(cfg: PPOConfig, n: int) -> tuple[list[dict], list[dict]]:
+    """``n`` alternating rounds of ours, ours on one core's envs and SB3: their rates and our breakdowns."""
     threads = torch.get_num_threads()
-    steps_per_update = cfg.num_envs * cfg.num_steps
-    print(f"{args.rounds} rounds of {args.updates} updates of {cfg.num_envs} x {cfg.num_steps} steps on {args.env}",
-          flush=True)  # fmt: skip
     rounds, breakdowns = [], []
     t_start = time.monotonic()
-    for r in range(args.rounds):
+    for r in range(n):
         a, bd = ours(cfg)
         torch.set_num_threads(threads)
         a1, _ = ours(replace(cfg, env_workers=1))
@@ -132,33 +127,54 @@ def main(argv=None) -> int:
         rounds.append({"ours_steps_per_s": a, "ours_sync_env_steps_per_s": a1, "sb3_steps_per_s": b, "ratio": a / b})
         breakdowns.append(bd)
         done = r + 1
-        eta = (args.rounds - done) * (time.monotonic() - t_start) / done
-        print(f"round {done}/{args.rounds}: ours {a:.0f}, ours on one core's envs {a1:.0f}, SB3 {b:.0f} steps/s, "
+        eta = (n - done) * (time.monotonic() - t_start) / done
+        print(f"round {done}/{n}: ours {a:.0f}, ours on one core's envs {a1:.0f}, SB3 {b:.0f} steps/s, "
               f"ratio {a / b:.2f}  (ETA {eta:.0f} s)", flush=True)  # fmt: skip
+    return rounds, breakdowns
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    cfg = ppo_config(args)
+    args.env = cfg.env_id
+    threads = torch.get_num_threads()
+    steps_per_update = cfg.num_envs * cfg.num_steps
+    print(f"{args.rounds} rounds of {args.updates} updates of {cfg.num_envs} x {cfg.num_steps} steps on {args.env}",
+          flush=True)  # fmt: skip
+    rounds, breakdowns = _rounds(cfg, args.rounds)
     med = lambda key: statistics.median(x[key] for x in rounds)  # noqa: E731
     breakdown = {p: statistics.median(bd[p] for bd in breakdowns) for p in PHASES}
     print("bare env stepping ...", flush=True)
     lim1 = env_limit(args.env, cfg.num_envs, 1, args.limit_steps)
-    cores = available_cores()
-    lim2 = env_limit(args.env, cfg.num_envs, 2, args.limit_steps) if cores >= 2 else float("nan")
+    lim2 = env_limit(args.env, cfg.num_envs, 2, args.limit_steps) if available_cores() >= 2 else float("nan")
     # What two cores allow: env stepping at the two-core limit plus everything else at our measured cost.
     rest = sum(v for p, v in breakdown.items() if p != "env")
     bound = steps_per_update / (steps_per_update / lim2 + rest)
-    a, b = med("ours_steps_per_s"), med("sb3_steps_per_s")
-    ratio = med("ratio")
+    a = med("ours_steps_per_s")
     hp = {k: v for k, v in asdict(cfg).items() if k not in ("record_env", "torch_threads")}
-    data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": b, "ratio": ratio, "rounds": rounds,
-            "breakdown": breakdown, "env_limit_1core": lim1, "env_limit_2core": lim2, "two_core_bound": bound,
-            "ours_vs_bound": a / bound, "hyperparameters": hp, "torch_threads_default": threads,
-            "updates_per_round": args.updates, "params_file": shown_path(args.params_file)}  # fmt: skip
+    data = {"env": args.env, "ours_steps_per_s": a, "sb3_steps_per_s": med("sb3_steps_per_s"), "ratio": med("ratio"),
+            "rounds": rounds, "breakdown": breakdown, "env_limit_1core": lim1, "env_limit_2core": lim2,
+            "two_core_bound": bound, "ours_vs_bound": a / bound, "hyperparameters": hp,
+            "torch_threads_default": threads, "updates_per_round": args.updates,
+            "params_file": shown_path(args.params_file)}  # fmt: skip
+    md = write_results("ppo_throughput", data, _page(data, cfg, args),
+                       Path(args.results_dir) if args.results_dir else None)  # fmt: skip
+    print(md.read_text())
+    return 0
+
+
+def _page(data: dict, cfg: PPOConfig, args: argparse.Namespace) -> str:
+    """The markdown page of ``data`` (what main writes to ppo_throughput.json)."""
     import stable_baselines3
 
+    breakdown, rounds, threads = data["breakdown"], data["rounds"], data["torch_threads_default"]
+    ratio, a, b, bound = data["ratio"], data["ours_steps_per_s"], data["sb3_steps_per_s"], data["two_core_bound"]
     total = sum(breakdown.values())
     bd_rows = [[p, breakdown[p], f"{100 * breakdown[p] / total:.0f} %"] for p in PHASES]
     round_rows = [[i + 1, x["ours_steps_per_s"], x["ours_sync_env_steps_per_s"], x["sb3_steps_per_s"], x["ratio"]]
                   for i, x in enumerate(rounds)]  # fmt: skip
     workers = cfg.env_workers or auto_workers(cfg.num_envs)
-    body = f"""# PPO throughput: ours vs Stable-Baselines3 {stable_baselines3.__version__}
+    return f"""# PPO throughput: ours vs Stable-Baselines3 {stable_baselines3.__version__}
 
 Same env ({args.env}), same hyperparameters (`{Path(args.params_file).name}`'s learner: {cfg.num_envs} envs
 x {cfg.num_steps} steps, {cfg.update_epochs} epochs, {cfg.num_minibatches} minibatches,
@@ -173,21 +189,21 @@ SB3 runs its own defaults otherwise (DummyVecEnv, torch threads {threads}).
 
 Ratio ours / SB3 (median of {args.rounds} rounds): **{ratio:.2f}** (ours {a:.0f}, SB3 {b:.0f} env steps/s).
 
-## Where our time goes (seconds per update of {steps_per_update} steps, median over rounds)
+## Where our time goes (seconds per update of {cfg.num_envs * cfg.num_steps} steps, median over rounds)
 
 {markdown_table(["phase", "seconds", "share"], bd_rows)}
 
 env: the vector env's step; policy: the rollout's forward and sampling; reward: a learned reward_fn
 (none here); gae: the value passes and GAE; update: {cfg.update_epochs} x {cfg.num_minibatches} minibatch steps.
 
-## Limits of this machine ({cores} cores)
+## Limits of this machine ({available_cores()} cores)
 
 {
         markdown_table(
             ["bare vector env, random actions", "env steps/s"],
             [
-                ["one core (SyncVectorEnv, all envs)", lim1],
-                ["two cores (two processes, half the envs each, no lockstep)", lim2],
+                ["one core (SyncVectorEnv, all envs)", data["env_limit_1core"]],
+                ["two cores (two processes, half the envs each, no lockstep)", data["env_limit_2core"]],
             ],
         )
     }
@@ -197,9 +213,6 @@ cost): {bound:.0f} env steps/s; ours reaches {100 * a / bound:.0f} % of it. The 
 actor's forward and backward on one core and the critic's on the other (one torch thread each:
 two intra-op threads were slower on 2048-row minibatches here).
 """
-    md = write_results("ppo_throughput", data, body, Path(args.results_dir) if args.results_dir else None)
-    print(md.read_text())
-    return 0
 
 
 if __name__ == "__main__":
