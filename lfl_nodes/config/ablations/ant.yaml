@@ -15,6 +15,12 @@ variants:
       105-dim observations each, put the KL of each observed improvement at 3.5-3.9 where the
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
+  state_std:
+    set: {observer.neural_policy_std: state}
+    arms: [lfl]
+    why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
+      targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer. Kept on
+      Hopper (paired +0.90 on 3 seeds, the same independent fits as Ant's) and on Reacher (+0.12 on 5)
   critic_warmup:
     verdict: not adopted on 2 of 3 seeds
     set: {observer_policy.critic_warmup: 3}
