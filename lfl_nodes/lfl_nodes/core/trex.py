@@ -136,6 +136,63 @@ def preference_pairs(trajectories: list[Trajectory], n: int, snippet_steps: int,
     return idx, mask
 
 
+class _Preferences:
+    """Each ensemble member's preference pairs over the pooled, normalised states (the first
+    ``n_held`` of each member's pairs held out), and the Bradley-Terry logits of a net on them."""
+
+    def __init__(self, trajectories: list[Trajectory], cfg: TrexConfig, norm):
+        self.states = torch.as_tensor(
+            np.concatenate([norm.normalize(t.observations, cfg.clip_obs) for t in trajectories]), dtype=torch.float32
+        )
+        rng = np.random.default_rng(cfg.seed)
+        self.n_held = int(round(cfg.pairs * cfg.holdout))
+        pairs = [preference_pairs(trajectories, cfg.pairs, cfg.snippet_steps, rng) for _ in range(cfg.ensemble)]
+        self.idx = torch.as_tensor(np.stack([p[0] for p in pairs]))  # (E, P, 2, L)
+        self.mask = torch.as_tensor(np.stack([p[1] for p in pairs]))  # (E, P, L)
+
+    def logits(self, net: TrexNet, rows: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """(E, B, 2, L) rows, (E, B, L) mask -> (E, B, 2) summed predicted rewards."""
+        E, d = rows.shape[0], self.states.shape[1]
+        r = net.members(self.states[rows].reshape(E, -1, d)).reshape(rows.shape)
+        return (r * m[:, :, None]).sum(-1)
+
+    def held_out(self, net: TrexNet) -> tuple[float, float]:
+        """(accuracy, loss) on the held-out pairs; NaN where none are held out."""
+        if not self.n_held:
+            return float("nan"), float("nan")
+        z = self.logits(net, self.idx[:, : self.n_held], self.mask[:, : self.n_held])
+        return float((z[..., 1] > z[..., 0]).float().mean()), float(
+            torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()
+        )
+
+
+def _fit_preferences(prefs: _Preferences, cfg: TrexConfig, should_stop: StopCheck, progress: Progress,
+                     t0: float) -> tuple[TrexNet, torch.Tensor]:  # fmt: skip
+    """The ensemble fitted with Adam on minibatches of its training pairs; (net, last loss)."""
+    E, P = prefs.idx.shape[:2]
+    torch.manual_seed(cfg.seed)
+    net = TrexNet(E, prefs.states.shape[1], cfg.hidden)
+    retain_freed_memory()
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
+    g = torch.Generator().manual_seed(cfg.seed + 1)
+    members = torch.arange(E)[:, None]
+    last_report, loss = time.perf_counter(), None
+    for step in range(cfg.steps):
+        check_stop(should_stop, step, cfg.steps, loss=loss)
+        b = torch.randint(prefs.n_held, P, (E, cfg.batch_pairs), generator=g)
+        z = prefs.logits(net, prefs.idx[members, b], prefs.mask[members, b])
+        loss = torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()  # -ln P(later preferred)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if progress is not None and time.perf_counter() - last_report >= 5.0:
+            last_report = time.perf_counter()
+            done = step + 1
+            eta = eta_s(done, cfg.steps, last_report - t0)
+            progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta, loss=float(loss.detach())))
+    return net, loss
+
+
 def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorithm1Config | None = None,
              should_stop: StopCheck = None, clone: tuple | None = None,
              progress: Progress = None) -> RewardModelResult:  # fmt: skip
@@ -155,49 +212,13 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
     if progress is not None:
         progress("clone", seconds["clone"], True, None)
     t0 = time.perf_counter()
-    d = trajectories[0].obs_dim
-    states = torch.as_tensor(
-        np.concatenate([norm.normalize(t.observations, cfg.clip_obs) for t in trajectories]), dtype=torch.float32
-    )
-    rng = np.random.default_rng(cfg.seed)
-    n_held = int(round(cfg.pairs * cfg.holdout))
-    pairs = [preference_pairs(trajectories, cfg.pairs, cfg.snippet_steps, rng) for _ in range(cfg.ensemble)]
-    idx = torch.as_tensor(np.stack([p[0] for p in pairs]))  # (E, P, 2, L)
-    mask = torch.as_tensor(np.stack([p[1] for p in pairs]))  # (E, P, L)
-    E, P, _, L = idx.shape
-    torch.manual_seed(cfg.seed)
-    net = TrexNet(E, d, cfg.hidden)
-    retain_freed_memory()
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.learning_rate, weight_decay=cfg.weight_decay)
-    g = torch.Generator().manual_seed(cfg.seed + 1)
-    members = torch.arange(E)[:, None]
-
-    def logits(rows: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        """(E, B, 2, L) rows, (E, B, L) mask -> (E, B, 2) summed predicted rewards."""
-        r = net.members(states[rows].reshape(E, -1, d)).reshape(rows.shape)
-        return (r * m[:, :, None]).sum(-1)
-
-    last_report, loss = time.perf_counter(), None
-    for step in range(cfg.steps):
-        check_stop(should_stop, step, cfg.steps, loss=loss)
-        b = torch.randint(n_held, P, (E, cfg.batch_pairs), generator=g)
-        z = logits(idx[members, b], mask[members, b])
-        loss = torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()  # -ln P(later preferred)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if progress is not None and time.perf_counter() - last_report >= 5.0:
-            last_report = time.perf_counter()
-            done = step + 1
-            eta = eta_s(done, cfg.steps, last_report - t0)
-            progress("preferences", last_report - t0, False, FitStep(done, cfg.steps, eta, loss=float(loss.detach())))
+    prefs = _Preferences(trajectories, cfg, norm)
+    net, loss = _fit_preferences(prefs, cfg, should_stop, progress, t0)
     with torch.no_grad():
-        z = logits(idx[:, :n_held], mask[:, :n_held]) if n_held else None
-        held_acc = float((z[..., 1] > z[..., 0]).float().mean()) if n_held else float("nan")
-        held_loss = float(torch.nn.functional.softplus(z[..., 0] - z[..., 1]).mean()) if n_held else float("nan")
+        held_acc, held_loss = prefs.held_out(net)
         # The mean of the ensemble, standardised over the observed states: T-REX's level and scale
         # are arbitrary, and PPO's value fit is easier on a unit-scale reward.
-        r_all = net(states[None])[0]
+        r_all = net(prefs.states[None])[0]
         offset, scale = float(r_all.mean()), float(r_all.std().clamp(min=1e-8))
         absorbing = 0.0
         if cfg.absorbing_quantile >= 0:
@@ -205,9 +226,10 @@ def fit_trex(trajectories: list[Trajectory], cfg: TrexConfig, clone_cfg: Algorit
     seconds["preferences"] = time.perf_counter() - t0
     if progress is not None:
         progress("preferences", seconds["preferences"], True, None)
-    arch = {"kind": "trex_state", "obs_dim": d, "act_dim": trajectories[0].act_dim, "hidden": cfg.hidden,
-            "ensemble": E, "clip_obs": cfg.clip_obs, "reward_offset": offset, "reward_scale": 1.0 / scale,
-            "absorbing_reward": absorbing, "improvements": len({t.policy_index for t in trajectories}) - 1}  # fmt: skip
+    arch = {"kind": "trex_state", "obs_dim": prefs.states.shape[1], "act_dim": trajectories[0].act_dim,
+            "hidden": cfg.hidden, "ensemble": cfg.ensemble, "clip_obs": cfg.clip_obs, "reward_offset": offset,
+            "reward_scale": 1.0 / scale, "absorbing_reward": absorbing,
+            "improvements": len({t.policy_index for t in trajectories}) - 1}  # fmt: skip
     return RewardModelResult(
         reward_state={k: v.detach().clone() for k, v in net.state_dict().items()},
         architecture=arch,
