@@ -7,7 +7,7 @@ params_file: lfl_nodes/config/mujoco_ant.yaml
 seeds: 3
 variants:
   drift:
-    verdict: not adopted on 2 of 3 seeds
+    verdict: not adopted (lfl paired +0.03 [-0.01, +0.06] on 3 seeds, below its own clone)
     set: {observer.neural_policy_model: drift}
     arms: [lfl, clone_reward]
     why: step 1 as one time-conditioned policy model (HalfCheetah's and Reacher's setting) in place
