@@ -108,14 +108,8 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    if args.role == "sub":
-        subscriber(args)
-        return 0
-
-    apply_network_rule()  # localhost discovery, the project's DDS profile
-    env_id, chunk_steps, obs_dim, act_dim = settings(args)
+def _publish_to_subscriber(args: argparse.Namespace, chunk: TrajectoryChunk, step: TrajectoryChunk) -> dict:
+    """The three phases published to a subscriber process; what it measured (receive times and latencies)."""
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"lfl_bench_transport_{os.getpid()}.json"
     expect = json.dumps({"burst": args.chunks, "paced": args.paced, "step": args.steps})
     sub = subprocess.Popen(
@@ -128,18 +122,30 @@ def main(argv=None) -> int:
     pub = node.create_publisher(TrajectoryChunk, TOPIC, TRAJECTORY_QOS)
     while pub.get_subscription_count() == 0:
         rclpy.spin_once(node, timeout_sec=0.01)
-    chunk = _msg(chunk_steps, obs_dim, act_dim, 0)
-    print(f"burst: {args.chunks} chunks of {chunk_steps} steps ...", flush=True)
+    print(f"burst: {args.chunks} chunks of {chunk.num_steps} steps ...", flush=True)
     _publish(node, pub, chunk, args.chunks, "burst")
     print(f"paced: {args.paced} chunks at {args.paced_hz} Hz ...", flush=True)
     _publish(node, pub, chunk, args.paced, "paced", args.paced_hz)
     print(f"step: {args.steps} one-step messages ...", flush=True)
-    _publish(node, pub, _msg(1, obs_dim, act_dim, 1), args.steps, "step")
+    _publish(node, pub, step, args.steps, "step")
     sub.wait(timeout=300)
     node.destroy_node()
     rclpy.shutdown()
     r = json.loads(tmp.read_text())
     tmp.unlink()
+    return r
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    if args.role == "sub":
+        subscriber(args)
+        return 0
+
+    apply_network_rule()  # localhost discovery, the project's DDS profile
+    env_id, chunk_steps, obs_dim, act_dim = settings(args)
+    chunk = _msg(chunk_steps, obs_dim, act_dim, 0)
+    r = _publish_to_subscriber(args, chunk, _msg(1, obs_dim, act_dim, 1))
 
     def rate(phase):
         t = np.array(r[phase]["recv_ns"]) / 1e9
@@ -170,27 +176,33 @@ def main(argv=None) -> int:
     }
     for k in ("role", "expect", "out", "results_dir"):
         data["settings"].pop(k)
+    md = write_results("transport", data, _page(data), Path(args.results_dir) if args.results_dir else None)
+    print(md.read_text())
+    return 0
+
+
+def _page(data: dict) -> str:
+    """The markdown page of ``data`` (what main writes to transport.json)."""
+    s = data["settings"]
+    chunk_steps = s["chunk_steps"]
     table = markdown_table(
         ["design", "messages/s", "env steps/s", "MB/s", "latency p50 ms", "latency p99 ms"],
         [
             [f"{chunk_steps}-step chunk, burst", data["chunks_per_s"], data["steps_per_s"], data["mb_per_s"],
              data["burst_p50_ms"], data["burst_p99_ms"]],
-            [f"{chunk_steps}-step chunk, paced {args.paced_hz:g} Hz", "-", "-", "-", data["p50_ms"], data["p99_ms"]],
+            [f"{chunk_steps}-step chunk, paced {s['paced_hz']:g} Hz", "-", "-", "-", data["p50_ms"], data["p99_ms"]],
             ["1 step per message, burst", data["per_step_msgs_per_s"], data["per_step_msgs_per_s"], "-", "-", "-"],
         ],
     )  # fmt: skip
-    body = (
+    return (
         "# Transport: TrajectoryChunk across two processes (Fast DDS, RELIABLE + KEEP_ALL)\n\n"
-        f"{env_id} sizes (obs {obs_dim}, act {act_dim}), {size_mb:.3f} MB per {chunk_steps}-step chunk. "
-        "Target: >= 100 chunks/s.\n"
+        f"{s['env']} sizes (obs {s['obs_dim']}, act {s['act_dim']}), {data['chunk_mb']:.3f} MB per {chunk_steps}-step "
+        "chunk. Target: >= 100 chunks/s.\n"
         "Burst latency includes queueing behind the burst; the paced row is the unloaded latency.\n\n"
         f"{table}\n\n"
         f"Chunking carries {data['steps_per_s'] / data['per_step_msgs_per_s']:.0f}x more env steps per second "
         "than one step per message.\n"
     )
-    md = write_results("transport", data, body, Path(args.results_dir) if args.results_dir else None)
-    print(md.read_text())
-    return 0
 
 
 if __name__ == "__main__":
