@@ -16,6 +16,7 @@ variants:
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
   state_std:
+    verdict: lost (lfl paired -0.04 [-0.06, -0.01] on 3 seeds, lower on every seed)
     set: {observer.neural_policy_std: state}
     arms: [lfl]
     why: step 1's policies with a state-dependent std (pi_phi unchanged), so that the improvement
