@@ -23,7 +23,7 @@ variants:
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer. Kept on
       Hopper (paired +0.90 on 3 seeds, the same independent fits as Ant's) and on Reacher (+0.12 on 5)
   critic_warmup:
-    verdict: not adopted on 2 of 3 seeds
+    verdict: not adopted (lfl paired -0.01 [-0.05, +0.03] on 3 seeds)
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
     why: the observer's PPO fits its new critic alone for the first 3 of its 30 updates, the clone
