@@ -26,6 +26,7 @@ from lfl_nodes.core.algorithm1 import Algorithm1Config, StopCheck, clone_policy
 from lfl_nodes.core.allocator import retain_freed_memory
 from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.metrics import eta_s
+from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.policy_fits import FitStep, Progress, check_stop
 from lfl_nodes.core.reward_model import MAX_ENSEMBLE, MAX_WIDTH, RewardModelResult, TrexNet
 from lfl_nodes.core.trajectory import Trajectory
@@ -140,7 +141,7 @@ class _Preferences:
     """Each ensemble member's preference pairs over the pooled, normalised states (the first
     ``n_held`` of each member's pairs held out), and the Bradley-Terry logits of a net on them."""
 
-    def __init__(self, trajectories: list[Trajectory], cfg: TrexConfig, norm):
+    def __init__(self, trajectories: list[Trajectory], cfg: TrexConfig, norm: RunningMeanStd):
         self.states = torch.as_tensor(
             np.concatenate([norm.normalize(t.observations, cfg.clip_obs) for t in trajectories]), dtype=torch.float32
         )
