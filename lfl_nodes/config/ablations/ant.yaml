@@ -32,7 +32,8 @@ variants:
       20); an untrained critic's first advantages are noise that the clone follows
   budget_60:
     set: {observer_policy.num_updates: 60}
-    arms: [lfl, clone_reward, true_reward]
-    why: the observer's PPO for 60 updates in place of 30 (every arm, the same budget for each). In
+    arms: [lfl, clone_reward]
+    why: the observer's PPO for 60 updates in place of 30 (both arms, the same budget for each). In
       30 updates from the clone even the true reward gains 0.43-0.66 of the learner's improvement on
-      the mean action, so a reward better than the clone's may show only with a longer budget
+      the mean action, so a reward better than the clone's may show only with a longer budget. The
+      true reward's arm is left out (about 14 minutes a seed on a 2-core VM at 60 updates)
