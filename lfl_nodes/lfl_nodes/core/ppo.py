@@ -296,9 +296,8 @@ def _minibatch_epochs(cfg, agent, opt, pool, batch, clip, warmup, gen, device) -
     return stats
 
 
-def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool) -> Iterator[UpdateResult]:
-    obs_dim = envs.single_observation_space.shape[0]
-    act_dim = envs.single_action_space.shape[0]
+def _make_agent(cfg, obs_dim, act_dim, init_actor, device):
+    """The agent (from ``init_actor`` if given), the rollout's actor and the optimiser."""
     agent = Agent(obs_dim, act_dim, cfg.hidden)
     if init_actor is not None:
         agent.actor.load_state_dict(init_actor)
@@ -312,6 +311,34 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         agent.to(device)
     # fused: one kernel for all parameters (about 5 % of the update phase here); the same maths.
     opt = torch.optim.Adam(agent.parameters(), lr=cfg.learning_rate, eps=1e-5, fused=True)
+    return agent, actor, opt
+
+
+def _snapshot(actor, norm: RunningMeanStd) -> PolicySnapshot:
+    return PolicySnapshot(copy.deepcopy(actor.state_dict()), norm.mean.copy(), norm.var.copy(), float(norm.count))
+
+
+def _rewards(cfg, ro: _Rollout, reward_fn, scale_rewards, timings: dict) -> np.ndarray:
+    """The (T, N) rewards PPO learns from: the env's, or ``reward_fn``'s on (s, a, s'), less the
+    soft objective's alpha ln pi(a|s), scaled by the return's running std."""
+    T, N = ro.R.shape
+    R = ro.R
+    if reward_fn is not None:
+        tr = time.perf_counter()
+        flat = lambda x: x.reshape(T * N, -1)  # noqa: E731
+        R = np.asarray(reward_fn(flat(ro.S), flat(ro.A), flat(ro.S2)), np.float32).reshape(T, N)
+        timings["reward"] = time.perf_counter() - tr
+    if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
+        R -= cfg.soft_alpha * ro.LOGP
+    if scale_rewards is not None:
+        R = scale_rewards(R, ro.TERM | ro.TRUNC, source=getattr(reward_fn, "version", None))
+    return R
+
+
+def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, pool) -> Iterator[UpdateResult]:
+    obs_dim = envs.single_observation_space.shape[0]
+    act_dim = envs.single_action_space.shape[0]
+    agent, actor, opt = _make_agent(cfg, obs_dim, act_dim, init_actor, device)
     frozen = obs_norm is not None
     norm = RunningMeanStd.of(obs_norm.mean, obs_norm.var, obs_norm.count) if frozen else RunningMeanStd(obs_dim)
 
@@ -335,8 +362,7 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
         for g in opt.param_groups:
             g["lr"] = cfg.learning_rate * frac
         clip = cfg.clip_coef * frac
-        snapshot = PolicySnapshot(copy.deepcopy(actor.state_dict()), norm.mean.copy(), norm.var.copy(),
-                                  float(norm.count))  # fmt: skip
+        snapshot = _snapshot(actor, norm)
 
         # ---- rollout with policy k ------------------------------------------------------------
         t0 = time.perf_counter()
@@ -344,39 +370,28 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
             torch.set_num_threads(1)
         timings = {"env": 0.0, "policy": 0.0, "reward": 0.0}
         ro, obs_raw = _collect(envs, actor, normalize, obs_raw, ep_true, T, timings)
-        S, S2, A, TERM, TRUNC, LOGP = ro.S, ro.S2, ro.A, ro.TERM, ro.TRUNC, ro.LOGP
         env_steps += T * N
-        R = ro.R
-        if reward_fn is not None:
-            tr = time.perf_counter()
-            R = np.asarray(reward_fn(flat(S), flat(A), flat(S2)), np.float32).reshape(T, N)
-            timings["reward"] = time.perf_counter() - tr
-        if cfg.soft_alpha:  # the soft objective's -alpha ln pi(a|s), once per rollout
-            R -= cfg.soft_alpha * LOGP
-        if scale_rewards is not None:
-            R = scale_rewards(R, TERM | TRUNC, source=getattr(reward_fn, "version", None))
+        R = _rewards(cfg, ro, reward_fn, scale_rewards, timings)
         rollout_s = time.perf_counter() - t0
-
-        trajs = [Trajectory(S[:, e].copy(), S2[:, e].copy(), A[:, e].copy(), TERM[:, e].copy(), TRUNC[:, e].copy(),
-                            policy_index=k, env_index=e, obs_mean=snapshot.obs_mean, obs_var=snapshot.obs_var,
-                            obs_count=snapshot.obs_count) for e in record]  # fmt: skip
+        trajs = [Trajectory(ro.S[:, e].copy(), ro.S2[:, e].copy(), ro.A[:, e].copy(), ro.TERM[:, e].copy(),
+                            ro.TRUNC[:, e].copy(), policy_index=k, env_index=e, obs_mean=snapshot.obs_mean,
+                            obs_var=snapshot.obs_var, obs_count=snapshot.obs_count) for e in record]  # fmt: skip
 
         # ---- GAE: bootstrap through truncation, never through termination --------------------
         t1 = time.perf_counter()
         if parallel:
             torch.set_num_threads(update_threads)
-        b_obs = normalize(flat(S)).to(device)
+        b_obs = normalize(flat(ro.S)).to(device)
         with torch.no_grad():
             V = agent.value(b_obs).cpu().numpy().reshape(T, N)
-            V2 = agent.value(normalize(flat(S2)).to(device)).cpu().numpy().reshape(T, N)
-        adv = gae(R, V, V2, TERM, TRUNC, cfg.gamma, cfg.gae_lambda)
-        ret = adv + V
+            V2 = agent.value(normalize(flat(ro.S2)).to(device)).cpu().numpy().reshape(T, N)
+        adv = gae(R, V, V2, ro.TERM, ro.TRUNC, cfg.gamma, cfg.gae_lambda)
         t2 = time.perf_counter()
         timings["gae"] = t2 - t1
 
         # ---- minibatch epochs ----------------------------------------------------------------
-        b_act = torch.as_tensor(flat(A)).to(device)
-        b_logp, b_adv, b_ret = (torch.as_tensor(x.reshape(-1)).to(device) for x in (LOGP, adv, ret))
+        b_act = torch.as_tensor(flat(ro.A)).to(device)
+        b_logp, b_adv, b_ret = (torch.as_tensor(x.reshape(-1)).to(device) for x in (ro.LOGP, adv, adv + V))
         gen = torch.Generator().manual_seed(int(rng.integers(2**31)))
         stats = _minibatch_epochs(cfg, agent, opt, pool, (b_obs, b_act, b_logp, b_adv, b_ret), clip,
                                   k < cfg.critic_warmup, gen, device)  # fmt: skip
@@ -385,17 +400,14 @@ def _train(cfg, envs, device, rng, horizon, reward_fn, init_actor, obs_norm, poo
             stats["reward_std"] = scale_rewards.std
         if device.type != "cpu":
             actor.load_state_dict({k: v.cpu() for k, v in agent.actor.state_dict().items()})
-        t3 = time.perf_counter()
-        timings["update"] = t3 - t2
+        timings["update"] = time.perf_counter() - t2
         if cfg.norm_obs and not frozen:
-            norm.update(flat(S))
+            norm.update(flat(ro.S))
         update_s = time.perf_counter() - t1
-        after = PolicySnapshot(copy.deepcopy(actor.state_dict()), norm.mean.copy(), norm.var.copy(),
-                               float(norm.count))  # fmt: skip
         timings["other"] = rollout_s + update_s - sum(timings.values())
         yield UpdateResult(
             policy_index=k, trajectory=trajs[0] if trajs else None, trajectories=trajs, policy=snapshot,
             env_steps=env_steps, episode_returns=ro.finished,
             steps_per_second=T * N / (rollout_s + update_s), rollout_seconds=rollout_s, update_seconds=update_s,
-            after=after, losses=stats, timings=timings,
+            after=_snapshot(actor, norm), losses=stats, timings=timings,
         )  # fmt: skip
