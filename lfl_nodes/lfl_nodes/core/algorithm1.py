@@ -219,6 +219,29 @@ def _architecture(cfg: Algorithm1Config, d: int, a_dim: int, hidden: int, K: int
             **({"residual_scale": cfg.residual_scale} if cfg.residual else {})}  # fmt: skip
 
 
+def _continuous_window(trajectories: list[Trajectory]) -> list[Trajectory]:
+    """The trajectories in policy order, checked: 2 or more, continuous, one obs and action size."""
+    if len(trajectories) < 2:
+        raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
+    trajectories = sorted(trajectories, key=lambda t: t.policy_index)
+    d, a_dim = trajectories[0].obs_dim, trajectories[0].act_dim
+    if any((t.obs_dim, t.act_dim) != (d, a_dim) for t in trajectories):
+        raise ValueError("all trajectories need the same obs_dim and act_dim")
+    if any(t.num_states or t.num_actions for t in trajectories):
+        raise ValueError("discrete trajectories: use algorithm1_tabular")
+    return trajectories
+
+
+def _absorbing_reward(reward: RewardNet | TrexNet, obs: Observed, s_last: torch.Tensor, quantile: float) -> float:
+    """The reward an absorbing state gets: ``quantile`` of r over the observed steps (0.0 when < 0)."""
+    if quantile < 0:
+        return 0.0
+    K, mk = obs.K, obs.mask[: obs.K]
+    with torch.no_grad():
+        r = reward(s_last.reshape(1, -1, s_last.shape[-1]), obs.acts[:K].reshape(1, -1, obs.acts.shape[-1]))
+    return float(torch.quantile(r.reshape(K, -1)[mk > 0], min(quantile, 1.0)))
+
+
 def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_stop: StopCheck = None,
                policies: dict[int, dict[str, torch.Tensor]] | None = None,
                progress: Progress = None) -> RewardModelResult:  # fmt: skip
@@ -232,14 +255,8 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     ``progress(phase, seconds, done, at)`` is called as each of the four phases ends (done True, at
     None) and about every PROGRESS_S seconds while one runs (done False, seconds so far, ``at`` the
     running fit's step of its total and ETA: a policy_fits.FitStep)."""
-    if len(trajectories) < 2:
-        raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
-    trajectories = sorted(trajectories, key=lambda t: t.policy_index)
+    trajectories = _continuous_window(trajectories)
     d, a_dim = trajectories[0].obs_dim, trajectories[0].act_dim
-    if any((t.obs_dim, t.act_dim) != (d, a_dim) for t in trajectories):
-        raise ValueError("all trajectories need the same obs_dim and act_dim")
-    if any(t.num_states or t.num_actions for t in trajectories):
-        raise ValueError("discrete trajectories: use algorithm1_tabular")
     torch.manual_seed(cfg.seed)
     device = resolve_device(cfg.device)
     clock = _PhaseClock(progress, should_stop)
@@ -277,11 +294,7 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
         reward.load_state_dict({**fitted.state_dict(), **{f"base.{k}": v for k, v in init_density.items()}})
     clock.done("consistency")
     K, mk = obs.K, obs.mask[: obs.K]
-    absorbing = 0.0
-    if cfg.absorbing_quantile >= 0:
-        with torch.no_grad():
-            r = reward(s_last.reshape(1, -1, d), obs.acts[:K].reshape(1, -1, a_dim)).reshape(K, -1)
-        absorbing = float(torch.quantile(r[mk > 0], min(cfg.absorbing_quantile, 1.0)))
+    absorbing = _absorbing_reward(reward, obs, s_last, cfg.absorbing_quantile)
     last = obs.norms[-1]
     return RewardModelResult(
         reward_state={k: v.detach().cpu().clone() for k, v in reward.state_dict().items()},
