@@ -159,6 +159,12 @@ class _Seed:
     def metrics(self, name: str) -> MetricsLog:
         return MetricsLog(Path(self.metrics_dir) / f"{name}.csv" if self.metrics_dir is not None else None)
 
+    def write_rows(self, name: str, rows: list[dict]) -> None:
+        out = self.metrics(name)
+        for row in rows:
+            out.write(**row)
+        out.close()
+
     def fit_progress(self, name: str):
         """Algorithm 1's (T-REX's) phases as progress lines: each as it ends, the running one with its step and ETA."""
 
@@ -264,6 +270,21 @@ def _oracle(run: _Seed, oc: PPOConfig, observed: list[Trajectory], snaps: dict, 
                        "normalized": normalized, "kl": true_model.kl_per_update}}  # fmt: skip
 
 
+def _run_arms(run: _Seed, oc: PPOConfig, models: dict, rewards: dict, scores: dict) -> tuple[dict, dict]:
+    """Every PPO arm of ``run.cfg`` from the clone on its reward (the lfl model's where the arm has
+    none of its own): the curves and final policies by arm; each final score goes into ``scores``."""
+    curves, finals = {}, {}
+    for arm in run.cfg.arms:
+        t0 = time.perf_counter()
+        curves[arm], finals[arm] = run.observe(oc, models.get(arm, models["lfl"]), rewards[arm], arm)
+        run.phases[arm] = time.perf_counter() - t0
+        c = curves[arm][-1]
+        scores[arm] = {"sampled": c["return"], "mean_action": c["mean_action_return"]}
+        run.progress(f"{arm}: sampled {c['return']:.1f}, mean action {c['mean_action_return']:.1f} "
+                     f"in {run.phases[arm]:.0f} s")  # fmt: skip
+    return curves, finals
+
+
 def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun | None = None,
                    metrics_dir: Path | None = None) -> dict:  # fmt: skip
     """One seed: every arm's true return in both modes, normalised against the learner's first and
@@ -277,10 +298,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     heldout = heldout_policies(cfg)
     learner = _checked_learner(cfg, learner, progress)
     run = _Seed(cfg, lc, progress, metrics_dir, phases={"learner": learner.seconds})
-    learner_log = run.metrics("learner")
-    for row in learner.metrics:
-        learner_log.write(**row)
-    learner_log.close()
+    run.write_rows("learner", learner.metrics)
     observed = [learner.trajectories[k] for k in cfg.observed]
     snaps = learner.snaps
 
@@ -302,15 +320,7 @@ def run_experiment(cfg: ExperimentConfig, progress=log.info, learner: LearnerRun
     rewards |= {"zero_reward": zero_reward, "true_reward": None}
 
     oc = observer_config(cfg)
-    curves, finals = {}, {}
-    for arm in cfg.arms:
-        t0 = time.perf_counter()
-        curves[arm], finals[arm] = run.observe(oc, models.get(arm, model), rewards[arm], arm)
-        run.phases[arm] = time.perf_counter() - t0
-        c = curves[arm][-1]
-        scores[arm] = {"sampled": c["return"], "mean_action": c["mean_action_return"]}
-        progress(f"{arm}: sampled {c['return']:.1f}, mean action {c['mean_action_return']:.1f} "
-                 f"in {run.phases[arm]:.0f} s")  # fmt: skip
+    curves, finals = _run_arms(run, oc, models, rewards, scores)
     normalized = {a: {m: normalized_score(s[m], scores["learner_first"][m], scores["learner_last"][m]) for m in MODES}
                   for a, s in scores.items() if a != "learner_first"}  # fmt: skip
 
