@@ -218,6 +218,12 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     """One ablation file's env: (env, its JSON, its markdown section): the baseline row (Table 3's
     seeds) and one row per saved variant."""
     env = ablation_env(spec)
+    rows, not_run = _rows(spec, out_dir, env)
+    return env, {"ablation_file": spec["_path"], "rows": rows, "not_run": not_run}, _section(spec, env, rows, not_run)
+
+
+def _rows(spec: dict, out_dir: Path, env: str) -> tuple[list[dict], list[dict]]:
+    """The baseline's row (Table 3's seeds) and a row per variant with saved seeds; the variants not run."""
     t3 = out_dir / "table3_seeds" / env
     base_all = {r["result"]["seed"]: r for r in load_seeds(t3)}
     seeds = range(int(spec["seeds"]))
@@ -238,18 +244,23 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
     not_run = []
     for name, v in spec["variants"].items():
         recs = saved[name]
-        if recs:
-            n = max(r["result"]["seed"] for r in recs) + 1
-            now, base = variant_configs(spec, name, n), variant_configs(spec, name, n, base_only=True)
-            stale = {r["result"]["seed"]: ran(r, now[r["result"]["seed"]]) for r in recs}
-            # A stale seed (not the variant as the files give it now) is compared with nothing: what
-            # its base was is not known.
-            base = {s: c for s, c in enumerate(base) if not stale.get(s)}
-            row = variant_row(name, v, recs, same_learner_references(recs, pool, base))
-            row["stale"] = sorted({f for d in stale.values() for f in d})
-            rows.append(row)
-        else:
+        if not recs:
             not_run.append({"variant": name, "set": v.get("set", {}), "why": v.get("why", "")})
+            continue
+        n = max(r["result"]["seed"] for r in recs) + 1
+        now, base = variant_configs(spec, name, n), variant_configs(spec, name, n, base_only=True)
+        stale = {r["result"]["seed"]: ran(r, now[r["result"]["seed"]]) for r in recs}
+        # A stale seed (not the variant as the files give it now) is compared with nothing: what
+        # its base was is not known.
+        base = {s: c for s, c in enumerate(base) if not stale.get(s)}
+        row = variant_row(name, v, recs, same_learner_references(recs, pool, base))
+        row["stale"] = sorted({f for d in stale.values() for f in d})
+        rows.append(row)
+    return rows, not_run
+
+
+def _section(spec: dict, env: str, rows: list[dict], not_run: list[dict]) -> str:
+    """The env's markdown: its table, each row's why and verdict, and what is stale or not run."""
     header = ["variant", "set", "seeds", "lfl sampled", "lfl mean action", "clone_reward sampled",
               "clone_reward mean action", "P(lfl > clone) mean action", "lfl - baseline lfl (mean action)",
               "bc mean action", "corr (learner)", "corr per step", "lfl ln std", "CPU"]  # fmt: skip
@@ -287,8 +298,7 @@ def env_section(spec: dict, out_dir: Path) -> tuple[str, dict, str]:
         why += (
             "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."
         )
-    md = f"## {env}\n\n`scripts/bench_ablations {spec['_path']}`\n\n" + markdown_table(header, table) + "\n\n" + why
-    return env, {"ablation_file": spec["_path"], "rows": rows, "not_run": not_run}, md
+    return f"## {env}\n\n`scripts/bench_ablations {spec['_path']}`\n\n" + markdown_table(header, table) + "\n\n" + why
 
 
 def one_file_per_env(specs: list[dict]) -> None:
