@@ -46,17 +46,7 @@ def offline_observer(
     out_dir = Path(out)
     if out_dir.exists():
         raise BagError(out, "output directory exists")
-    buffer = TrajectoryBuffer(run_id, env_index, limits=limits)
-    envs: dict[str, set[str]] = {}  # the envs each run's learner said it ran (its lfl/learner_progress)
-    # Every message of the bag is decoded, a bad one refuses the bag, before anything is written.
-    for m, msg in decoded_messages(bag, [TRAJECTORY_TOPIC, LEARNER_PROGRESS_TOPIC]):
-        if m.topic == LEARNER_PROGRESS_TOPIC:
-            envs.setdefault(str(msg.run_id), set()).update([str(msg.env_id)] if msg.env_id else [])
-            continue
-        try:
-            buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
-        except (TrajectoryError, ChunkRejected) as e:
-            print(f"dropped chunk: {e}", file=sys.stderr)
+    buffer, envs = _read_bag(bag, TrajectoryBuffer(run_id, env_index, limits=limits))
     trajectories = buffer.trajectories(window)
     complete = buffer.complete_policies()
     if 0 < window < len(complete):  # said, not silent: a params file's window may be the live observer's
@@ -68,13 +58,40 @@ def offline_observer(
         dropped = ", ".join(f"{r} {n}" for r, n in sorted(buffer.rejected.items()))
         raise BagError(bag, f"needs complete trajectories of at least {need} policies, found {len(trajectories)}"
                        + (f" (chunks dropped: {dropped})" if dropped else ""))  # fmt: skip
-    ids = envs.get(buffer.run_id, set())
+    env_id = _bag_env(bag, buffer, envs.get(buffer.run_id, set()), env_id, discrete=bool(trajectories[0].num_states))
+    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural,
+                                               algorithm=algorithm, trex=trex)  # fmt: skip
+    header.version = 1
+    with built_atomically(out_dir, ".bag_observer.") as tmp:
+        save_checkpoint(tmp / "checkpoints", header, weights, policy)
+    return out_dir / "checkpoints" / "reward_v0001.json"
+
+
+def _read_bag(bag: str, buffer: TrajectoryBuffer) -> tuple[TrajectoryBuffer, dict[str, set[str]]]:
+    """Every chunk of the bag into ``buffer`` (bad ones dropped with a line, as live), and the envs
+    each run's learner said it ran (its lfl/learner_progress)."""
+    envs: dict[str, set[str]] = {}
+    # Every message of the bag is decoded, a bad one refuses the bag, before anything is written.
+    for m, msg in decoded_messages(bag, [TRAJECTORY_TOPIC, LEARNER_PROGRESS_TOPIC]):
+        if m.topic == LEARNER_PROGRESS_TOPIC:
+            envs.setdefault(str(msg.run_id), set()).update([str(msg.env_id)] if msg.env_id else [])
+            continue
+        try:
+            buffer.add(msg.run_id, int(msg.chunk_index), bool(msg.last_chunk), chunk_to_trajectory(msg))
+        except (TrajectoryError, ChunkRejected) as e:
+            print(f"dropped chunk: {e}", file=sys.stderr)
+    return buffer, envs
+
+
+def _bag_env(bag: str, buffer: TrajectoryBuffer, ids: set[str], env_id: str, discrete: bool) -> str:
+    """The env to fit for: the one the run's learner reported (``ids``), which a given ``env_id``
+    must match; checked against the chunks' dims where the env builds here."""
     if len(ids) > 1:
         raise BagError(bag, f"run {buffer.run_id!r}: learner_progress names several envs {sorted(ids)}")
-    found = ids.pop() if ids else ""
+    found = next(iter(ids), "")
     if env_id and found and env_id != found:
         raise BagError(bag, f"env_id {env_id!r} given, but the bag's learner ran {found!r}")
-    env_id = env_id or found or ("gridworld" if trajectories[0].num_states else "")
+    env_id = env_id or found or ("gridworld" if discrete else "")
     if not env_id:
         raise BagError(bag, f"no env_id: the bag has no learner_progress of run {buffer.run_id!r}; pass --env-id")
     # The live observer pins its chunks' dims to its env; here the env is known only now. Not the
@@ -89,12 +106,7 @@ def offline_observer(
     if dims is not None and buffer.dims != dims:
         raise BagError(bag, f"run {buffer.run_id!r}: chunks of (obs, act, states, actions) {buffer.dims}, "
                        f"{env_id} has {dims}")  # fmt: skip
-    header, weights, policy = fit_reward_model(trajectories, buffer.run_id, env_id, tabular, neural,
-                                               algorithm=algorithm, trex=trex)  # fmt: skip
-    header.version = 1
-    with built_atomically(out_dir, ".bag_observer.") as tmp:
-        save_checkpoint(tmp / "checkpoints", header, weights, policy)
-    return out_dir / "checkpoints" / "reward_v0001.json"
+    return env_id
 
 
 def _add_dataclass_args(ap: argparse.ArgumentParser, cls, prefix: str = "") -> None:
