@@ -265,10 +265,8 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
         held = (torch.rand(n, B, generator=g) < cfg.holdout).float().to(dev)
     held = held * mask
     train_m = mask - held
-    denom, held_denom = train_m.sum(1).clamp(min=1), held.sum(1)
-    best = [p.detach().clone() for p in pol.parameters()]
-    best_nll = torch.full((n,), float("inf"), device=dev)
-    stale = 0
+    denom = train_m.sum(1).clamp(min=1)
+    best = _BestHeldOut(pol, held, cfg.patience)
     retain_freed_memory()
     opt = torch.optim.Adam(pol.parameters(), lr=cfg.learning_rate)
     sample = Sampler(B, batch, cfg.seed, dev)
@@ -281,13 +279,7 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
             with torch.no_grad():
                 lp_all = lp if lp is not None else pol.log_prob(obs, act)
                 assert lp_all.shape == mask.shape
-                nll = -(lp_all * held).sum(1) / held_denom.clamp(min=1)
-                better = (nll < best_nll) & (held_denom > 0)
-                best_nll = torch.where(better, nll, best_nll)
-                for keep, p in zip(best, pol.parameters(), strict=True):
-                    keep[better] = p.detach()[better]
-                stale = 0 if better.any() else stale + 1
-                if cfg.patience and stale >= cfg.patience:
+                if best.update(lp_all):
                     break
         if step == steps:
             break
@@ -303,14 +295,40 @@ def fit_policies(obs: torch.Tensor, act: torch.Tensor, mask: torch.Tensor, cfg: 
         loss.backward()
         opt.step()
     if cfg.holdout > 0:
-        with torch.no_grad():
-            for keep, p in zip(best, pol.parameters(), strict=True):
-                p.copy_(torch.where(torch.isfinite(best_nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
-    finite = best_nll[torch.isfinite(best_nll)]
+        best.restore()
+    finite = best.nll[torch.isfinite(best.nll)]
     # What the fit reached, for metrics: the best held-out negative log-likelihood per pair (mean
     # over members) and the steps taken before early stopping.
     pol.fit_info = {"steps": float(step), **({"holdout_nll": float(finite.mean())} if finite.numel() else {})}
     return pol
+
+
+class _BestHeldOut:
+    """Early stopping per member: each member's parameters at its best held-out likelihood so far,
+    and how many checks in a row improved no member."""
+
+    def __init__(self, pol: nn.Module, held: torch.Tensor, patience: int):
+        self.pol, self.held, self.patience = pol, held, patience
+        self.held_denom = held.sum(1)
+        self.params = [p.detach().clone() for p in pol.parameters()]
+        self.nll = torch.full((held.shape[0],), float("inf"), device=held.device)
+        self.stale = 0
+
+    def update(self, lp_all: torch.Tensor) -> bool:
+        """Keep the members whose held-out NLL improved on ``lp_all`` (n, B); True: stop now."""
+        nll = -(lp_all * self.held).sum(1) / self.held_denom.clamp(min=1)
+        better = (nll < self.nll) & (self.held_denom > 0)
+        self.nll = torch.where(better, nll, self.nll)
+        for keep, p in zip(self.params, self.pol.parameters(), strict=True):
+            keep[better] = p.detach()[better]
+        self.stale = 0 if better.any() else self.stale + 1
+        return bool(self.patience) and self.stale >= self.patience
+
+    def restore(self) -> None:
+        """Every member with a finite best NLL back to its best parameters."""
+        with torch.no_grad():
+            for keep, p in zip(self.params, self.pol.parameters(), strict=True):
+                p.copy_(torch.where(torch.isfinite(self.nll).view(-1, *[1] * (p.dim() - 1)), keep, p))
 
 
 def member_slice_mean_std(pols: BatchedGaussian, obs: torch.Tensor, offset: int):
