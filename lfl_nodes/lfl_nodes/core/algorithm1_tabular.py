@@ -104,18 +104,7 @@ def fit_bytes(S: int, A: int, K: int, reward_form: str = "state_action") -> int:
 
 def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> TabularRewardModel:
     """Algorithm 1 on K + 1 >= 2 consecutive-policy trajectories of a discrete MDP."""
-    if len(trajectories) < 2:
-        raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
-    S, A = trajectories[0].num_states, trajectories[0].num_actions
-    if S <= 0 or A <= 0 or any((t.num_states, t.num_actions) != (S, A) for t in trajectories):
-        raise ValueError("tabular Algorithm 1 needs discrete trajectories with equal num_states/num_actions")
-    need = fit_bytes(S, A, len(trajectories) - 1, cfg.reward_form)
-    if need > cfg.max_fit_mib * 2**20:
-        raise ValueError(f"tabular Algorithm 1 on {S} states x {A} actions and {len(trajectories) - 1} improvements "
-                         f"needs about {need / 2**20:.0f} MiB, over max_fit_mib {cfg.max_fit_mib} (raise it, or fit "
-                         f"on a window of fewer policies)")  # fmt: skip
-    order = np.argsort([t.policy_index for t in trajectories], kind="stable")
-    trajectories = [trajectories[i] for i in order]
+    trajectories, S, A = _checked_window(trajectories, cfg)
     N = np.empty((len(trajectories), S, A))  # (K+1, S, A)
     C = np.zeros((S, A, S))  # transitions pooled over every trajectory
     for k, t in enumerate(trajectories):
@@ -140,19 +129,10 @@ def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> 
     else:
         raise ValueError(f"reward_form must be state_action or state, got {cfg.reward_form!r}")
     nr = R_design.shape[1]
+    weights = _improvement_weights(cfg, N, C)
     G = shaping_design(P_hat, cfg.gamma)  # (S*A, S)
-    blocks, rhs, total_w = [], [], 0.0
-    seen = (C.sum(axis=2) > 0).reshape(-1)  # P_hat(.|s,a) is estimated
-    visits = N.sum(axis=2)  # (K+1, S)
-    for k in range(K):
-        if cfg.weighting == "state":
-            w = np.repeat(np.minimum(visits[k], visits[k + 1]), A) * seen
-        elif cfg.weighting == "samples":
-            w = N[k].reshape(-1)
-        else:
-            raise ValueError(f"weighting must be state or samples, got {cfg.weighting!r}")
-        total_w += float(w.sum())
-        w = np.sqrt(w)
+    blocks, rhs = [], []
+    for k, w in enumerate(np.sqrt(weights)):
         keep = w > 0
         row = np.zeros((keep.sum(), nr + K * S))
         row[:, :nr] = R_design[keep]
@@ -167,16 +147,45 @@ def fit_reward(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config) -> 
     x, *_ = np.linalg.lstsq(X, y, rcond=None)
     fit_rows = sum(b.shape[0] for b in blocks)
     resid = X[:fit_rows] @ x - y[:fit_rows]
-    loss = float(resid @ resid / max(total_w, 1.0))
-    reward = (R_design @ x[:nr]).reshape(S, A)
+    loss = float(resid @ resid / max(sum(float(w.sum()) for w in weights), 1.0))
     return TabularRewardModel(
-        reward=reward,
+        reward=(R_design @ x[:nr]).reshape(S, A),
         potentials=x[nr:].reshape(K, S),
         P_hat=P_hat,
         policies=pis,
         loss=loss,
         policy_indices=[int(t.policy_index) for t in trajectories],
     )
+
+
+def _checked_window(trajectories: list[Trajectory], cfg: TabularAlgorithm1Config):
+    """The trajectories in policy order and their (num_states, num_actions), checked: 2 or more,
+    discrete, one size, a fit within cfg.max_fit_mib."""
+    if len(trajectories) < 2:
+        raise ValueError(f"need trajectories of at least 2 policies, got {len(trajectories)}")
+    S, A = trajectories[0].num_states, trajectories[0].num_actions
+    if S <= 0 or A <= 0 or any((t.num_states, t.num_actions) != (S, A) for t in trajectories):
+        raise ValueError("tabular Algorithm 1 needs discrete trajectories with equal num_states/num_actions")
+    need = fit_bytes(S, A, len(trajectories) - 1, cfg.reward_form)
+    if need > cfg.max_fit_mib * 2**20:
+        raise ValueError(f"tabular Algorithm 1 on {S} states x {A} actions and {len(trajectories) - 1} improvements "
+                         f"needs about {need / 2**20:.0f} MiB, over max_fit_mib {cfg.max_fit_mib} (raise it, or fit "
+                         f"on a window of fewer policies)")  # fmt: skip
+    order = np.argsort([t.policy_index for t in trajectories], kind="stable")
+    return [trajectories[i] for i in order], S, A
+
+
+def _improvement_weights(cfg: TabularAlgorithm1Config, N: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """w_k(s, a) (K, S*A): each improvement's least-squares weight per pair, from the visit counts
+    N (K+1, S, A) and the pooled transition counts C (S, A, S)."""
+    K, A = N.shape[0] - 1, N.shape[2]
+    if cfg.weighting == "state":
+        seen = (C.sum(axis=2) > 0).reshape(-1)  # P_hat(.|s,a) is estimated
+        visits = N.sum(axis=2)  # (K+1, S)
+        return np.stack([np.repeat(np.minimum(visits[k], visits[k + 1]), A) * seen for k in range(K)])
+    if cfg.weighting == "samples":
+        return N[:K].reshape(K, -1)
+    raise ValueError(f"weighting must be state or samples, got {cfg.weighting!r}")
 
 
 def model_tensors(model: TabularRewardModel, cfg: TabularAlgorithm1Config):
