@@ -30,6 +30,13 @@ variants:
       held. On Table 3's seeds 0-1 even the true reward from the clone gains only 0.43-0.45 of the
       learner's improvement in 30 updates (the learner, with a trained critic, gains all of it in
       20); an untrained critic's first advantages are noise that the clone follows
+  all_envs:
+    set: {learner.publish_envs: all}
+    arms: [lfl, clone_reward]
+    why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0). Ant's
+      independent step-1 fits on 2048 pairs of 105-dim observations put each observed improvement's
+      KL at 3.5-3.9 where the learner's is 0.03-0.05, and the clone both arms start from scores 0.32
+      on the mean action; more pairs per policy is the lever that lifted Reacher's clone (0.57 to 0.90)
   budget_60:
     set: {observer_policy.num_updates: 60}
     arms: [lfl, clone_reward]
