@@ -16,6 +16,10 @@
 # return (observer_policy norm_reward, VecNormalize's reward scaling); on HalfCheetah and Hopper,
 # unscaled, the critic's loss is in the thousands and the shared gradient-norm clip starves the actor. Not measured on
 # Ant; it lifted lfl on HalfCheetah and Hopper and changed nothing on Reacher (table3_ablations.md).
+# Not the paper's: the learner publishes all 32 of its envs (publish_envs all; the paper observes
+# one). On env 0's 2048 pairs of 105-dim observations the independent step-1 fits put each
+# improvement's KL at 3-4 (the learner's: 0.03-0.06) and the clone's std far wider than the
+# learner's; on 65,536 pairs at 0.07-0.09, and lfl scores 1.31 sampled against -0.21 (3 seeds).
 learner:
   ros__parameters:
     env_id: Ant-v5
@@ -23,8 +27,9 @@ learner:
     num_steps: 2048
     num_updates: 36      # policies 0..35
     anneal_updates: 76   # lr / clip decay over the authors' 5M-step run, stopped early
-    publish_from: 15     # the observer sees policies 15, 20, .., 35 (env 0 of 32: 2048 pairs each)
+    publish_from: 15     # the observer sees policies 15, 20, .., 35
     publish_every: 5
+    publish_envs: all    # all 32 envs per policy, 65,536 pairs (the paper: env 0; table3_ablations.md)
     init_log_std: -1.0   # the actor's ln std before the first update (the paper's: 0)
     eval_episodes: 10
     seed: 0

@@ -7,6 +7,7 @@ params_file: lfl_nodes/config/mujoco_ant.yaml
 seeds: 3
 variants:
   drift:
+    base: {learner.publish_envs: ""}  # measured on env 0 alone, before all_envs
     verdict: not adopted (lfl paired +0.03 [-0.01, +0.06] on 3 seeds, below its own clone)
     set: {observer.neural_policy_model: drift}
     arms: [lfl, clone_reward]
@@ -16,6 +17,7 @@ variants:
       learner's is 0.03-0.05, and the pooled clone acts with a wider std than the learner's last
       policy (its sampled return 213 against 1096); the drift model's clone is its last policy
   state_std:
+    base: {learner.publish_envs: ""}  # measured on env 0 alone, before all_envs
     verdict: lost (lfl paired -0.04 [-0.06, -0.01] on 3 seeds, lower on every seed)
     set: {observer.neural_policy_std: state}
     arms: [lfl]
@@ -23,6 +25,7 @@ variants:
       targets ln pi_{k+1}(a|s) and rho_k(s') can say in which states the learner grew surer. Kept on
       Hopper (paired +0.90 on 3 seeds, the same independent fits as Ant's) and on Reacher (+0.12 on 5)
   critic_warmup:
+    base: {learner.publish_envs: ""}  # measured on env 0 alone, before all_envs
     verdict: not adopted (lfl paired -0.01 [-0.05, +0.03] on 3 seeds)
     set: {observer_policy.critic_warmup: 3}
     arms: [lfl, clone_reward, true_reward]
@@ -31,12 +34,19 @@ variants:
       learner's improvement in 30 updates (the learner, with a trained critic, gains all of it in
       20); an untrained critic's first advantages are noise that the clone follows
   all_envs:
+    base: {learner.publish_envs: ""}  # env 0 alone, the default it was measured against
+    verdict: kept, the params-file default (lfl sampled -0.21 to 1.31, mean action paired +0.06 [-0.02, +0.22] on 3 seeds)
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0). Ant's
       independent step-1 fits on 2048 pairs of 105-dim observations put each observed improvement's
       KL at 3.5-3.9 where the learner's is 0.03-0.05, and the clone both arms start from scores 0.32
-      on the mean action; more pairs per policy is the lever that lifted Reacher's clone (0.57 to 0.90)
+      on the mean action; more pairs per policy is the lever that lifted Reacher's clone (0.57 to 0.90).
+      Measured, the fitted KL per improvement falls to 0.07-0.09, the clone acts at the learner's std
+      (ln std -1.41, the env-0 clone -1.2) and scores 0.64 on the mean action, lfl's reward
+      correlates at 0.96 over every source (0.93 before). Both PPO arms still end below their clone
+      on the mean action on every seed, lfl below clone_reward on 2 of 3; the sampled gain is the
+      clone's std, lfl narrows from it as much as the baseline does (0.13 in ln std)
   budget_60:
     set: {observer_policy.num_updates: 60}
     arms: [lfl, clone_reward]
