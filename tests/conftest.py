@@ -29,6 +29,12 @@ def _next_domain_id() -> int:
     return 1 + next(_domain_ids) % 200
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _sb3_logdir(tmp_path_factory):
+    # SB3's default logger makes an empty folder in /tmp per learn(); keep those in pytest's tmp dir.
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3"))
+
+
 @pytest.fixture
 def domain_id() -> int:
     return _next_domain_id()

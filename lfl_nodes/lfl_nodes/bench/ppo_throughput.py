@@ -38,6 +38,7 @@ def ours(cfg: PPOConfig) -> tuple[float, dict[str, float]]:
 def sb3(cfg: PPOConfig) -> float:
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecNormalize
 
     envs = VecNormalize(make_vec_env(cfg.env_id, n_envs=cfg.num_envs, seed=cfg.seed), norm_obs=True, norm_reward=False,
@@ -51,6 +52,7 @@ def sb3(cfg: PPOConfig) -> float:
         policy_kwargs={"net_arch": {"pi": [cfg.hidden] * 2, "vf": [cfg.hidden] * 2}, "activation_fn": torch.nn.Tanh,
                        "log_std_init": 0.0},
     )  # fmt: skip
+    model.set_logger(Logger(None, []))  # no empty /tmp/SB3-<date> folder per run
     total = cfg.num_updates * cfg.num_envs * cfg.num_steps
     t0 = time.perf_counter()
     model.learn(total_timesteps=total)

@@ -148,9 +148,11 @@ def sb3_worker(cfg, publish_from: int, eval_episodes: int, eval_seed: int, out, 
     try:
         from stable_baselines3 import PPO
         from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.logger import Logger
 
         env = make_vec_env(cfg.env_id, n_envs=1, seed=cfg.seed)
         model = PPO("MlpPolicy", env, seed=cfg.seed, verbose=0)
+        model.set_logger(Logger(None, []))  # SB3's default logger makes an empty /tmp/SB3-<date> folder per run
         cb = _WorkerCallback(out, publish_from, publish_every, eval_episodes, eval_seed, cfg.env_id)
         model.learn(total_timesteps=cfg.num_updates * model.n_steps * env.num_envs, callback=cb)
     except Exception as e:
