@@ -205,6 +205,39 @@ def _close_node(node, code: int) -> None:
         os._exit(code)
 
 
+def _spin(node) -> int:
+    """Spin ``node`` on a SingleThreadedExecutor until Ctrl-C or the node asks to stop; its exit code."""
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    while rclpy.ok() and not getattr(node, "done", False):
+        try:
+            executor.spin_once(timeout_sec=0.1)
+        except RCLError:
+            if rclpy.ok():
+                raise
+            break  # SIGINT shut the context down between ok() and the wait: a race, not an error
+    return getattr(node, "exit_code", 0)
+
+
+def _teardown(node, code: int) -> None:
+    # Whatever hangs from here on (close, DDS teardown, atexit), the process leaves after
+    # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1. The nodes' files are
+    # atomic; a recorder cut short leaves a bag that bag_recover reads. faulthandler's watchdog is a
+    # C thread, so it fires even while the hang holds the GIL, until faulthandler itself is
+    # finalised late in interpreter exit (C++ static destructors after that are not covered).
+    faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
+    if threading.current_thread() is threading.main_thread():
+        # rclpy's handler shuts the context down at once, Python's KeyboardInterrupt comes when
+        # the main thread next checks: on a loaded host that can be mid-cleanup or after it (a
+        # traceback at exit). Cleanup is bounded by the watchdog above, so ignore it from here.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if node is not None:
+        _close_node(node, code)
+    if rclpy.ok():
+        rclpy.shutdown()
+    print("[lfl] shutdown complete", flush=True)
+
+
 def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = ()) -> int:
     """init, spin a SingleThreadedExecutor until Ctrl-C or the node asks to stop, clean up.
     For a node's own process (its main): it arms an exit watchdog for the rest of the process.
@@ -222,8 +255,7 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     except (ConfigError, RCLError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
         return 2
-    node = None
-    code = 0
+    node, code = None, 0
     try:
         try:
             node = node_factory()
@@ -236,33 +268,9 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
         if want_help:
             print(describe_parameters(node), flush=True)
             return code
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while rclpy.ok() and not getattr(node, "done", False):
-            try:
-                executor.spin_once(timeout_sec=0.1)
-            except RCLError:
-                if rclpy.ok():
-                    raise
-                break  # SIGINT shut the context down between ok() and the wait: a race, not an error
-        code = getattr(node, "exit_code", 0)
+        code = _spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        # Whatever hangs from here on (close, DDS teardown, atexit), the process leaves after
-        # SHUTDOWN_GRACE_S with every thread's stack in its log and exit code 1. The nodes' files are
-        # atomic; a recorder cut short leaves a bag that bag_recover reads. faulthandler's watchdog is a
-        # C thread, so it fires even while the hang holds the GIL, until faulthandler itself is
-        # finalised late in interpreter exit (C++ static destructors after that are not covered).
-        faulthandler.dump_traceback_later(SHUTDOWN_GRACE_S, exit=True)
-        if threading.current_thread() is threading.main_thread():
-            # rclpy's handler shuts the context down at once, Python's KeyboardInterrupt comes when
-            # the main thread next checks: on a loaded host that can be mid-cleanup or after it (a
-            # traceback at exit). Cleanup is bounded by the watchdog above, so ignore it from here.
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
-        if node is not None:
-            _close_node(node, code)
-        if rclpy.ok():
-            rclpy.shutdown()
-        print("[lfl] shutdown complete", flush=True)
+        _teardown(node, code)
     return code
