@@ -304,30 +304,18 @@ def _watch(watcher: Watcher, procs: dict[str, subprocess.Popen], run: dict, out:
             return 1
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    apply_network_rule()  # localhost discovery, the project's DDS profile
-    from lfl_nodes.nodes.params import ParamsFileError
-
-    try:
-        sets = flag_sets(args.set, args.learner, args.seed)
-        run = experiment(Path(args.params_file), sets)
-    except (ParamsFileError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
+def _refuse_outputs(args, out: Path) -> str | None:
+    """Why the demo must not write where it was asked to, or None."""
     if (out / "observer").exists():
-        print(f"error: {out / 'observer'} exists; choose a new --out (the observer would resume it)", file=sys.stderr)
-        return 2
+        return f"{out / 'observer'} exists; choose a new --out (the observer would resume it)"
     if args.record and Path(args.record).exists():
-        print(f"error: --record {args.record} exists (a bag is never overwritten)", file=sys.stderr)
-        return 2
-    out.mkdir(parents=True, exist_ok=True)
-    t0 = time.monotonic()
-    rclpy.init(args=[])
-    watcher = Watcher()
-    procs: dict[str, subprocess.Popen] = {}
-    grid = run["grid"]
+        return f"--record {args.record} exists (a bag is never overwritten)"
+    return None
+
+
+def _node_specs(args, sets: dict, out: Path) -> tuple[dict[str, list[str]], dict]:
+    """Each node's command-line parameters, and the demo's own settings of them (its output paths,
+    and how many watchers to wait for)."""
     watchers = 2 if args.record else 1
     # Watchers (this process, and the recorder) must match before progress is published: progress
     # is volatile (docs/ARCHITECTURE.md, late joiners).
@@ -341,6 +329,30 @@ def main(argv=None) -> int:
              for n in ("observer", "observer_policy", "learner")}  # fmt: skip
     if args.record:
         specs = {"bag_record": ros_params(**{**sets.get("bag_record", {}), "output": args.record}), **specs}
+    return specs, demo_params
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    apply_network_rule()  # localhost discovery, the project's DDS profile
+    from lfl_nodes.nodes.params import ParamsFileError
+
+    try:
+        sets = flag_sets(args.set, args.learner, args.seed)
+        run = experiment(Path(args.params_file), sets)
+    except (ParamsFileError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    if refusal := _refuse_outputs(args, out):
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    rclpy.init(args=[])
+    watcher = Watcher()
+    procs: dict[str, subprocess.Popen] = {}
+    specs, demo_params = _node_specs(args, sets, out)
     code = 0
     try:
         for name, params in specs.items():
@@ -349,7 +361,7 @@ def main(argv=None) -> int:
                 [executable(name), "--ros-args", *params], stdout=log, stderr=subprocess.STDOUT
             )
             print(f"started {name:16s} pid {procs[name].pid:6d}  log {out / (name + '.log')}", flush=True)
-        if not grid:
+        if not run["grid"]:
             obs = run["observed"]
             print(f"{run['env']}: the learner trains policies 0..{obs[0] - 1} unobserved (each update echoed below), "
                   f"then publishes {len(obs)} ({obs[0]}..{obs[-1]}); the observer fits when its params file says "
