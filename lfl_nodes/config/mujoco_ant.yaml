@@ -1,6 +1,6 @@
 # Paper sec. 6.2, Table 3, Ant: PPO 32 envs x 2048 steps, observed updates 10..30 every 5 (this file:
 # 15..35, below), observer PPO for 30 updates. scripts/ros2 run lfl_nodes <node> --ros-args --params-file <this file>
-# Not the paper's: neural_clone_window 0 pools the 5 observed trajectories for the clone / reward
+# Not the paper's: neural_clone_window 0 pools the observed policies' data (all 32 envs each) for the clone / reward
 # initialisation (the paper fits the last one alone, 1; see docs/results/mujoco_HalfCheetah-v5.md);
 # Ant terminates like Hopper, so termination leads to an absorbing state paid the minimum of the
 # recovered reward on the observed pairs (neural_absorbing_quantile 0.0, the paper: 0). One bench run

@@ -40,7 +40,7 @@ variants:
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0). Ant's
       independent step-1 fits on 2048 pairs of 105-dim observations put each observed improvement's
-      KL at 3.5-3.9 where the learner's is 0.03-0.05, and the clone both arms start from scores 0.32
+      KL at 3.5-3.9 on seed 0 where the learner's is 0.03-0.05, and the clone both arms start from scores 0.32
       on the mean action; more pairs per policy is the lever that lifted Reacher's clone (0.57 to 0.90).
       Measured, the fitted KL per improvement falls to 0.07-0.09, the clone acts at the learner's std
       (ln std -1.41, the env-0 clone -1.2) and scores 0.64 on the mean action, lfl's reward

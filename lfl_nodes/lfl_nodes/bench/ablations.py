@@ -233,7 +233,7 @@ def _rows(spec: dict, out_dir: Path, env: str) -> tuple[list[dict], list[dict]]:
     base_recs = [r for r in base_recs if not stale[r["result"]["seed"]]] or base_recs
     rows = []
     if base_recs:
-        rows.append(variant_row("baseline", {"why": f"{spec['params_file']} as it is (Table 3's seeds)"},
+        rows.append(variant_row("baseline", {"why": f"{spec['params_file']} (Table 3's seeds)"},
                                 base_recs, base_recs))  # fmt: skip
         rows[0]["stale"] = sorted({f for r in base_recs for f in stale[r["result"]["seed"]]})
     variants = out_dir / "table3_ablations" / env
