@@ -5,10 +5,13 @@ Every test that touches DDS gets its own ROS_DOMAIN_ID, and discovery stays on l
 
 from __future__ import annotations
 
+import atexit
 import itertools
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -18,6 +21,9 @@ import pytest
 from lfl_nodes.nodes.common import apply_network_rule
 
 apply_network_rule()  # localhost discovery and the project's DDS profile, before any participant
+# SB3's default logger makes an empty folder in /tmp per learn(): one folder for the run, removed at exit.
+os.environ["SB3_LOGDIR"] = tempfile.mkdtemp(prefix="lfl-tests-sb3-")
+atexit.register(shutil.rmtree, os.environ["SB3_LOGDIR"], ignore_errors=True)
 
 ROOT = Path(__file__).resolve().parents[1]
 PROCS = Path(__file__).resolve().parent / "procs"
@@ -27,12 +33,6 @@ _domain_ids = itertools.count((os.getpid() * 7) % 100)
 def _next_domain_id() -> int:
     # Fast DDS ports overflow above 232; stay in 1..200 and skip 0 (a user's default domain).
     return 1 + next(_domain_ids) % 200
-
-
-@pytest.fixture(autouse=True, scope="session")
-def _sb3_logdir(tmp_path_factory):
-    # SB3's default logger makes an empty folder in /tmp per learn(); keep those in pytest's tmp dir.
-    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3"))
 
 
 @pytest.fixture
