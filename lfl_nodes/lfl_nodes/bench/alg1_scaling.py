@@ -142,7 +142,7 @@ def main(argv=None) -> int:
         path = Path(tmp) / "steps.npz"
         print(f"recording {max(policies)} policies x {max(envs)} envs of a {args.env} learner ...", flush=True)
         record(exp.learner, max(policies), path)
-        rows = _measure(path, policies, envs, exp.learner.num_steps, cfg, device)
+        rows = _measure(path, policies, envs, args.steps, cfg, device)
     data = {"env": args.env, "seed": args.seed, "batch_pairs": cfg.batch_pairs, "rows": rows,
             "torch_threads": torch.get_num_threads()}  # fmt: skip
     md = write_results("alg1_scaling", data, _body(args, rows, cfg, device, policies),
