@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import rclpy
+from rclpy._rclpy_pybind11 import RCLError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from lfl_msgs.msg import LearnerProgress, ObserverProgress, RewardModel
@@ -120,7 +121,12 @@ class Watcher:
     def spin(self, seconds: float):
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+            try:
+                self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
+            except RCLError:
+                if rclpy.ok():
+                    raise
+                raise KeyboardInterrupt from None  # SIGINT shut the context down before its interrupt came
 
     def final_progress(self, min_update: int = 0) -> ObserverProgress | None:
         """The observer's progress on a model fitted on every observed learner policy (and, for
