@@ -92,7 +92,8 @@ def plot(rows: list[dict], zero: float, observed: list[int], path: Path, env_id:
     plt.close(fig)
 
 
-def main(argv: list[str] | None = None) -> None:
+def _args(argv: list[str] | None):
+    """The command line, checked, and the learner's PPO and node settings (num_updates as run)."""
     from lfl_nodes.nodes.learner import LearnerNodeConfig
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -105,7 +106,6 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     sections = read_args(args, ("learner",))
     cfg, node = section_config(sections, "learner", PPOConfig), section_config(sections, "learner", LearnerNodeConfig)
-    observed = list(range(node.publish_from, cfg.num_updates, node.publish_every))  # the file's window
     if args.every < 1:
         raise SystemExit(f"error: --every must be >= 1, got {args.every}")
     if args.tag and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
@@ -117,13 +117,12 @@ def main(argv: list[str] | None = None) -> None:
                 f"error: --run-updates {args.run_updates} needs at least the file's num_updates "
                 f"({cfg.num_updates}) and, with anneal, an anneal_updates fixing the decay"
             )
-        cfg = replace(cfg, num_updates=args.run_updates)
-    episodes = node.eval_episodes or 10
-    print(f"{cfg.env_id}: {cfg.num_updates} updates of {cfg.num_envs} x {cfg.num_steps}, scored every {args.every}")
-    zero = zero_action_return(cfg.env_id, episodes, node.eval_seed)
-    rows = run(cfg, observed, args.every, episodes, node.eval_seed)
+    return args, cfg, node
+
+
+def _report(args, cfg: PPOConfig, node, observed: list[int], episodes: int, zero: float, rows: list[dict]) -> Path:
+    """learner_curve_<env>[_<tag>].{md,json,png}; returns the markdown's path."""
     v = verdict(rows, zero)
-    out = Path(args.results_dir) if args.results_dir else None
     name = f"learner_curve_{cfg.env_id}" + (f"_{args.tag}" if args.tag else "")
     table = markdown_table(["update", "env steps", "observed", "train return", "sampled", "mean action"],
                            [[r["update"], r["env_steps"], "yes" if r["observed"] else "", r["train_return"],
@@ -152,9 +151,22 @@ def main(argv: list[str] | None = None) -> None:
                      f"action: {yes(x['above_zero_action'])}; rising: {yes(x['rising'])}")  # fmt: skip
     md = write_results(name, {"env_id": cfg.env_id, "params_file": shown_path(args.params_file), "sets": args.set,
                               "zero_action": zero, "observed": observed, "rows": rows, "verdict": v},
-                       "\n".join([*lines, "", table, "", f"![curve]({name}.png)"]), out)  # fmt: skip
+                       "\n".join([*lines, "", table, "", f"![curve]({name}.png)"]),
+                       Path(args.results_dir) if args.results_dir else None)  # fmt: skip
     plot(rows, zero, observed, md.with_suffix(".png"), cfg.env_id)
-    print(f"written {md}")
+    return md
+
+
+def main(argv: list[str] | None = None) -> None:
+    args, cfg, node = _args(argv)
+    observed = list(range(node.publish_from, cfg.num_updates, node.publish_every))  # the file's window
+    if args.run_updates:
+        cfg = replace(cfg, num_updates=args.run_updates)
+    episodes = node.eval_episodes or 10
+    print(f"{cfg.env_id}: {cfg.num_updates} updates of {cfg.num_envs} x {cfg.num_steps}, scored every {args.every}")
+    zero = zero_action_return(cfg.env_id, episodes, node.eval_seed)
+    rows = run(cfg, observed, args.every, episodes, node.eval_seed)
+    print(f"written {_report(args, cfg, node, observed, episodes, zero, rows)}")
 
 
 if __name__ == "__main__":

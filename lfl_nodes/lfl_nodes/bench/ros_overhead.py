@@ -213,12 +213,8 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv=None) -> int:
-    args = parser().parse_args(argv)
-    apply_network_rule()  # localhost discovery, the project's DDS profile
-    placements = core_pairs(args.rounds, not args.no_pin)
-    domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
-    cfg = learner_config(args)
+def _rounds(args, cfg, domain: int, placements: list) -> list[dict]:
+    """The paired rounds, beside one subscriber process that lives through all of them."""
     sub = subprocess.Popen([sys.executable, "-c", SUBSCRIBER], stdout=subprocess.PIPE, text=True,
                            env={**os.environ, "ROS_DOMAIN_ID": str(domain)})  # fmt: skip
     assert sub.stdout.readline().strip() == "READY"
@@ -237,6 +233,11 @@ def main(argv=None) -> int:
         except subprocess.TimeoutExpired:  # a plain rclpy subscriber sometimes ignores SIGTERM here
             sub.kill()
             sub.wait()
+    return rounds
+
+
+def _report(args, cfg, rounds: list[dict], placements: list) -> Path:
+    """ros_overhead.{md,json}; returns the markdown's path."""
     core = np.array([x["core"]["rate"] for x in rounds])
     ros = np.array([x["ros"]["rate"] for x in rounds])
     ratio = float(np.median(ros / core))
@@ -275,7 +276,17 @@ more than the margin from minute to minute. Side by side but unpinned, two runs 
 1.129.)
 """
     md = write_results("ros_overhead", data, body, Path(args.results_dir) if args.results_dir else None)
-    print(md.read_text())
+    return md
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    apply_network_rule()  # localhost discovery, the project's DDS profile
+    placements = core_pairs(args.rounds, not args.no_pin)
+    domain = int(os.environ.get("ROS_DOMAIN_ID", "212"))
+    cfg = learner_config(args)
+    rounds = _rounds(args, cfg, domain, placements)
+    print(_report(args, cfg, rounds, placements).read_text())
     return 0
 
 
