@@ -9,6 +9,7 @@ import torch
 
 from lfl_nodes.bench import table3
 from lfl_nodes.bench.experiment import ARMS, MODES
+from lfl_nodes.bench.learner_curve import zero_action_return
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import reward_function
@@ -173,11 +174,17 @@ def test_table3_is_built_from_the_saved_seeds_with_the_output_contract(tmp_path)
     assert env["prob_improvement"]["zero_reward"] == 1.0  # mean action: lfl 0.9..1.3 against zero_reward's 0.3
     assert env["prob_improvement_sampled"]["bc"] == 1.0  # lfl 0.9..1.3 beats bc's 0.6..0.62 on every pair
     assert {"date", "commit"} <= set(data)
+    # The learner's window against the zero action on the arms' own evaluation episodes.
+    w, zero = env["learner_window"], zero_action_return("Hopper-v5", 10, 10_000)
+    assert w["zero_action"] == zero and w["rising"] == {"sampled": [True] * 3, "mean_action": [True] * 3}
+    assert w["last_above_zero_action"] == {"sampled": [100.0 > zero] * 3, "mean_action": [50.0 > zero] * 3}
+    assert w["zero_action_normalized"]["mean_action"]["per_seed"] == pytest.approx([zero / 50.0] * 3)
     assert (tmp_path / "table3.png").exists() and (tmp_path / "table3_Hopper-v5.png").exists()
     md = (tmp_path / "table3.md").read_text()
     assert "## Hopper-v5: 3 seeds" in md and "Not run yet: HalfCheetah" in md
     assert "**Stale**: seed(s) 0, 1, 2" in md  # p.yaml is no params file here: nothing vouches for them
     assert "lfl mean-action IQM > 1: yes" in md and "lfl reward correlation >= 0.9: **no**" in md
+    assert f"| zero_action | {zero:.1f} |" in md and "its last observed policy is above the zero action's" in md
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
     row = "Hopper-v5.md) | -0.99 +- 0.78 | 3 (3 stale) | 1.13 | 1.13 | trex_time 0.40 | 0.80 (0.50) / 0.40 (nan) |"

@@ -14,11 +14,14 @@ import re
 from dataclasses import asdict
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 from scipy import stats
 
 from lfl_nodes.bench.experiment import ARMS, MODES, PAPER_TABLE3, PPO_ARMS, experiment_from_params
+from lfl_nodes.bench.learner_curve import zero_action_return
 from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
+from lfl_nodes.core.evaluation import normalized_score
 
 ENVS = ("HalfCheetah-v5", "Hopper-v5", "Reacher-v5", "Ant-v5")
 RIVALS = ("clone_reward", "zero_reward", "trex_time")  # what lfl must beat in both modes (the target)
@@ -113,6 +116,34 @@ def targets(t: dict) -> dict[str, bool]:
     return out
 
 
+def learner_window(records: list[dict], zero: float) -> dict:
+    """Issue 16's check that the learner learns inside its observed window: per seed and mode, its
+    last observed policy above the zero action's return and above its first; and the zero action
+    on the normalised scale (where standing still sits between the learner's first and last)."""
+    scores = [r["result"]["scores"] for r in records]
+    return {
+        "zero_action": zero,
+        "zero_action_normalized": {
+            m: summary([normalized_score(zero, s["learner_first"][m], s["learner_last"][m]) for s in scores])
+            for m in MODES
+        },
+        "last_above_zero_action": {m: [s["learner_last"][m] > zero for s in scores] for m in MODES},
+        "rising": {m: [s["learner_last"][m] > s["learner_first"][m] for s in scores] for m in MODES},
+    }
+
+
+def window_text(t: dict) -> str:
+    w, n = t["learner_window"], t["seeds"]
+
+    def count(key: str) -> str:
+        x = w[key]
+        return f"{sum(x['sampled'])} of {n} seeds sampled and {sum(x['mean_action'])} of {n} on the mean action"
+
+    return (f"The learner's window: its last observed policy is above the zero action's return "
+            f"({w['zero_action']:.1f} on the same episodes) on {count('last_above_zero_action')}; above its "
+            f"first observed policy on {count('rising')}.")  # fmt: skip
+
+
 def seeds_text(n: int) -> str:
     return f"{n} seed{'' if n == 1 else 's'}"
 
@@ -140,6 +171,11 @@ def env_markdown(env: str, t: dict) -> str:
     rows.append(["learner_first", f"{first['sampled']['mean']:.1f} +- {first['sampled']['std']:.1f}", "0 (definition)",
                  f"{first['mean_action']['mean']:.1f} +- {first['mean_action']['std']:.1f}", "0 (definition)",
                  "-"])  # fmt: skip
+    if "learner_window" in t:  # deterministic: the same return in both modes
+        w = t["learner_window"]
+        zn = w["zero_action_normalized"]
+        rows.append(["zero_action", f"{w['zero_action']:.1f}", fmt_iqm(zn["sampled"]), f"{w['zero_action']:.1f}",
+                     fmt_iqm(zn["mean_action"]), "-"])  # fmt: skip
     head = ["arm", "return, sampled", "normalised IQM [95 % CI], sampled", "return, mean action",
             "normalised IQM [95 % CI], mean action", "P(lfl > arm) sampled / mean action"]  # fmt: skip
     table = markdown_table(head, rows)
@@ -177,6 +213,8 @@ the learner's unobserved, first and last observed policies and every arm's final
 seeds): {corr}. Per seed (all: every source; all_per_step: returns per step, which takes out what the
 segments' lengths explain; learner: the learner's policies only; own: the reward's own observer):
 {detail}
+
+{window_text(t) if "learner_window" in t else ""}
 
 Target: {checks}.
 """
@@ -267,8 +305,13 @@ def write_table3(results_dir: Path | None = None, readme: Path | None = None) ->
         fresh = [r for r in records if r["result"]["seed"] not in stale]
         if fresh and stale:  # a rerun under way: the params file's seeds only, never a mix of two experiments
             envs[env] = env_table(fresh) | {"stale_excluded": {str(s): d for s, d in stale.items()}}
+            records = fresh
         elif records:
             envs[env] = env_table(records)
+        if records and env in gym.registry:  # the zero action on the arms' evaluation episodes
+            t = envs[env]
+            envs[env] |= {"learner_window": learner_window(records, zero_action_return(env, t["eval_episodes"],
+                                                                                       t["eval_seed"]))}  # fmt: skip
     data = {"envs": envs}
     body = ["# Table 3: does the recovered reward carry the task beyond the clone?", "",
             "Normalised score: 0 = the learner's first observed policy, 1 = its last, each mode against the "
@@ -277,7 +320,15 @@ def write_table3(results_dir: Path | None = None, readme: Path | None = None) ->
             "preferences; `true_reward` on the environment's reward (a reference no observer has); `bc` the "
             "clone; `learner_last` the learner's last observed policy. Every PPO arm starts from the same clone "
             "with the same PPO settings and budget. IQM: interquartile mean over seeds, 95 % percentile "
-            "bootstrap CI. ![summary](table3.png)", ""]  # fmt: skip
+            "bootstrap CI. ![summary](table3.png)", "",
+            "Shaping: Algorithm 1 recovers r up to potential shaping gamma f(s') - f(s) and deploys r_phi alone "
+            "(its f_k are discarded). Over an episode the shaping telescopes in PPO's discounted objective to "
+            "gamma^T f(s_T) - f(s_0): the start state's f, which no policy changes, plus, where an episode ends "
+            "early (a fall), its last state's, which can pay for or against ending it; over a segment it is "
+            "gamma^L f(s_L) - f(s_0), which does not cancel and counts against the reward correlation below. "
+            "A constant per-step offset correlates through the segments' lengths, which the per-step figures "
+            "take out. `zero_action` is the all-zero action on the same evaluation episodes (one return, both "
+            "modes): the floor a locomotion learner's window must clear.", ""]  # fmt: skip
     body += [env_markdown(env, t) for env, t in envs.items()]
     missing = [e for e in ENVS if e not in envs]
     if missing:
