@@ -54,3 +54,18 @@ variants:
       30 updates from the clone even the true reward gains 0.43-0.66 of the learner's improvement on
       the mean action, so a reward better than the clone's may show only with a longer budget. The
       true reward's arm is left out (about 14 minutes a seed on a 2-core VM at 60 updates)
+  state_only:
+    set: {observer.neural_reward_input: state, observer.neural_state_head: 0}
+    arms: [lfl]
+    why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (R(s)
+      is itself a state term, so no state head), a reward that alpha_m ln pi cannot dominate (it
+      cannot pay for acting like the clone, only for the states reached). On Ant T-REX's state-only reward is the best learned one (Table 3), and
+      Ant's reward (forward speed, survival, contact cost) is nearly all in the state; lost on
+      HalfCheetah and Reacher (3 seeds each). The clone is the baseline's
+  window_5_35:
+    set: {learner.publish_from: 5, observer.window: 7, observer.fit_every: 7}  # the node fits all 7
+    arms: [lfl, clone_reward]
+    why: a longer window on the same learner run, policies 5..35 every 5 (7 in place of 5, 1.4x the
+      pairs and 6 improvements in place of 4), reaching back to where the learner still gains most
+      per update. Ant's default already spaces its policies 5 updates apart (the paper's spacing), so
+      this is the window lever left to try
