@@ -55,6 +55,7 @@ variants:
       the mean action, so a reward better than the clone's may show only with a longer budget. The
       true reward's arm is left out (about 14 minutes a seed on a 2-core VM at 60 updates)
   state_only:
+    verdict: not adopted (lfl paired +0.01 [-0.08, +0.18] on 3 seeds, below clone_reward and its clone on the mean action)
     set: {observer.neural_reward_input: state, observer.neural_state_head: 0}
     arms: [lfl]
     why: sec. 4.3's state-only recovery, R(s) in place of r_phi(s, a) in the consistency step (R(s)
