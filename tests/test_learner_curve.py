@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from lfl_nodes.bench.learner_curve import main, verdict, zero_action_return
+from lfl_nodes.bench.learner_curve import main, verdict
+from lfl_nodes.core.policy import zero_action_return
 
 CONFIG = Path(__file__).resolve().parents[1] / "lfl_nodes" / "config"
 

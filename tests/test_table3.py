@@ -9,10 +9,10 @@ import torch
 
 from lfl_nodes.bench import table3
 from lfl_nodes.bench.experiment import ARMS, MODES
-from lfl_nodes.bench.learner_curve import zero_action_return
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import reward_function
+from lfl_nodes.core.policy import zero_action_return
 from lfl_nodes.core.ppo import GaussianActor
 from lfl_nodes.core.reward_model import RewardFunction
 from lfl_nodes.core.reward_quality import draw_segments, return_correlation, segment_returns

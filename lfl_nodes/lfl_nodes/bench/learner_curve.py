@@ -19,29 +19,13 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 
 from lfl_nodes.bench.params import add_params_args, read_args, section_config
 from lfl_nodes.bench.results import markdown_table, write_results
-from lfl_nodes.core.policy import evaluate_both
+from lfl_nodes.core.policy import evaluate_both, zero_action_return
 from lfl_nodes.core.ppo import PPOConfig, train
 from lfl_nodes.core.provenance import shown_path
-
-
-def zero_action_return(env_id: str, episodes: int, seed: int) -> float:
-    """Mean true return of the all-zero action on episodes seeded seed, seed + 1, ..."""
-    env, total = gym.make(env_id), []
-    zero = np.zeros(env.action_space.shape, env.action_space.dtype)
-    for i in range(episodes):
-        env.reset(seed=seed + i)
-        ret, done = 0.0, False
-        while not done:
-            _, r, term, trunc, _ = env.step(zero)
-            ret, done = ret + float(r), term or trunc
-        total.append(ret)
-    env.close()
-    return float(np.mean(total))
 
 
 def run(cfg: PPOConfig, observed: list[int], every: int, episodes: int, seed: int, progress=print) -> list[dict]:

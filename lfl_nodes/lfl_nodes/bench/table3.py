@@ -19,9 +19,9 @@ import numpy as np
 from scipy import stats
 
 from lfl_nodes.bench.experiment import ARMS, MODES, PAPER_TABLE3, PPO_ARMS, experiment_from_params
-from lfl_nodes.bench.learner_curve import zero_action_return
 from lfl_nodes.bench.results import config_diff, markdown_table, repo_root, write_results
 from lfl_nodes.core.evaluation import normalized_score
+from lfl_nodes.core.policy import zero_action_return
 
 ENVS = ("HalfCheetah-v5", "Hopper-v5", "Reacher-v5", "Ant-v5")
 RIVALS = ("clone_reward", "zero_reward", "trex_time")  # what lfl must beat in both modes (the target)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 import torch
 from torch import nn
@@ -176,3 +177,18 @@ def _episodes(actor_state, norm, env_id, episodes, seed, hidden, clip_obs, modes
                     "actions": act.astype(np.float32), "rewards": rew.astype(np.float64),
                     "terminated": bool(te[-1])})  # fmt: skip
     return [total[m * E : (m + 1) * E] for m in range(len(modes))], out
+
+
+def zero_action_return(env_id: str, episodes: int, seed: int) -> float:
+    """Mean true return of the all-zero action on episodes seeded seed, seed + 1, ..."""
+    env, total = gym.make(env_id), []
+    zero = np.zeros(env.action_space.shape, env.action_space.dtype)
+    for i in range(episodes):
+        env.reset(seed=seed + i)
+        ret, done = 0.0, False
+        while not done:
+            _, r, term, trunc, _ = env.step(zero)
+            ret, done = ret + float(r), term or trunc
+        total.append(ret)
+    env.close()
+    return float(np.mean(total))
