@@ -570,6 +570,72 @@ def test_bag_import_refuses_bad_arrays_naming_the_file(tmp_path):
         import_arrays(src, tmp_path / "bag", "run")
 
 
+def _write_npz(path, **extra):
+    """A valid schema file of 3 continuous steps; ``extra`` replaces or adds arrays."""
+    t = {k: np.zeros((3, 2), np.float32) for k in ("observations", "next_observations", "actions")}
+    np.savez(path, **{**t, "terminated": np.zeros(3, bool), "truncated": np.zeros(3, bool), "policy_index": 0, **extra})
+
+
+def test_bag_import_refuses_a_damaged_npz_or_a_non_scalar_index_naming_the_file(tmp_path):
+    from lfl_nodes.nodes.bag_convert import import_arrays, load_npz
+
+    src = tmp_path / "src"
+    src.mkdir()
+    f = src / "p000000_e000.npz"
+    _write_npz(f)
+    whole = f.read_bytes()
+    f.write_bytes(whole[: len(whole) // 2])  # truncated: no zip directory
+    with pytest.raises(BagError, match="not a trajectory file.*BadZipFile") as e:
+        import_arrays(src, tmp_path / "bag", "run")
+    assert "p000000_e000.npz" in str(e.value) and not (tmp_path / "bag").exists()
+    damaged = bytearray(whole)
+    damaged[whole.index(b"\x93NUMPY") + 140] ^= 0xFF  # a byte of the observations: the member's CRC no longer matches
+    f.write_bytes(bytes(damaged))
+    with pytest.raises(BagError, match=r"p000000_e000\.npz: not a trajectory file.*CRC"):
+        load_npz(f)
+    _write_npz(f, policy_index=np.array([1, 2]))
+    with pytest.raises(BagError, match=r"p000000_e000\.npz: policy_index must be a scalar, got shape \(2,\)"):
+        load_npz(f)
+    _write_npz(f, env_index=np.float64(1.5))
+    with pytest.raises(BagError, match="env_index must be an integer"):
+        load_npz(f)
+    _write_npz(f, obs_count=np.float64(np.nan))
+    with pytest.raises(BagError, match="obs_count: must be finite"):
+        load_npz(f)
+
+
+def test_bag_import_with_a_bad_second_input_or_a_failed_write_leaves_no_bag(tmp_path, monkeypatch):
+    from lfl_nodes.nodes import bag_convert
+
+    src, out = tmp_path / "src", tmp_path / "bag"
+    src.mkdir()
+    _write_npz(src / "p000000_e000.npz")
+    _write_npz(src / "p000001_e000.npz", policy_index=1, obs_count=-1.0)
+    with pytest.raises(BagError, match=r"p000001_e000\.npz: .*obs_count"):
+        bag_convert.import_arrays(src, out, "run")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["src"]  # no bag, no temporary directory
+    _write_npz(src / "p000001_e000.npz", policy_index=0)  # the same (policy, env) as the first
+    with pytest.raises(BagError, match=r"p000001_e000\.npz: policy 0 env 0 is also in p000000_e000\.npz"):
+        bag_convert.import_arrays(src, out, "run")
+    _write_npz(src / "p000001_e000.npz", policy_index=1)
+    real, calls = bag_convert.trajectory_to_chunks, []
+
+    def fail_on_the_second(t, *a):  # a failure while the bag is being written
+        calls.append(t.policy_index)
+        if len(calls) == 2:
+            raise OSError("No space left on device")
+        return real(t, *a)
+
+    monkeypatch.setattr(bag_convert, "trajectory_to_chunks", fail_on_the_second)
+    with pytest.raises(BagError, match=f"{out}: cannot write the bag .*No space left"):
+        bag_convert.import_arrays(src, out, "run")
+    assert calls == [0, 1] and sorted(p.name for p in tmp_path.iterdir()) == ["src"]
+    monkeypatch.undo()
+    assert bag_convert.import_arrays(src, out, "run") == 2 and len(list(read_bag(out))) == 2
+    with pytest.raises(BagError, match="output exists"):  # never written into
+        bag_convert.import_arrays(src, out, "run")
+
+
 def test_every_chunk_carries_a_crc_and_a_changed_byte_is_refused(recorded, tmp_path):
     from mcap.reader import make_reader
     from mcap.records import Chunk

@@ -120,3 +120,21 @@ def test_inconsistent_message_names_the_field(mutate, field):
         chunk_to_trajectory(msg)
     assert e.value.field == field
     assert field in str(e.value)
+
+
+def test_a_reward_model_whose_weights_verify_but_do_not_parse_is_a_checkpoint_error():
+    """A payload with the right sha256 in a dtype numpy lacks (BF16: safetensors raises KeyError)
+    is refused as a CheckpointError naming the model, which observer_policy counts as malformed."""
+    import json
+
+    from conftest import grid_reward_model
+
+    from lfl_nodes.core.checkpoint import CheckpointError, sha256
+    from lfl_nodes.nodes.conversions import msg_to_reward_model
+
+    head = json.dumps({"reward": {"dtype": "BF16", "shape": [1], "data_offsets": [0, 2]}}).encode()
+    data = len(head).to_bytes(8, "little") + head + b"\0\0"
+    msg = grid_reward_model(version=4)
+    msg.weights, msg.weights_sha256 = data, sha256(data)
+    with pytest.raises(CheckpointError, match=r"RewardModel v4 of run 'run': not a valid safetensors payload"):
+        msg_to_reward_model(msg)

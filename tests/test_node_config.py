@@ -78,6 +78,9 @@ def test_the_bag_nodes_help_lists_their_parameters_and_does_nothing_else(main, p
         ("observer", ["env_id:=HalfCheetah-v5", "neural_entropy_coef:=-0.1"], "entropy_coef must be >= 0"),
         ("learner", ["wait_for_subscribers:=-1"], "wait_for_subscribers must be >= 0, got -1"),
         ("observer", ["max_states:=0"], "max_states must be >= 1, got 0"),
+        ("observer", ["window:=1"], "window must be 0 (all) or >= 2, got 1"),
+        ("observer", ["window:=3", "min_policies:=4"], "min_policies must be <= window, got 4 > 3"),
+        ("observer", ["run_id:=.hidden"], "run_id: '.hidden' is not a usable run id"),
     ],
 )
 def test_bad_parameters_are_refused_with_a_message_not_a_traceback(node, params, problem, tmp_path):
@@ -132,6 +135,10 @@ NAN = float("nan")
     ("ObserverPolicyConfig", "eval_seed", -1), ("RecorderConfig", "flush_period", NAN),
     ("RecorderConfig", "flush_period", float("inf")), ("ReplayConfig", "rate", NAN),
     ("ReplayConfig", "stop_policy", -2),
+    ("ObserverNodeConfig", "window", 1), ("ObserverNodeConfig", "run_id", "a/b"),
+    # inf is outside every range too, where a bound is missing on that side included
+    ("LearnerNodeConfig", "period_s", float("inf")), ("Algorithm1Config", "absorbing_quantile", float("-inf")),
+    ("Algorithm1Config", "beta_m", float("inf")), ("TabularAlgorithm1Config", "reward_ridge", float("inf")),
 ])  # fmt: skip
 def test_every_numeric_parameter_has_its_range_checked(config, field, value):
     """Each config refuses a value out of its field's range (NaN included) in __post_init__, naming
@@ -140,6 +147,29 @@ def test_every_numeric_parameter_has_its_range_checked(config, field, value):
     with pytest.raises(ValueError, match=field):
         cls(**{field: value})
     cls()  # the defaults pass
+
+
+def test_the_observer_refuses_a_window_no_fit_could_use():
+    """A window of one policy has no improvement in it, and min_policies above the window is never
+    reached: both would leave an observer that never fits, so both are refused at start."""
+    from lfl_nodes.nodes.observer import ObserverNodeConfig
+
+    with pytest.raises(ValueError, match="min_policies must be <= window, got 6 > 5"):
+        ObserverNodeConfig(window=5, min_policies=6)
+    for ok in ({"window": 2}, {"window": 5, "min_policies": 5}, {"window": 0, "min_policies": 9}, {"run_id": "run-1"}):
+        ObserverNodeConfig(**ok)
+
+
+def test_check_range_refuses_nan_and_inf_on_either_side():
+    from types import SimpleNamespace
+
+    from lfl_nodes.core.config_help import check_range
+
+    for v in (float("nan"), float("inf"), float("-inf")):
+        for bounds in ({"low": 0}, {"high": 1}, {"above": 0}, {"low": -1, "high": 1}):
+            with pytest.raises(ValueError, match=f"x must be .*, got {v}"):
+                check_range(SimpleNamespace(x=v), "x", **bounds)
+    check_range(SimpleNamespace(x=10**400, y=1e308), "x y", 0)  # large but finite (an int past float's range too)
 
 
 @pytest.mark.parametrize("node", ["learner", "observer", "observer_policy"])

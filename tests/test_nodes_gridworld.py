@@ -440,3 +440,106 @@ def test_a_shutdown_that_hangs_ends_the_process_with_its_stacks(processes):
     log = processes.log(p)
     assert "hanging_node: shutting down" in log and "closed; destroying" not in log
     assert "Timeout (0:00:03)!" in log and "in close" in log and "hanging_node.py" in log, log
+
+
+@pytest.fixture
+def policy_node(graph):
+    """An observer_policy node that is never spun: each test calls its callbacks itself."""
+    made = []
+
+    def make(**params):
+        made.append(ObserverPolicyNode(context=graph.context, parameter_overrides=overrides(**params)))
+        return made[-1]
+
+    yield make
+    for n in made:
+        n.close()
+        n.destroy_node()
+
+
+def _grid_model(version: int, reward: np.ndarray):
+    from conftest import grid_reward_model
+
+    from lfl_nodes.core.checkpoint import encode_tensors, sha256
+
+    weights = encode_tensors({"reward": reward})
+    return _mutated(grid_reward_model(version=version), weights=weights, weights_sha256=sha256(weights))
+
+
+def test_a_model_that_fails_while_being_taken_is_counted_and_the_previous_one_kept(policy_node, monkeypatch, capfd):
+    """Any error while taking one model (the solver, the decoder, ...) is refused and counted; the
+    node keeps its model and takes the next good one. Ctrl-C is not swallowed."""
+    from conftest import grid_reward_model
+
+    import lfl_nodes.nodes.observer_policy as observer_policy
+
+    node = policy_node()
+    node.on_model(grid_reward_model(version=1))
+    before = node.policy
+
+    def fail(*a):
+        raise RuntimeError("soft value iteration did not reach tol=1e-12 in 100000 iterations")
+
+    monkeypatch.setattr(observer_policy, "grid_observer_policy", fail)
+    node.on_model(grid_reward_model(version=2))
+    monkeypatch.setattr(observer_policy, "msg_to_reward_model", lambda m: {}["BF16"])  # a decoder error unwrapped
+    node.on_model(grid_reward_model(version=3))
+    assert dict(node.refusals) == {"unusable": 1, "malformed": 1}
+    assert node.version == 1 and node.policy is before and len(node.history) == 1 and node.accepted_models == 1
+    err = capfd.readouterr().err
+    assert "refused reward model v2 of run 'run' (unusable): RuntimeError: soft value iteration" in err
+    assert "refused reward model v3 of run 'run' (malformed): KeyError: 'BF16'" in err
+    monkeypatch.undo()
+
+    def interrupt(*a):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(observer_policy, "grid_observer_policy", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        node.on_model(grid_reward_model(version=4))
+    monkeypatch.undo()
+    node.on_model(grid_reward_model(version=5))
+    assert node.version == 5 and node.accepted_models == 2 and node.refused == 2
+
+
+@pytest.mark.filterwarnings("ignore:invalid value:RuntimeWarning")  # the 0 ln 0 soft_mdp masks, of a hard policy
+def test_a_huge_finite_grid_reward_is_refused_out_of_range(policy_node, capfd):
+    """1e308 is finite but overflows soft value iteration (it ran 100,000 iterations, then raised):
+    refused at the door; a reward at the bound is taken."""
+    from lfl_nodes.core.gridworld import make_gridworld
+    from lfl_nodes.nodes.observer_policy import MAX_GRID_REWARD
+
+    w = make_gridworld()
+    node = policy_node()
+    huge = np.zeros((w.num_states, w.num_actions))
+    huge[3, 1] = 1e308
+    node.on_model(_grid_model(1, huge))
+    assert dict(node.refusals) == {"out_of_range": 1} and node.version == 0 and node.policy is None
+    assert "refused reward model v1 of run 'run' (out_of_range)" in capfd.readouterr().err
+    node.on_model(_grid_model(2, w.r / np.abs(w.r).max() * -MAX_GRID_REWARD))
+    assert node.version == 2 and node.accepted_models == 1 and np.isfinite(node.policy).all()
+    assert np.isfinite(node.history[-1].return_mean)
+
+
+def test_a_waiting_node_holds_only_the_newest_model(policy_node):
+    """While it waits for progress subscribers the node holds one model: an older held one is
+    superseded (counted), a foreign or older arrival is refused and does not displace it."""
+    from conftest import grid_reward_model
+
+    from lfl_msgs.srv import ObserverPolicyStatus
+
+    node = policy_node(run_id="run", wait_for_progress_subscribers=1)
+    for v in (1, 2, 3):
+        node.on_message(grid_reward_model(version=v))
+    node.on_message(grid_reward_model(version=9, run_id="other"))
+    node.on_message(grid_reward_model(version=2))
+    node._drain()  # still no subscriber: nothing taken
+    assert node.pending.version == 3 and node.version == 0 and node.accepted_models == 0
+    assert dict(node.refusals) == {"superseded": 2, "foreign_run": 1, "not_newer": 1}
+    node.cfg.wait_for_progress_subscribers = 0  # as if the watcher matched
+    node._drain()
+    assert node.pending is None and node.version == 3 and node.accepted_models == 1
+    status = node.on_status(ObserverPolicyStatus.Request(), ObserverPolicyStatus.Response())
+    counts = dict(zip(status.refused_reasons, status.refused_counts, strict=True))
+    assert {k: v for k, v in counts.items() if v} == {"superseded": 2, "foreign_run": 1, "not_newer": 1}
+    assert {"out_of_range", "unusable"} <= set(counts)

@@ -6,9 +6,10 @@ import json
 
 import numpy as np
 import pytest
+import safetensors.numpy
 import torch
 
-from lfl_nodes.core.checkpoint import CheckpointError, encode_tensors, header_digest
+from lfl_nodes.core.checkpoint import CheckpointError, encode_tensors, header_digest, sha256
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.policy import GaussianActor
 from lfl_nodes.core.policy_file import META, read_policy, write_policy
@@ -100,3 +101,38 @@ def test_a_policy_that_does_not_fit_its_own_header_is_refused(tmp_path, make, pr
     make(tmp_path)
     with pytest.raises(CheckpointError, match=problem):
         read_policy(tmp_path)
+
+
+def _bf16_payload() -> bytes:
+    """A well-formed safetensors payload of a dtype the numpy loader does not know (it raises KeyError)."""
+    head = json.dumps({"w": {"dtype": "BF16", "shape": [1], "data_offsets": [0, 2]}}).encode()
+    return len(head).to_bytes(8, "little") + head + b"\0\0"
+
+
+def test_weights_that_verify_but_do_not_parse_are_refused_naming_the_file(tmp_path):
+    data = _bf16_payload()
+    with pytest.raises(KeyError):  # what safetensors itself raises for it
+        safetensors.numpy.load(data)
+    name = f"policy_{sha256(data)[:12]}.safetensors"
+    _resign(tmp_path, weights=name, sha256=sha256(data))
+    (tmp_path / name).write_bytes(data)
+    with pytest.raises(CheckpointError, match="not a valid safetensors payload") as e:
+        read_policy(tmp_path)
+    assert str(tmp_path / name) in str(e.value)
+
+
+def test_observer_train_refuses_a_checkpoint_whose_tensors_do_not_decode_naming_it(tmp_path, capsys):
+    """observer_train: weights that verify but do not parse are reported as ``error: <file>: ...``
+    with exit code 1, before any output is made."""
+    import lfl_nodes.nodes.observer_train as observer_train
+    from lfl_nodes.core.checkpoint import RewardHeader, save_checkpoint
+
+    header = RewardHeader(run_id="run", env_id="Pendulum-v1", version=1, policy_indices=[0, 1],
+                          architecture={"kind": "state_mlp", "obs_dim": 3, "act_dim": 1})  # fmt: skip
+    ckpt = save_checkpoint(tmp_path / "ckpt", header, _bf16_payload(), encode_tensors({"w": np.zeros(2, np.float32)}))
+    with pytest.raises(SystemExit) as e:
+        observer_train.main([str(ckpt), "--out", str(tmp_path / "p")])
+    err = capsys.readouterr().err
+    assert e.value.code == 1 and "not a valid safetensors payload (KeyError" in err, err
+    assert "error: " in err and str(ckpt.with_suffix(".safetensors")) in err, err
+    assert not (tmp_path / "p").exists()  # refused before any output

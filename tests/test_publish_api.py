@@ -197,3 +197,69 @@ def test_an_a2c_learner_publishes_sb3s_own_steps_and_terminal_observations(graph
                 assert (t.terminated[i], t.truncated[i]) == (bool(done[e]) and not trunc[e], bool(done[e]) and trunc[e])
                 n_ends += bool(done[e])
     assert n_ends >= 4  # InvertedPendulum falls often under an untrained policy: the ends were exercised
+
+
+def _steps(n: int = 5):
+    s = np.zeros((n, 4), np.float32)
+    return s, s.copy(), np.zeros((n, 1), np.float32), np.zeros(n, bool), np.zeros(n, bool)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "problem"),
+    [
+        ("obs_count", np.nan, "obs_count: must be finite and >= 0"),
+        ("obs_count", -1.0, "obs_count: must be finite and >= 0"),
+        ("policy_index", -1, "policy_index: must be an integer in"),
+        ("env_index", 2**32, "env_index: must be an integer in"),  # over TrajectoryChunk's uint32
+        ("num_actions", 1.0, "num_actions: must be an integer in"),
+    ],
+)
+def test_a_trajectory_with_a_bad_count_or_index_is_refused_naming_the_field(field, value, problem):
+    from dataclasses import replace
+
+    from lfl_nodes.core.trajectory import Trajectory
+
+    good = Trajectory(*_steps(), obs_mean=np.zeros(4), obs_var=np.ones(4), obs_count=10.0).validate()
+    with pytest.raises(TrajectoryError, match=problem) as e:
+        replace(good, **{field: value}).validate()
+    assert e.value.field == field
+
+
+def test_the_api_refuses_a_bad_count_or_index_with_a_trajectory_error_before_sending(graph):
+    import rclpy
+
+    pub = TrajectoryPublisher(graph.add(rclpy.create_node("bad_learner", context=graph.context)))
+    sent = []
+    pub.pub.publish = sent.append
+    for policy_index, kw, problem in [
+        (0, {"obs_mean": np.zeros(4), "obs_var": np.ones(4), "obs_count": np.nan}, "obs_count"),
+        (-1, {}, "policy_index"),  # rosidl would raise AssertionError while filling the message
+        (0, {"env_index": 2**32}, "env_index"),
+    ]:
+        with pytest.raises(TrajectoryError, match=problem):
+            pub.publish(policy_index, *_steps(), **kw)
+    assert sent == [] and pub.published_chunks == 0
+
+
+def test_the_learner_node_stops_on_a_diverged_policy_and_sends_none_of_it(graph, capfd):
+    """A policy whose steps fail validate() (NaN actions: a diverged PPO) stops the run as a
+    failed learner does (exit code 1), with an error naming the policy; none of its envs is sent."""
+    from types import SimpleNamespace
+
+    from lfl_nodes.core.trajectory import Trajectory
+    from lfl_nodes.nodes.learner import LearnerNode
+
+    # So many subscribers awaited that it never starts its own learner: the test hands it a policy.
+    learner = graph.add(LearnerNode(context=graph.context, parameter_overrides=overrides(
+        env_id="gridworld", wait_for_subscribers=1000)))  # fmt: skip
+    sent = []
+    learner.publisher.pub.publish = sent.append
+    good = Trajectory(*_steps())
+    bad = Trajectory(*_steps(), env_index=1)
+    bad.actions[2, 0] = np.nan
+    learner.backend.outcome = lambda step: ([good, bad], (0.0, 0.0, 0, np.nan), 10)
+    learner._publish(SimpleNamespace(policy_index=7))
+    assert sent == [] and learner.published == 0 and learner.invalid_trajectories == 1
+    assert learner.exit_code == 1 and learner.done and learner.timer.is_canceled()
+    graph.wait_for(lambda: "policy 7 produced an invalid trajectory (actions: contains NaN" in capfd.readouterr().err,
+                   5, "the error in the log")  # fmt: skip

@@ -103,3 +103,14 @@ def test_ppo_config_refuses_a_bad_device_or_worker_count():
         with pytest.raises(ValueError, match="no CUDA"):
             PPOConfig(device="cuda")
         assert PPOConfig(device="auto").device == "auto"
+
+
+@pytest.mark.parametrize(
+    ("envs", "steps", "minibatches", "rows", "fewer"),
+    [(1, 8, 16, "of 0 rows", 4), (2, 4, 8, "of 1 rows", 4), (1, 7, 3, "of 2 rows and a last one of 1", 1)],
+)
+def test_ppo_config_refuses_minibatches_of_fewer_than_two_rows(envs, steps, minibatches, rows, fewer):
+    """0 rows crashed the learner's child process; 1 gave NaN advantages (the std of one row)."""
+    with pytest.raises(ValueError, match=f"num_envs \\* num_steps / num_minibatches = .* minibatches {rows}"):
+        PPOConfig(num_envs=envs, num_steps=steps, num_minibatches=minibatches)
+    assert PPOConfig(num_envs=envs, num_steps=steps, num_minibatches=fewer).num_minibatches == fewer

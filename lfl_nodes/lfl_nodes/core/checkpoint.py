@@ -8,6 +8,7 @@ beside ``reward_vNNNN.json`` (the header, including the sha256). Files are writt
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -65,17 +66,22 @@ def encode_tensors(tensors: dict[str, np.ndarray], metadata: dict[str, str] | No
     return st_save({k: np.ascontiguousarray(v) for k, v in tensors.items()}, metadata=metadata)
 
 
-def decode_tensors(data: bytes, expected_sha256: str, what: str) -> dict[str, np.ndarray]:
-    """Verify the checksum, then parse. Raises CheckpointError naming ``what``."""
+def decode_tensors(data: bytes, expected_sha256: str, what: str, *, finite: bool = False) -> dict[str, np.ndarray]:
+    """Verify the checksum, then parse. Raises CheckpointError naming ``what``. ``finite``: also
+    refuse a float tensor holding NaN or inf (a reward model's never does; a diverged fit's would)."""
     if not data:
         raise CheckpointError(f"{what}: no weights")
     digest = sha256(data)
     if digest != expected_sha256:
         raise ChecksumMismatch(f"{what}: sha256 mismatch (got {digest[:12]}..., header says {expected_sha256[:12]}...)")
-    try:
-        return st_load(bytes(data))
-    except (SafetensorError, ValueError) as e:
-        raise CheckpointError(f"{what}: not a valid safetensors payload ({e})") from e
+    try:  # numpy has no BF16 / F8 dtypes: for them the loader raises KeyError
+        tensors = st_load(bytes(data))
+    except (SafetensorError, ValueError, KeyError, TypeError, OverflowError) as e:
+        raise CheckpointError(f"{what}: not a valid safetensors payload ({type(e).__name__}: {e})") from e
+    for name, t in tensors.items() if finite else ():
+        if t.dtype.kind in "fc" and not np.isfinite(t).all():
+            raise CheckpointError(f"{what}: tensor {name} is not finite")
+    return tensors
 
 
 def atomic_write(path: Path, data: bytes, crash_point: str = "") -> None:
@@ -108,7 +114,7 @@ def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, polic
     payloads'. An existing version is never overwritten (CheckpointError)."""
     directory = Path(directory)
     stem = f"reward_v{header.version:04d}"
-    if any(directory.glob(f"{stem}*")):
+    if checkpoint_files(directory / f"{stem}.json"):
         raise CheckpointError(f"{directory / stem}.*: version {header.version} exists; a checkpoint is never "
                               "overwritten")  # fmt: skip
     header.sha256 = sha256(weights)
@@ -128,6 +134,19 @@ _HEADER_TYPES = {"run_id": str, "env_id": str, "version": int, "policy_indices":
                  "policy_architecture": dict, "policy_sha256": str, "commit": str}  # fmt: skip
 
 
+UINT32_MAX = 2**32 - 1  # RewardModel's version and policy_indices are uint32
+
+
+def _finite(v) -> bool:
+    """A JSON number that a float holds, finite (an int past 1e308 is not)."""
+    if not isinstance(v, int | float) or isinstance(v, bool):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def _parse_header(path: Path, fields) -> RewardHeader:
     if not isinstance(fields, dict):
         raise CheckpointError(f"{path}: header is not a JSON object")
@@ -136,20 +155,51 @@ def _parse_header(path: Path, fields) -> RewardHeader:
         raise CheckpointError(f"{path}: header has no header_sha256 (written by an older lfl, or edited)")
     if header_digest(fields) != expected:
         raise CheckpointError(f"{path}: header sha256 mismatch (the JSON was changed after it was written)")
-    unknown, missing = set(fields) - set(_HEADER_TYPES), {"run_id", "env_id", "version"} - set(fields)
+    return _check_fields(path, fields)
+
+
+def _check_fields(path, fields: dict) -> RewardHeader:
+    """The header's fields, checked one by one (the digest proves them unchanged, not sane)."""
+    required = {"run_id", "env_id", "version", "policy_indices", "architecture"}  # RewardHeader has no default
+    unknown, missing = set(fields) - set(_HEADER_TYPES), required - set(fields)
     if unknown or missing:
         raise CheckpointError(f"{path}: header fields unknown {sorted(unknown)} / missing {sorted(missing)}")
     for name, kind in _HEADER_TYPES.items():
         if name in fields and (not isinstance(fields[name], kind) or isinstance(fields[name], bool)):
             raise CheckpointError(f"{path}: header field {name} has type {type(fields[name]).__name__}")
-    if fields["version"] < 1 or not all(isinstance(k, int) and not isinstance(k, bool)
-                                        for k in fields.get("policy_indices", [])):  # fmt: skip
-        raise CheckpointError(f"{path}: header version must be >= 1 and policy_indices integers")
+    if not 1 <= fields["version"] <= UINT32_MAX:
+        raise CheckpointError(f"{path}: header version must be in [1, {UINT32_MAX}], got {fields['version']}")
+    indices = fields["policy_indices"]
+    ints = all(isinstance(k, int) and not isinstance(k, bool) and 0 <= k <= UINT32_MAX for k in indices)
+    if len(indices) < 2 or not ints or any(b <= a for a, b in itertools.pairwise(indices)):  # as a fit makes them
+        raise CheckpointError(f"{path}: header policy_indices must be 2 or more integers in [0, {UINT32_MAX}], "
+                              f"strictly increasing (got {indices[:8]})")  # fmt: skip
     mean, var = fields.get("obs_mean", []), fields.get("obs_var", [])
-    numbers = all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in mean + var)
+    numbers = all(_finite(v) for v in mean + var)
     if len(mean) != len(var) or not numbers or any(v < 0 for v in var):
         raise CheckpointError(f"{path}: header obs_mean / obs_var must be finite numbers of one length, obs_var >= 0")
+    count = fields.get("obs_count", 0.0)
+    if not _finite(count) or count < 0:
+        raise CheckpointError(f"{path}: header obs_count must be finite and >= 0, got {count}")
+    # NaN is a loss not measured (T-REX with no held-out pairs); inf is a diverged fit.
+    losses = fields.get("losses", {})
+    bad = [k for k, v in losses.items() if not _finite(v) and not (isinstance(v, float) and math.isnan(v))]
+    if bad:
+        raise CheckpointError(f"{path}: header losses {bad[:4]} must be numbers, not infinite")
     return RewardHeader(**fields)
+
+
+def check_reward_model(header: RewardHeader, weights: bytes, policy: bytes = b"", what: str = "reward model") -> None:
+    """Raise CheckpointError unless a freshly fitted model is one load_checkpoint would take back:
+    its header as JSON passes the header checks, its tensors are finite. Run before saving it."""
+    try:
+        fields = json.loads(json.dumps(asdict(header)))
+    except (TypeError, ValueError) as e:  # a numpy scalar in the losses, ...
+        raise CheckpointError(f"{what}: header is not JSON ({e})") from e
+    _check_fields(what, fields)
+    decode_tensors(weights, sha256(weights), what, finite=True)
+    if policy:
+        decode_tensors(policy, sha256(policy), f"{what} policy", finite=True)
 
 
 def load_checkpoint(header_path: Path) -> tuple[RewardHeader, bytes, bytes]:
@@ -179,18 +229,32 @@ def _read_tensors(path: Path, sha256: str, header_path: Path) -> bytes:
         raise CheckpointError(f"{path}: missing (header {header_path.name} names it)") from None
     except OSError as e:
         raise CheckpointError(f"{path}: cannot be read ({e})") from e
-    decode_tensors(data, sha256, str(path))
+    decode_tensors(data, sha256, str(path), finite=True)
     return data
 
 
+# Versions are written with at least 4 digits: reward_v0007, reward_v10000.
+_HEADER_NAME = re.compile(r"reward_v(\d{4,})\.json")
+
+
 def checkpoint_headers(directory: Path) -> list[Path]:
-    """Every reward_vNNNN.json in ``directory``, oldest version first."""
-    return sorted(Path(directory).glob("reward_v[0-9][0-9][0-9][0-9].json"))
+    """Every reward_vNNNN.json in ``directory``, oldest version first (by number: v10000 after v9999)."""
+    named = [
+        (int(m.group(1)), p) for p in Path(directory).glob("reward_v*.json") if (m := _HEADER_NAME.fullmatch(p.name))
+    ]
+    return [p for _, p in sorted(named)]
 
 
 def latest_checkpoint(directory: Path) -> Path | None:
     headers = checkpoint_headers(directory)
     return headers[-1] if headers else None
+
+
+def checkpoint_files(header_path: Path) -> list[Path]:
+    """The files of the checkpoint a header names that exist (not a glob: reward_v1000* would take reward_v10000's)."""
+    stem = Path(header_path).with_suffix("")
+    names = (".json", ".safetensors", "_policy.safetensors")
+    return [p for p in (stem.with_name(stem.name + n) for n in names) if p.exists() or p.is_symlink()]
 
 
 def highest_version(directory: Path) -> int:
@@ -199,7 +263,7 @@ def highest_version(directory: Path) -> int:
 
     # Quarantined files keep the number inside their name (checkpoints_reward_v0003.json).
     versions = [
-        int(m.group(1)) for p in Path(directory).glob("*reward_v*") if (m := re.search(r"reward_v(\d{4})", p.name))
+        int(m.group(1)) for p in Path(directory).glob("*reward_v*") if (m := re.search(r"reward_v(\d{4,})", p.name))
     ]
     return max(versions, default=0)
 

@@ -11,6 +11,7 @@ import dataclasses
 import functools
 import inspect
 import io
+import math
 import re
 import tokenize
 
@@ -51,10 +52,12 @@ def field_help(cls: type) -> dict[str, str]:
 def check_range(cfg, names: str, low: float | None = None, high: float | None = None, *,
                 above: float | None = None) -> None:  # fmt: skip
     """Raise ValueError naming the first of ``names`` (space-separated fields of ``cfg``) outside
-    [low, high] (either bound may be None) or not above ``above``; NaN is outside every range."""
+    [low, high] (either bound may be None) or not above ``above``; NaN and +-inf are outside every
+    range (no setting here means "unbounded" by inf: a period, rate or size of inf is a typo)."""
     for name in names.split():
         v = getattr(cfg, name)
-        ok = v == v and (above is None or v > above) and (low is None or v >= low) and (high is None or v <= high)
+        finite = isinstance(v, int) or math.isfinite(v)  # (an int is; math.isfinite overflows past 1e308)
+        ok = finite and (above is None or v > above) and (low is None or v >= low) and (high is None or v <= high)
         if not ok:
             want = [f"> {above}"] if above is not None else []
             if low is not None and high is not None:

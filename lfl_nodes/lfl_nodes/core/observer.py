@@ -28,7 +28,8 @@ from lfl_nodes.core.reward_model import RewardFunction, RewardModelResult
 # the header's; a header or payload that cannot be read; one that does not fit the env (kind, dims,
 # shapes, normalisation, the cloned policy's net); weights that are NaN or Inf; a first MuJoCo model
 # without the cloned policy PPO starts from.
-REFUSE_REASONS = ("foreign_run", "not_newer", "checksum", "malformed", "wrong_env", "not_finite", "no_policy")
+REFUSE_REASONS = ("foreign_run", "not_newer", "checksum", "malformed", "wrong_env", "not_finite", "no_policy",
+                  "out_of_range", "unusable", "superseded")  # fmt: skip
 
 
 class SwappableReward:

@@ -99,6 +99,13 @@ class PPOConfig:
         if a < 0 or 0 < a < n:
             raise ValueError(f"anneal_updates must be 0 or at least num_updates ({n}), got {a}")
         check_range(self, "num_envs num_steps num_updates update_epochs num_minibatches hidden", 1)
+        # Each minibatch's advantages are standardised: one row has no std (NaN), none crashes the learner.
+        n = self.num_envs * self.num_steps
+        mb = n // self.num_minibatches
+        if mb < 2 or n % mb == 1:
+            raise ValueError(f"num_envs * num_steps / num_minibatches = {n} / {self.num_minibatches} gives "
+                             f"minibatches of {mb} rows{' and a last one of 1' if mb >= 2 else ''}: every "
+                             f"minibatch needs at least 2 (fewer num_minibatches or more num_steps)")  # fmt: skip
         check_range(self, "init_log_std", -5, 2)  # std 0.007 .. 7.4: NaN or a typo such as -10 refused
         check_range(self, "learning_rate clip_coef max_grad_norm clip_obs", above=0)
         check_range(self, "gamma gae_lambda", 0, 1)

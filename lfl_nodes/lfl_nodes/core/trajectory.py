@@ -6,6 +6,8 @@ consumes. There are no rewards in it on purpose.
 
 from __future__ import annotations
 
+import math
+import operator
 import re
 from dataclasses import dataclass, field
 
@@ -14,6 +16,7 @@ import numpy as np
 from lfl_nodes.core.normalization import RunningMeanStd
 
 RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+UINT32_MAX = 2**32 - 1  # TrajectoryChunk's policy_index, env_index, num_states, num_actions are uint32
 
 
 def check_run_id(run_id: str) -> str:
@@ -130,8 +133,21 @@ class Trajectory:
             raise TrajectoryError("num_steps", "a chunk needs at least one step")
         if d == 0:
             raise TrajectoryError("obs_dim", "must be >= 1")
-        if self.num_states < 0 or self.num_actions < 0:
-            raise TrajectoryError("num_states", "num_states and num_actions must be >= 0")
+        # rosidl refuses an out-of-range uint32 with an AssertionError: name the field here instead.
+        for name in ("policy_index", "env_index", "num_states", "num_actions"):
+            v = getattr(self, name)
+            try:
+                ok = 0 <= operator.index(v) <= UINT32_MAX  # int or numpy integer; not a float
+            except TypeError:
+                ok = False
+            if not ok:
+                raise TrajectoryError(name, f"must be an integer in [0, {UINT32_MAX}], got {v!r}")
+        try:
+            count = float(self.obs_count)
+        except (TypeError, ValueError):
+            count = math.nan
+        if not (math.isfinite(count) and count >= 0):
+            raise TrajectoryError("obs_count", f"must be finite and >= 0, got {self.obs_count!r}")
         if self.actions.ndim != 2 or self.actions.shape[0] != t or self.actions.shape[1] == 0:
             raise TrajectoryError("actions", f"expected shape ({t}, act_dim>0), got {self.actions.shape}")
         if self.next_observations.shape != (t, d):

@@ -84,6 +84,15 @@ def load_chunk(path: Path) -> tuple[str, int, bool, Trajectory]:
            or (kind is int and isinstance(meta.get(k), bool))]  # fmt: skip
     if bad:
         raise CheckpointError(f"{path}: stored chunk metadata missing or mistyped: {bad}")
+    # Chunks are found (and replaced) by their name: the metadata must say the same, so no index
+    # is negative and no run is another directory's.
+    m = _NAME.match(Path(path).name)
+    named = dict(zip(("policy_index", "env_index", "chunk_index"), map(int, m.groups()), strict=True)) if m else {}
+    named["run_id"] = Path(path).parent.name
+    wrong = [f"{k} {meta[k]!r}" for k in named.keys() | {"policy_index", "env_index", "chunk_index"}
+             if meta[k] != named.get(k)]  # fmt: skip
+    if wrong:
+        raise CheckpointError(f"{path}: stored chunk metadata disagrees with its file name: {', '.join(sorted(wrong))}")
     d, a = meta["obs_dim"], meta["act_dim"]
     try:
         piece = Trajectory(

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 from rclpy.serialization import serialize_message
+from rosbags.rosbag2 import WriterError
 
 from lfl_nodes.core.buffer import ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.trajectory import Trajectory, TrajectoryError, check_run_id
@@ -54,6 +57,18 @@ def export_bag(bag: str | Path, out: str | Path, run_id: str = "") -> list[Path]
     return sorted(out.glob("*.npz"))
 
 
+def _scalar(path: Path, z, name: str, default, integer: bool):
+    """A 0-d schema scalar as int or float; BagError naming the file and the field otherwise."""
+    if name not in z.files:
+        return default
+    v = z[name]
+    if v.shape != ():
+        raise BagError(path, f"{name} must be a scalar, got shape {v.shape}")
+    if v.dtype.kind not in ("iu" if integer else "iuf"):  # no bool, complex, string
+        raise BagError(path, f"{name} must be {'an integer' if integer else 'a number'}, got dtype {v.dtype}")
+    return int(v) if integer else float(v)
+
+
 def load_npz(path: Path) -> Trajectory:
     """One schema file as a validated Trajectory; BagError naming the file otherwise."""
     try:
@@ -62,31 +77,48 @@ def load_npz(path: Path) -> Trajectory:
             if missing:
                 raise BagError(path, f"missing arrays {missing} (see bag_import --help for the schema)")
             get = lambda n, d: z[n] if n in z.files else d  # noqa: E731
+            num = lambda n: _scalar(path, z, n, 0, integer=True)  # noqa: E731
             t = Trajectory(z["observations"].astype(np.float32), z["next_observations"].astype(np.float32),
                            z["actions"].astype(np.float32), z["terminated"].astype(bool), z["truncated"].astype(bool),
-                           int(z["policy_index"]), int(get("env_index", 0)), int(get("num_states", 0)),
-                           int(get("num_actions", 0)), get("obs_mean", np.zeros(0)).astype(np.float64),
+                           num("policy_index"), num("env_index"), num("num_states"), num("num_actions"),
+                           get("obs_mean", np.zeros(0)).astype(np.float64),
                            get("obs_var", np.zeros(0)).astype(np.float64),
-                           float(get("obs_count", 0.0)))  # fmt: skip
+                           _scalar(path, z, "obs_count", 0.0, integer=False))  # fmt: skip
         return t.validate()
-    except (OSError, ValueError, TrajectoryError) as e:
-        raise BagError(path, f"not a trajectory file ({e})") from None
+    # A truncated or damaged zip raises BadZipFile, EOFError or zlib.error, and only when read.
+    except (OSError, EOFError, ValueError, TypeError, zipfile.BadZipFile, zlib.error) as e:
+        raise BagError(path, f"not a trajectory file ({type(e).__name__}: {e})") from None
 
 
 def import_arrays(src: str | Path, bag: str | Path, run_id: str, chunk_steps: int = 2048,
                   storage: str = "mcap") -> int:  # fmt: skip
-    """Every .npz in ``src`` (policy order) -> a new bag of TrajectoryChunks; returns the chunk count."""
+    """Every .npz in ``src`` (policy order) -> a new bag of TrajectoryChunks; returns the chunk count.
+    Every file is read and validated before the bag is opened, and the bag is built beside ``bag``
+    and moved there only once complete: a failure leaves nothing at ``bag``."""
     check_run_id(run_id)
+    if Path(bag).exists():  # a move onto an existing directory would land inside it
+        raise BagError(bag, "output exists")
     files = sorted(Path(src).glob("*.npz"))
     if not files:
         raise BagError(src, "no .npz files")
-    trajs = sorted((load_npz(f) for f in files), key=lambda t: (t.policy_index, t.env_index))
+    loaded = {}
+    for f in files:
+        t = load_npz(f)
+        key = (t.policy_index, t.env_index)
+        if key in loaded:  # two files for one trajectory would make two interleaved chunk sequences
+            raise BagError(f, f"policy {key[0]} env {key[1]} is also in {loaded[key][0].name}")
+        loaded[key] = (f, t)
     n = 0
-    with BagWriter(bag, storage) as w:
-        for t in trajs:
-            for m in trajectory_to_chunks(t, run_id, chunk_steps):
-                w.write(TRAJECTORY_TOPIC, n, serialize_message(m))
-                n += 1
+    try:
+        with built_atomically(bag, ".bag_import.") as tmp, BagWriter(tmp, storage) as w:
+            for _, (_, t) in sorted(loaded.items()):
+                for m in trajectory_to_chunks(t, run_id, chunk_steps):
+                    w.write(TRAJECTORY_TOPIC, n, serialize_message(m))
+                    n += 1
+    except BagError as e:  # it names the temporary directory: name the bag asked for
+        raise BagError(bag, e.problem) from None
+    except (OSError, WriterError) as e:  # e.g. a full disk
+        raise BagError(bag, f"cannot write the bag ({type(e).__name__}: {e})") from None
     return n
 
 

@@ -32,6 +32,7 @@ from lfl_nodes.core.gridworld_learners import GridLearnerConfig, run_learner
 from lfl_nodes.core.metrics import MetricsLog, eta_s
 from lfl_nodes.core.policy import evaluate_both
 from lfl_nodes.core.ppo import PPOConfig, train
+from lfl_nodes.core.trajectory import TrajectoryError
 from lfl_nodes.core.vector_env import check_env_id
 from lfl_nodes.nodes.common import (
     LEARNER_PROGRESS_TOPIC,
@@ -187,6 +188,7 @@ class LearnerNode(Node):
         self.done = False
         self.exit_code = 0
         self.published = 0
+        self.invalid_trajectories = 0  # policies refused by validate(): the run stops at the first
         self.t0 = time.monotonic()
         self.last_publish = 0.0
         self.timer = self.create_timer(self.backend.tick_s, self._tick)
@@ -232,6 +234,17 @@ class LearnerNode(Node):
     def _publish(self, step) -> None:
         stamp = self.get_clock().now().to_msg()
         trajs, (score, std, episodes, mean_action), env_steps = self.backend.outcome(step)
+        try:  # all of this policy's envs before any is sent: none of a bad policy goes out
+            for traj in trajs:
+                traj.validate()
+        except TrajectoryError as e:  # e.g. NaN actions from a diverged policy: the run cannot go on
+            self.invalid_trajectories += 1
+            self.get_logger().error(f"learner failed: policy {step.policy_index} produced an invalid trajectory "
+                                    f"({e}); stopping")  # fmt: skip
+            self.exit_code = 1
+            self.backend.close()  # its later policies would never be read
+            self._finish()
+            return
         for traj in trajs:  # MuJoCo: every env of PPOConfig.publish_envs
             self.publisher.publish_trajectory(traj, block=False)  # acks are awaited in _finish
         rate = env_steps / max(time.monotonic() - self.t0, 1e-9)

@@ -24,7 +24,9 @@ from lfl_nodes.core.algorithm1_tabular import TabularAlgorithm1Config
 from lfl_nodes.core.buffer import REJECT_REASONS, ChunkRejected, TrajectoryBuffer
 from lfl_nodes.core.checkpoint import (
     CheckpointError,
+    check_reward_model,
     check_writable_dir,
+    checkpoint_files,
     checkpoint_headers,
     highest_version,
     load_checkpoint,
@@ -34,7 +36,7 @@ from lfl_nodes.core.config_help import check_range
 from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.metrics import MetricsLog
 from lfl_nodes.core.reward_fitting import ALGORITHMS, fit_reward_model
-from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError
+from lfl_nodes.core.trajectory import ChunkLimits, TrajectoryError, check_run_id
 from lfl_nodes.core.trajectory_store import load_chunk, save_chunk, stored_chunks, stored_runs
 from lfl_nodes.core.trex import TrexConfig
 from lfl_nodes.core.vector_env import check_env_id, env_dims
@@ -72,6 +74,12 @@ class ObserverNodeConfig:
 
     def __post_init__(self):
         check_range(self, "fit_every window min_policies", 0)
+        if self.window == 1:  # one policy shows no improvement: every fit would fail
+            raise ValueError("window must be 0 (all) or >= 2, got 1")
+        if self.window and self.min_policies > self.window:  # a fit would never start
+            raise ValueError(f"min_policies must be <= window, got {self.min_policies} > {self.window}")
+        if self.run_id:
+            check_run_id(self.run_id)  # a directory name on disk: refused here, not at the first chunk
         check_range(self, "fit_period_s", 0, MAX_TIMER_S)  # a timer's period must fit in int64 nanoseconds
         if self.algorithm not in ALGORITHMS:
             raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}, got {self.algorithm!r}")
@@ -102,6 +110,7 @@ class ObserverNode(Node):
         # curve of each phase (written on the worker thread, its only writer).
         self.fit_curve = MetricsLog(out / "metrics" / "algorithm1_progress.csv")
         self.fits_started = 0  # numbers the fits in it, cancelled and failed ones included
+        self.fits_failed = 0  # raised, or gave a model that is not finite: nothing saved or published
         self.fit_seconds: dict[str, float] = {}
         # A fit on the last `window` policies never reads older ones: they stay on disk only.
         self.buffer = TrajectoryBuffer(self.cfg.run_id, self.cfg.env_index, self._env_dims(), self.cfg.window, limits)
@@ -159,11 +168,15 @@ class ObserverNode(Node):
         for ckpt in reversed(checkpoint_headers(self.ckpt_dir)):
             try:
                 header, weights, policy = load_checkpoint(ckpt)
-            except CheckpointError as e:
-                self._quarantine(sorted(ckpt.parent.glob(ckpt.stem + "*")), e)
+                msg = reward_model_to_msg(header, weights, policy)
+            # A header the checks let through but the message refuses (rosidl raises AssertionError
+            # or OverflowError for an out-of-range field) is as corrupt as one they refuse.
+            except (CheckpointError, ValueError, TypeError, AssertionError, OverflowError) as e:
+                error = e if isinstance(e, CheckpointError) else CheckpointError(f"{ckpt}: {type(e).__name__}: {e}")
+                self._quarantine(checkpoint_files(ckpt), error)
                 continue
             self.fitted_on = tuple(header.policy_indices)
-            self.latest_msg = reward_model_to_msg(header, weights, policy)
+            self.latest_msg = msg
             self.model_pub.publish(self.latest_msg)
             self.buffer.run_id = self.buffer.run_id or header.run_id
             self.get_logger().info(f"restored reward model v{header.version} from {ckpt}")
@@ -272,6 +285,7 @@ class ObserverNode(Node):
         try:
             header, weights, policy = future.result()
         except Exception as e:  # a failed fit must not take the node down
+            self.fits_failed += 1
             name = "Algorithm 1" if self.cfg.algorithm == "lfl" else "T-REX"
             self.get_logger().error(f"{name} failed: {type(e).__name__}: {e}")
         else:
@@ -283,9 +297,15 @@ class ObserverNode(Node):
 
     def _publish_fit(self, header, weights, policy) -> None:
         header.version = self.version + 1
+        try:  # a diverged fit (NaN weights, an infinite loss) is a failed fit: a restart would refuse it
+            check_reward_model(header, weights, policy, f"reward model v{header.version}")
+        except CheckpointError as e:
+            self.fits_failed += 1
+            self.get_logger().error(f"fit failed, nothing saved or published: {e}")
+            return
         try:
             path = save_checkpoint(self.ckpt_dir, header, weights, policy)
-        except OSError as e:  # a full or read-only disk: nothing is published that could not be restored
+        except (OSError, CheckpointError) as e:  # a full disk, the version taken: nothing published unsaved
             self.get_logger().error(f"reward model v{header.version} not saved, so not published: {e}")
             return
         self.version = header.version

@@ -1,7 +1,9 @@
 """observer_policy node: acts on the recovered reward, switching to each newer RewardModel.
 
 It verifies every model's sha256 and dims before use (a bad one is refused with a log line and
-counted by reason, core/observer.py's REFUSE_REASONS, which its status service reports), and
+counted by reason, core/observer.py's REFUSE_REASONS, which its status service reports); a model
+that fails in any other way while being taken is refused too ("unusable"), and the node keeps its
+previous one. It
 publishes ObserverProgress scored on the TRUE reward, with the behaviour-cloning baseline (the
 cloned last observed policy) beside it.
 
@@ -55,6 +57,9 @@ from lfl_nodes.nodes.common import (
 from lfl_nodes.nodes.conversions import msg_to_reward_model
 
 PPO_DEFAULTS = {"num_updates": 30}  # the observer's PPO where it differs from the learner's (paper sec. 6.2)
+# |reward| above this is refused: soft value iteration at alpha = 0.3 overflows near 1e308 / alpha
+# and never converges; make_gridworld()'s reward and random ones scaled to 1e6 converge in ms (and to 1e306).
+MAX_GRID_REWARD = 1e6
 
 
 @dataclass
@@ -99,16 +104,20 @@ class GridPolicy:
             return "wrong_env", f"reward tensor must have shape {(S, A)}"
         if not np.all(np.isfinite(reward)):
             return "not_finite", "reward tensor that is not finite (NaN or Inf)"
-        self.policy = grid_observer_policy(self.world, reward)
-        score = grid_score(self.world, self.policy)
+        if np.abs(reward).max() > MAX_GRID_REWARD:
+            return "out_of_range", f"reward tensor beyond +-{MAX_GRID_REWARD:g} (max |r| = {np.abs(reward).max():g})"
+        # Switched to last: a failure before (the node counts it "unusable") leaves the previous model in use.
+        observer = grid_observer_policy(self.world, reward)
+        score = grid_score(self.world, observer)
         bc = policy.get("policy")
         bc_ok = bc is not None and bc.shape == (S, A) and np.allclose(bc.sum(axis=1), 1.0)
         bc_score = grid_score(self.world, bc) if bc_ok else math.nan
         n = self.node
-        n.version = header.version
-        n.metrics.write(reward_model=n.version, policies=len(header.policy_indices), score=score, bc_score=bc_score)
+        n.metrics.write(reward_model=header.version, policies=len(header.policy_indices), score=score,
+                        bc_score=bc_score)  # fmt: skip
         n.publish_progress(header.run_id, header.version, len(header.policy_indices), len(n.history) + 1, 0,
                            (score, 0.0), 0, bc_score, math.nan)  # fmt: skip
+        self.policy, n.version = observer, header.version
         n.get_logger().info(
             f"reward model v{header.version} (policies {header.policy_indices[0]}..{header.policy_indices[-1]}): "
             f"observer J = {score:.3f}, behaviour cloning J = {bc_score:.3f}"
@@ -156,19 +165,20 @@ class PPOPolicy:
             except (RuntimeError, KeyError, ValueError, TypeError) as e:
                 return "wrong_env", f"cloned policy does not load into the env's actor ({type(e).__name__}: {e})"
         if self.proc is not None:
-            node.version, self.num_policies = header.version, len(header.policy_indices)
             self.models.put(model)  # the child swaps it in and says so
+            node.version, self.num_policies = header.version, len(header.policy_indices)
             return None
         if not policy:
             return "no_policy", "no cloned policy to start from"
-        node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
         stats = header.norm
         cfg = replace(self.ppo_cfg, env_id=node.cfg.env_id)
         ctx = multiprocessing.get_context("spawn")
         self.updates, self.models, self.stop = ctx.Queue(), ctx.Queue(), ctx.Event()
         args = (cfg, policy, stats, model, node.cfg, self.updates, self.models, self.stop)
-        self.proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
-        self.proc.start()
+        proc = ctx.Process(target=observer_ppo_worker, name="observer_ppo", daemon=True, args=args)
+        proc.start()  # kept only once started: a failed start leaves no child to send models to
+        self.proc = proc
+        node.version, self.num_policies, self.run_id = header.version, len(header.policy_indices), header.run_id
         self.t0 = time.monotonic()  # the ETA is at the pace since (its start and each evaluation included)
         node.get_logger().info(f"training PPO on reward model v{header.version} for {self.ppo_cfg.num_updates} updates")
         return None
@@ -239,8 +249,8 @@ class ObserverPolicyNode(Node):
         self.refusals: Counter[str] = Counter()  # by reason (REFUSE_REASONS)
         self.accepted_models = 0
         self.progress = self.create_publisher(ObserverProgress, OBSERVER_PROGRESS_TOPIC, PROGRESS_QOS)
-        self.pending: list[RewardModel] = []
-        self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.pending.append, LATCHED_QOS)
+        self.pending: RewardModel | None = None  # the newest model held while waiting for progress subscribers
+        self.create_subscription(RewardModel, REWARD_MODEL_TOPIC, self.on_message, LATCHED_QOS)
         self.create_service(ObserverPolicyStatus, POLICY_STATUS_SERVICE, self.on_status)
         self.create_timer(0.02, self._drain)
         self.get_logger().info(f"waiting for reward models on {REWARD_MODEL_TOPIC}")
@@ -269,25 +279,56 @@ class ObserverPolicyNode(Node):
         response.progress_messages = len(self.history)
         return response
 
-    def _drain(self) -> None:
+    def _waiting(self) -> bool:
         # Progress is volatile (transient-local history did not always reach a late subscriber with
         # Fast DDS 2.14 here), so a demo can ask the node to wait for its watcher.
-        if self.progress.get_subscription_count() < self.cfg.wait_for_progress_subscribers:
+        return self.progress.get_subscription_count() < self.cfg.wait_for_progress_subscribers
+
+    def on_message(self, msg: RewardModel) -> None:
+        """A RewardModel from the topic: taken now, or held while the node waits (the newest only,
+        so a long wait holds one model, not every one sent)."""
+        newest = max(self.version, self.pending.version if self.pending is not None else 0)
+        if self._refused_at_door(msg, newest):  # a foreign or older model never supersedes a held one
             return
-        while self.pending:
-            self.on_model(self.pending.pop(0))
+        if self.pending is not None:
+            self._refuse(self.pending, "superseded", f"v{msg.version} arrived while waiting for progress subscribers")
+        self.pending = msg
+        if not self._waiting():
+            self._take_pending()
+
+    def _take_pending(self) -> None:
+        msg, self.pending = self.pending, None
+        self.on_model(msg)
+
+    def _drain(self) -> None:
+        if self._waiting():
+            return
+        if self.pending is not None:
+            self._take_pending()
         self.backend.drain()
 
-    def on_model(self, msg: RewardModel) -> None:
+    def _refused_at_door(self, msg: RewardModel, newest: int) -> bool:
         if self.cfg.run_id and msg.run_id != self.cfg.run_id:
-            return self._refuse(msg, "foreign_run", f"following {self.cfg.run_id!r}")
-        if msg.version <= self.version:
-            return self._refuse(msg, "not_newer", f"not newer than v{self.version}")
+            self._refuse(msg, "foreign_run", f"following {self.cfg.run_id!r}")
+        elif msg.version <= newest:
+            self._refuse(msg, "not_newer", f"not newer than v{newest}")
+        else:
+            return False
+        return True
+
+    def on_model(self, msg: RewardModel) -> None:
+        if self._refused_at_door(msg, self.version):
+            return None
         try:
             header, tensors, policy = msg_to_reward_model(msg)
         except CheckpointError as e:
             return self._refuse(msg, "checksum" if isinstance(e, ChecksumMismatch) else "malformed", str(e))
-        refusal = self.backend.take(header, tensors, policy)
+        except Exception as e:  # a decoder error not wrapped as CheckpointError: still a bad message
+            return self._refuse(msg, "malformed", f"{type(e).__name__}: {e}")
+        try:
+            refusal = self.backend.take(header, tensors, policy)
+        except Exception as e:  # one bad model must not end the node (the timer would raise): it keeps its previous
+            return self._refuse(msg, "unusable", f"{type(e).__name__}: {e}")
         if refusal is not None:
             return self._refuse(msg, *refusal)
         self.accepted_models += 1
