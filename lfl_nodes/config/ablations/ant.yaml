@@ -64,6 +64,7 @@ variants:
       Ant's reward (forward speed, survival, contact cost) is nearly all in the state; lost on
       HalfCheetah and Reacher (3 seeds each). The clone is the baseline's
   window_5_35:
+    verdict: lost (lfl below clone_reward on the mean action on 3 of 3 seeds; on the baseline's scale lfl 0.06, 0.40, 0.05 against 0.20, 0.51, 0.41, the pooled clone 0.50-0.53 against 0.58-0.67)
     set: {learner.publish_from: 5, observer.window: 7, observer.fit_every: 7}  # the node fits all 7
     arms: [lfl, clone_reward]
     why: a longer window on the same learner run, policies 5..35 every 5 (7 in place of 5, 1.4x the
