@@ -115,6 +115,7 @@ def test_offline_observer_takes_the_live_observers_params_file(recorded, tmp_pat
     (["--alpha-m", "-1"], "alpha_m must be > 0"),
     (["--neural-entropy-coef", "-1"], "entropy_coef"),
     (["--window", "-1"], "--window must be >= 0"),
+    (["--window", "1"], "--window must be 0 (all) or >= 2, got 1"),
     (["--env-id", "NoSuch-v0"], "env_id 'NoSuch-v0' is neither gridworld nor a registered"),
     (["--max-chunk-bytes", "0"], "max_chunk_bytes must be >= 1"),
     (["--params-file", "{tmp}/missing.yaml"], "missing.yaml: params file not found"),

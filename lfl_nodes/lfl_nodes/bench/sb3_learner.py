@@ -32,7 +32,7 @@ import torch
 from lfl_nodes.bench.results import markdown_table, repo_root, stamp, write_results
 from lfl_nodes.bench.table3 import iqm
 from lfl_nodes.core.buffer import TrajectoryBuffer
-from lfl_nodes.core.checkpoint import atomic_write, decode_tensors, load_checkpoint
+from lfl_nodes.core.checkpoint import atomic_write, decode_tensors, latest_checkpoint, load_checkpoint
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.evaluation import normalized_score
 from lfl_nodes.core.observer import reward_function
@@ -103,7 +103,9 @@ def control_arms(run_dir: Path, params_file: str, seed: int, result: dict) -> di
     """PPO from the live observer's last checkpoint's clone on each control, as observer_policy
     trained on the recovered reward: {arm: {"sampled", "mean_action", "normalized",
     "normalized_mean_action"}}."""
-    ckpt = sorted((run_dir / "observer" / "checkpoints").glob("reward_v*.json"))[-1]
+    ckpt = latest_checkpoint(run_dir / "observer" / "checkpoints")  # by version number, not name
+    if ckpt is None:
+        raise FileNotFoundError(f"{run_dir / 'observer' / 'checkpoints'}: no reward model checkpoint")
     header, _, policy_bytes = load_checkpoint(ckpt)
     a = header.architecture
     clone = {k: torch.as_tensor(v) for k, v in decode_tensors(policy_bytes, header.policy_sha256, str(ckpt)).items()}

@@ -184,6 +184,8 @@ def _usage(ap: argparse.ArgumentParser, argv: list[str]):
     for name, low in (("env_index", -1), ("window", 0), ("min_policies", 0)):
         if ns[name] < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {ns[name]}")
+    if ns["window"] == 1:  # one policy shows no improvement, as the live observer says
+        raise ValueError("--window must be 0 (all) or >= 2, got 1")
     tab = TabularAlgorithm1Config(**{f.name: ns[f.name] for f in dataclasses.fields(TabularAlgorithm1Config)})
     neu = Algorithm1Config(**{f.name: ns["neural_" + f.name] for f in dataclasses.fields(Algorithm1Config)})
     trex = TrexConfig(**{f.name: ns["trex_" + f.name] for f in dataclasses.fields(TrexConfig)})
