@@ -72,3 +72,11 @@ variants:
     why: every 2nd policy of 10..30 (11 policies, as the baseline), so that each observed improvement
       is two of the learner's updates and its KL about twice the baseline's. On HalfCheetah it lost
       (3 seeds)
+  state_head:
+    set: {observer.neural_state_head: 128}
+    arms: [lfl]
+    why: a state term c(s) in r, the part of Theorem 2's r_bar that can rank states (ln pi_phi, whose
+      std is state-independent, has the same maximum in every state), on the current default
+      (step 1's state-dependent std). Reacher's reward is nearly all the fingertip's distance to the
+      target, a state quantity. Lost on HalfCheetah (3 seeds, before reward scaling). The clone is
+      the baseline's
