@@ -73,6 +73,7 @@ variants:
       is two of the learner's updates and its KL about twice the baseline's. On HalfCheetah it lost
       (3 seeds)
   state_head:
+    verdict: not adopted (lfl paired -0.12 [-0.61, +0.16] on 3 seeds, -0.61 / +0.16 / +0.10; P(lfl > clone_reward) 0.22 on the mean action)
     set: {observer.neural_state_head: 128}
     arms: [lfl]
     why: a state term c(s) in r, the part of Theorem 2's r_bar that can rank states (ln pi_phi, whose
