@@ -81,3 +81,10 @@ variants:
       (step 1's state-dependent std). Reacher's reward is nearly all the fingertip's distance to the
       target, a state quantity. Lost on HalfCheetah (3 seeds, before reward scaling). The clone is
       the baseline's
+  consistency_3000:
+    set: {observer.neural_consistency_steps: 3000}
+    arms: [lfl]
+    why: 3000 steps of the consistency fit (step 4) in place of 1000. Step 4, inverting the
+      improvements, is all that lfl's reward adds to clone_reward's ln pi_phi, from which it starts;
+      if 1000 full-batch steps leave r_phi near that start, the action term keeps ranking actions by
+      closeness to the clone. The clone is the baseline's
