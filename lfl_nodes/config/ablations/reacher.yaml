@@ -82,6 +82,7 @@ variants:
       target, a state quantity. Lost on HalfCheetah (3 seeds, before reward scaling). The clone is
       the baseline's
   consistency_3000:
+    verdict: lost (lfl paired -0.11 [-0.17, -0.02] on 3 seeds, lower on every seed)
     set: {observer.neural_consistency_steps: 3000}
     arms: [lfl]
     why: 3000 steps of the consistency fit (step 4) in place of 1000. Step 4, inverting the
