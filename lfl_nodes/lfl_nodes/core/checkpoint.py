@@ -24,6 +24,7 @@ from safetensors.numpy import save as st_save
 
 from lfl_nodes.core.faults import kill_point
 from lfl_nodes.core.normalization import RunningMeanStd
+from lfl_nodes.core.trajectory import UINT32_MAX  # also the bound of RewardModel's version and policy_indices
 
 
 class CheckpointError(ValueError):
@@ -132,9 +133,6 @@ def save_checkpoint(directory: Path, header: RewardHeader, weights: bytes, polic
 _HEADER_TYPES = {"run_id": str, "env_id": str, "version": int, "policy_indices": list, "architecture": dict,
                  "losses": dict, "obs_mean": list, "obs_var": list, "obs_count": (int, float), "sha256": str,
                  "policy_architecture": dict, "policy_sha256": str, "commit": str}  # fmt: skip
-
-
-UINT32_MAX = 2**32 - 1  # RewardModel's version and policy_indices are uint32
 
 
 def _finite(v) -> bool:
