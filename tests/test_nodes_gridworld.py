@@ -433,6 +433,18 @@ def test_a_ctrl_c_during_shutdown_does_not_cut_the_cleanup_short(processes):
     assert "closed cleanly" in log and "shutdown complete" in log and "Traceback" not in log, log
 
 
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_the_node_from_its_main_thread_with_its_context_up(processes, sig):
+    # rclpy's own handler shut the context down from its C++ thread under the spinning main thread,
+    # which once hung a node in DDS until SIGTERM; the node's main thread stops it, in order.
+    p = processes.python("ctrl_c_node.py")
+    processes.wait_for_line(p, "spinning")
+    p.send_signal(sig)
+    assert processes.wait(p, timeout=60) == 0, processes.log(p)
+    log = processes.log(p)
+    assert "context up at close: True" in log and "shutdown complete" in log and "Traceback" not in log, log
+
+
 def test_a_shutdown_that_hangs_ends_the_process_with_its_stacks(processes):
     processes.env["LFL_SHUTDOWN_GRACE_S"] = "3"
     p = processes.python("hanging_node.py")

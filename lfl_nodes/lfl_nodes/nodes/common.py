@@ -19,6 +19,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
 from lfl_nodes.core.config_help import field_help
 
@@ -187,7 +188,7 @@ def _read_params_files(argv: list[str]) -> None:
 
 def _close_node(node, code: int) -> None:
     """The node's close(), then destroy_node; each step logged so that a shutdown that hangs shows where
-    (print, not the logger: after Ctrl-C the context that carries /rosout is already gone)."""
+    (print, not the logger: the context that carries /rosout may already be gone)."""
     name = node.get_name()
     print(f"[lfl] {name}: shutting down", flush=True)
     close = getattr(node, "close", None)
@@ -205,18 +206,52 @@ def _close_node(node, code: int) -> None:
         os._exit(code)
 
 
+# Set by SIGINT / SIGTERM in a node's own process; _spin ends within one spin_once timeout.
+_STOP = threading.Event()
+_SPINNING = False
+
+
+def _on_stop_signal(signum, frame) -> None:
+    # rclpy's own handlers shut the context down from its C++ signal thread while the main thread is
+    # still inside rcl_wait or unwinding it; under load that raced into a hang in DDS (a node that
+    # ignored Ctrl-C until SIGTERM). Here the main thread alone stops: loop exit, close, shutdown.
+    _STOP.set()
+    if not _SPINNING:
+        raise KeyboardInterrupt  # still starting: abort the start the way Ctrl-C always did
+
+
+def _install_stop_signals() -> bool:
+    """Our SIGINT / SIGTERM handlers in place of rclpy's; False off the main thread (rclpy's stay)."""
+    if threading.current_thread() is not threading.main_thread():
+        return False
+    _STOP.clear()
+    signal.signal(signal.SIGINT, _on_stop_signal)
+    signal.signal(signal.SIGTERM, _on_stop_signal)
+    return True
+
+
 def _spin(node) -> int:
     """Spin ``node`` on a SingleThreadedExecutor until Ctrl-C or the node asks to stop; its exit code."""
+    global _SPINNING
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    while rclpy.ok() and not getattr(node, "done", False):
+    _SPINNING = True
+    try:
+        _spin_until_stopped(executor, node)
+    finally:
+        _SPINNING = False
+        executor.shutdown(timeout_sec=0)
+    return getattr(node, "exit_code", 0)
+
+
+def _spin_until_stopped(executor, node) -> None:
+    while rclpy.ok() and not _STOP.is_set() and not getattr(node, "done", False):
         try:
             executor.spin_once(timeout_sec=0.1)
         except RCLError:
             if rclpy.ok():
                 raise
-            break  # SIGINT shut the context down between ok() and the wait: a race, not an error
-    return getattr(node, "exit_code", 0)
+            break  # the context was shut down between ok() and the wait: a race, not an error
 
 
 def _teardown(node, code: int) -> None:
@@ -231,6 +266,7 @@ def _teardown(node, code: int) -> None:
         # the main thread next checks: on a loaded host that can be mid-cleanup or after it (a
         # traceback at exit). Cleanup is bounded by the watchdog above, so ignore it from here.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a kill during cleanup is a kill
     if node is not None:
         _close_node(node, code)
     if rclpy.ok():
@@ -251,7 +287,9 @@ def spin_node(node_factory, args=None, expected: tuple[type[Exception], ...] = (
     _SPIN_ARGV = argv
     try:
         _read_params_files(argv)
-        rclpy.init(args=argv)  # RCLError on what rcl's parser alone refuses
+        own_signals = _install_stop_signals()
+        options = SignalHandlerOptions.NO if own_signals else None
+        rclpy.init(args=argv, signal_handler_options=options)  # RCLError on what rcl's parser alone refuses
     except (ConfigError, RCLError) as e:
         print(f"error: {' '.join(str(e).split())}", file=sys.stderr, flush=True)
         return 2
