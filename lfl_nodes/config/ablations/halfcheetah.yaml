@@ -33,6 +33,11 @@ variants:
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)
+  all_envs_default:
+    set: {learner.publish_envs: all}
+    arms: [lfl, clone_reward]
+    why: all_envs again on today's params file (the observer's reward scaling on), so that its verdict
+      is one on the default; the row above is its reference on the older base
   window_20_40:
     verdict: lost
     base: {observer_policy.norm_reward: false}  # measured before the observer's reward scaling

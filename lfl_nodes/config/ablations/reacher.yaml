@@ -39,6 +39,11 @@ variants:
       50-step episode draws a new target, so env 0 shows each policy 41 targets; lfl's reward and
       the clone that both arms start from are fitted on them, and lfl moves the mean away from a
       good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
+  all_envs_default:
+    set: {learner.publish_envs: all}
+    arms: [lfl, clone_reward]
+    why: all_envs again on today's params file (step 1's state-dependent std), so that its verdict
+      is one on the default; the row above is its reference on the older base
   residual_alpha:
     base: {observer.neural_policy_std: fixed}  # measured before step 1's state-dependent std
     verdict: lost
@@ -48,6 +53,11 @@ variants:
       reward ranks segments well (correlation 0.96) but is dominated by the action term, which ranks
       policies by how close they act to the clone; this keeps only what inverting the improvements
       added to step 3. On HalfCheetah it lost (3 seeds, before reward scaling)
+  residual_alpha_default:
+    set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
+    arms: [lfl]
+    why: residual_alpha again on today's params file (step 1's state-dependent std), so that its
+      verdict is one on the default; the row above is its reference on the older base
   state_std:
     verdict: kept, the params-file default (paired +0.12 [+0.01, +0.22] on 5 seeds, still below clone_reward)
     base: {observer.neural_policy_std: fixed}  # measured before it was the default
