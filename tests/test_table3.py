@@ -9,6 +9,7 @@ import torch
 
 from lfl_nodes.bench import table3
 from lfl_nodes.bench.experiment import ARMS, MODES
+from lfl_nodes.core.algorithm1 import Algorithm1Config, fit_reward
 from lfl_nodes.core.controls import clone_reward_model, zero_reward
 from lfl_nodes.core.normalization import RunningMeanStd
 from lfl_nodes.core.observer import reward_function
@@ -64,6 +65,30 @@ def test_trex_time_recovers_a_reward_that_rises_with_the_learners_progress():
     r = fn(states, np.zeros((len(states), 1), np.float32))
     assert abs(r.mean()) < 1e-3 and r.std() == pytest.approx(1.0, rel=1e-3)
     assert np.array_equal(fn(states[:5], np.ones((5, 1), np.float32)), fn(states[:5], np.zeros((5, 1), np.float32)))
+
+
+def test_algorithm1s_ranking_term_makes_later_policies_snippets_earn_more():
+    rng = np.random.default_rng(0)
+
+    def episodes(level, n):  # the learner's actions are noise: only its states show its progress
+        out = progress_episodes(level, n, 100, rng)
+        for e in out:
+            e["actions"] = rng.normal(0, 1, (100, 1)).astype(np.float32)
+        return out
+
+    trajs = [as_trajectory(episodes(0.3 * k, 6), k) for k in range(6)]
+    held = [e for lv in (0.15, 0.75, 1.35, 1.8) for e in episodes(lv, 3)]
+    segs = draw_segments(held, 100, 50, 50, np.random.default_rng(1))
+    corr = {}
+    for w in (0.0, 1.0):
+        cfg = Algorithm1Config(policy_steps=150, reward_init_steps=150, consistency_steps=400, state_head=16,
+                               rank_weight=w, seed=0)  # fmt: skip
+        model = fit_reward(trajs, cfg)
+        corr[w] = return_correlation(held, segs, reward_function(model))
+        assert ("rank" in model.losses) == (w > 0)
+    assert corr[1.0] > 0.9 and corr[1.0] > corr[0.0] + 0.2, corr
+    with pytest.raises(ValueError, match="rank_weight"):
+        Algorithm1Config(rank_weight=-1.0)
 
 
 def test_preference_pairs_prefer_the_later_policy_starting_no_earlier_in_its_episode():

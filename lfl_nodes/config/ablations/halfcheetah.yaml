@@ -117,3 +117,11 @@ variants:
       held (an untrained critic's first advantages are noise that the clone follows). Measured here
       first, where a seed costs 12 minutes, for Ant, where even the true reward gains under half of
       the learner's improvement in 30 updates from the clone
+  rank_term:
+    set: {observer.neural_rank_weight: 1.0}
+    arms: [lfl]
+    why: a time-order ranking term in step 4 (weight 1), trex_time's Bradley-Terry loss on r_phi's
+      summed rewards over snippet pairs of the observed policies, the later policy's preferred. lfl's
+      reward ranks segments poorly here (correlation 0.10) where trex_time's, fitted on the same
+      pairs, leads on the mean action; the term asks r_phi for both the inversion and the ranking.
+      The clone is the baseline's

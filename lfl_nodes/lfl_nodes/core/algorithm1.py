@@ -103,6 +103,14 @@ class Algorithm1Config:
     # average policy, and a learner that is still improving is ahead of that average.
     clone_pool_init: bool = False
     consistency_steps: int = 1000  # Adam steps of the consistency fit (step 4)
+    # Weight of a time-order ranking term in step 4 (0 = off, the paper's fit). The consistency
+    # targets fix r_phi only up to shaping, pair by pair, on the learner's own (s, a); PPO sums r
+    # along its own rollouts. The term is trex_time's Bradley-Terry loss on r_phi's summed rewards
+    # over snippet pairs of the observed policies (the later policy's preferred), so that whole
+    # snippets of later policies earn more, as the learner's progress says they should.
+    rank_weight: float = 0.0
+    rank_snippet_steps: int = 50  # steps per ranking snippet (shorter where an episode is shorter)
+    rank_pairs: int = 64  # snippet pairs in each step's ranking term (drawn from 4000 made once)
     policy_hidden: int = 64  # like the PPO actor
     shaping_hidden: int = 128  # one tanh layer, for psi and rho
     # Hidden units of a state term c(s) added to r = ln pi_phi(a|s) (0 = the paper's pure
@@ -150,7 +158,8 @@ class Algorithm1Config:
             raise ValueError(
                 f"holdout must be in [0, 1) and learning_rate > 0, got {self.holdout}, {self.learning_rate}"
             )
-        for name in ("policy_steps", "kl_steps", "reward_init_steps", "consistency_steps", "patience", "state_head"):
+        for name in ("policy_steps", "kl_steps", "reward_init_steps", "consistency_steps", "patience", "state_head",
+                     "rank_snippet_steps", "rank_pairs"):  # fmt: skip
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.eval_every < 1 or self.policy_hidden < 1 or self.shaping_hidden < 1 or self.clip_obs <= 0:
@@ -159,7 +168,8 @@ class Algorithm1Config:
             raise ValueError(f"batch_pairs must be >= 0, got {self.batch_pairs}")
         check_range(self, "learning_rate clip_obs", above=0)  # the tests above let NaN through
         check_range(self, "policy_hidden state_head", high=MAX_WIDTH)  # wider: a model every observer refuses
-        check_range(self, "entropy_coef clone_window seed beta_m", 0)
+        check_range(self, "entropy_coef clone_window seed beta_m rank_weight", 0)
+        check_range(self, "rank_snippet_steps rank_pairs", 1)
         check_range(self, "absorbing_quantile", high=1)  # < 0: off
         check_range(self, "max_fit_mib", 1)
         check_range(self, "residual_scale", high=10, above=0)
@@ -286,7 +296,9 @@ def fit_reward(trajectories: list[Trajectory], cfg: Algorithm1Config, should_sto
     init_density = {k: v.detach().clone() for k, v in density.state_dict().items()}
     clock.done("reward_init")
     s_last = obs.normalized("observations", lambda k: obs.norms[-1], last=obs.K)
-    final = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
+    final, rank_loss = fit_consistency(obs, s_last, target, reward, cfg, should_stop)
+    if cfg.rank_weight > 0:
+        fit_losses["rank"] = rank_loss
     if cfg.residual:
         fitted = reward
         reward = RewardNet(1, d, a_dim, hidden, cfg.state_head, residual=True, residual_scale=cfg.residual_scale)

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from lfl_nodes.core.policy_fits import BatchedMLP, Sampler, StopCheck, fit_loop
+from lfl_nodes.core.preferences import preference_pairs
 from lfl_nodes.core.reward_model import RewardNet
 
 if TYPE_CHECKING:
@@ -17,8 +18,9 @@ if TYPE_CHECKING:
 
 
 def fit_consistency(obs: Observed, s_last: torch.Tensor, target: torch.Tensor, reward: RewardNet,
-                       cfg: Algorithm1Config, should_stop: StopCheck) -> float:  # fmt: skip
-    """Fit r_phi and one shaping network per improvement to the targets; returns the final loss.
+                       cfg: Algorithm1Config, should_stop: StopCheck) -> tuple[float, float]:  # fmt: skip
+    """Fit r_phi and one shaping network per improvement to the targets (plus ``cfg.rank_weight``
+    times the ranking term); returns the final consistency and ranking losses (NaN: no ranking).
     All states on the last policy's normalisation (the reward model's)."""
     K, d, a_dim = obs.K, s_last.shape[-1], obs.acts.shape[-1]
     last = obs.norms[-1]
@@ -50,8 +52,47 @@ def fit_consistency(obs: Observed, s_last: torch.Tensor, target: torch.Tensor, r
         resid = target[:, i] - r - shaping(s)[..., 0] + cfg.gamma * live[:, i] * shaping(s2_states[:, i])[..., 0]
         return ((resid**2 * m).sum(1) / m.sum(1).clamp(min=1)).sum()
 
+    rank = _RankTerm(obs, cfg) if cfg.rank_weight > 0 else None
+    last_loss = {"consistency": float("nan"), "rank": float("nan")}
+
+    def loss():
+        c = consistency()
+        last_loss["consistency"] = float(c.detach())
+        if rank is None:
+            return c
+        r = rank(reward)
+        last_loss["rank"] = float(r.detach())
+        return c + cfg.rank_weight * r
+
     params = list(reward.parameters()) + list(shaping.parameters())
-    return fit_loop(params, consistency, cfg.consistency_steps, cfg.learning_rate, should_stop)
+    fit_loop(params, loss, cfg.consistency_steps, cfg.learning_rate, should_stop)
+    return last_loss["consistency"], last_loss["rank"]
+
+
+class _RankTerm:
+    """The Bradley-Terry loss of r_phi's summed rewards on time-order snippet pairs of all K + 1
+    observed policies (the later policy's snippet preferred), a minibatch of pairs per call."""
+
+    POOL = 4000  # pairs drawn once; each step takes cfg.rank_pairs of them
+
+    def __init__(self, obs: Observed, cfg: Algorithm1Config):
+        last = obs.norms[-1]
+        states = np.concatenate([last.normalize(t.observations, obs.clip) for t in obs.trajectories])
+        self.states = torch.as_tensor(states, dtype=torch.float32, device=obs.device)
+        actions = np.concatenate([t.actions for t in obs.trajectories])
+        self.actions = torch.as_tensor(actions, dtype=torch.float32, device=obs.device)
+        idx, mask = preference_pairs(obs.trajectories, self.POOL, cfg.rank_snippet_steps,
+                                     np.random.default_rng(cfg.seed + 3))  # fmt: skip
+        self.idx, self.mask = torch.as_tensor(idx, device=obs.device), torch.as_tensor(mask, device=obs.device)
+        self.sample = Sampler(self.POOL, cfg.rank_pairs, cfg.seed + 4, obs.device)
+
+    def __call__(self, reward: RewardNet) -> torch.Tensor:
+        b = self.sample()
+        rows, m = self.idx[b], self.mask[b]  # (n, 2, L), (n, L)
+        d, a_dim = self.states.shape[1], self.actions.shape[1]
+        r = reward(self.states[rows].reshape(1, -1, d), self.actions[rows].reshape(1, -1, a_dim)).reshape(rows.shape)
+        z = (r * m[:, None]).sum(-1)
+        return torch.nn.functional.softplus(z[:, 0] - z[:, 1]).mean()  # -ln P(later preferred)
 
 
 def _states_and_successors(obs: list[np.ndarray], next_obs: list[np.ndarray], rows: int = 0
