@@ -54,6 +54,7 @@ variants:
       policies by how close they act to the clone; this keeps only what inverting the improvements
       added to step 3. On HalfCheetah it lost (3 seeds, before reward scaling)
   residual_alpha_default:
+    verdict: lost (lfl -7.30 / -5.21 / -4.74 on the mean action, reward correlation -0.48..-0.87, 3 seeds)
     set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
     arms: [lfl]
     why: residual_alpha again on today's params file (step 1's state-dependent std), so that its
