@@ -125,3 +125,8 @@ variants:
       reward ranks segments poorly here (correlation 0.10) where trex_time's, fitted on the same
       pairs, leads on the mean action; the term asks r_phi for both the inversion and the ranking.
       The clone is the baseline's
+  rank_term_10:
+    set: {observer.neural_rank_weight: 10.0}
+    arms: [lfl]
+    why: rank_term with weight 10, where the ranking dominates step 4 (at weight 1 the consistency
+      loss still fell from about 41 to 20 over the fit). The clone is the baseline's
