@@ -34,6 +34,7 @@ variants:
     arms: [lfl, clone_reward]
     why: all 32 of the learner's envs per policy (65,536 pairs, 32x the data of env 0)
   all_envs_default:
+    verdict: not adopted (lfl paired -0.01 [-0.12, +0.15] on the mean action, P(lfl > clone_reward) 0.44; below clone_reward sampled on every seed, 3 seeds)
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all_envs again on today's params file (the observer's reward scaling on), so that its verdict
