@@ -119,6 +119,7 @@ variants:
       first, where a seed costs 12 minutes, for Ant, where even the true reward gains under half of
       the learner's improvement in 30 updates from the clone
   rank_term:
+    verdict: "open, the first lever up on the mean action: lfl paired +0.07 [+0.00, +0.16] on 5 seeds, above clone_reward on every seed (IQM 0.96 against 0.93); sampled -0.12 [-0.36, +0.05]. Not yet the default: Table 3's HalfCheetah row would have to be rerun on it"
     set: {observer.neural_rank_weight: 1.0}
     arms: [lfl]
     why: a time-order ranking term in step 4 (weight 1), trex_time's Bradley-Terry loss on r_phi's
