@@ -270,10 +270,12 @@ def test_a_corrupt_latest_checkpoint_is_quarantined_and_its_version_never_reused
     assert not (tmp_path / "chunks" / ".half_written.tmp").exists()
     assert sum(second.buffer.rejected.values()) == 0  # restoring counts no live rejects
     assert second.request_fit()
-    # (read from this thread while the executor writes: wait for the newest version's file too)
+    newest = lambda: max(int(p.stem[8:12]) for p in ckpt.glob("reward_v*.json"))  # noqa: E731
+    # Read from this thread while the executor fits and writes (a restore can queue a second fit
+    # behind the requested one): wait until the newest file on disk is the observer's version.
     g2.wait_for(lambda: second.version > last and second.future is None and second.pending_window is None
-                and (ckpt / f"reward_v{second.version:04d}.json").exists(), 60, "new fits")  # fmt: skip
-    assert sorted(int(p.stem[8:12]) for p in ckpt.glob("reward_v*.json"))[-1] == second.version
+                and newest() == second.version, 60, "new fits")  # fmt: skip
+    assert not (ckpt / f"reward_v{last:04d}.json").exists()  # the quarantined version is never written again
     assert {p.name: p.read_bytes() for p in ckpt.glob(f"reward_v{last - 1:04d}*")} == good  # untouched
 
 
