@@ -128,6 +128,7 @@ variants:
       pairs, leads on the mean action; the term asks r_phi for both the inversion and the ranking.
       The clone is the baseline's
   rank_term_10:
+    verdict: lost (lfl 1.18 / 0.74 / 0.74 on the mean action against weight 1's 1.19 / 0.93 / 0.87, 3 seeds)
     set: {observer.neural_rank_weight: 10.0}
     arms: [lfl]
     why: rank_term with weight 10, where the ranking dominates step 4 (at weight 1 the consistency
