@@ -53,20 +53,18 @@ def fit_consistency(obs: Observed, s_last: torch.Tensor, target: torch.Tensor, r
         return ((resid**2 * m).sum(1) / m.sum(1).clamp(min=1)).sum()
 
     rank = _RankTerm(obs, cfg) if cfg.rank_weight > 0 else None
-    last_loss = {"consistency": float("nan"), "rank": float("nan")}
+    final = {"consistency": torch.tensor(float("nan")), "rank": torch.tensor(float("nan"))}
 
-    def loss():
-        c = consistency()
-        last_loss["consistency"] = float(c.detach())
+    def loss():  # keeps the last terms as tensors: no device sync per step
+        final["consistency"] = c = consistency()
         if rank is None:
             return c
-        r = rank(reward)
-        last_loss["rank"] = float(r.detach())
+        final["rank"] = r = rank(reward)
         return c + cfg.rank_weight * r
 
     params = list(reward.parameters()) + list(shaping.parameters())
     fit_loop(params, loss, cfg.consistency_steps, cfg.learning_rate, should_stop)
-    return last_loss["consistency"], last_loss["rank"]
+    return float(final["consistency"].detach()), float(final["rank"].detach())
 
 
 class _RankTerm:
