@@ -7,6 +7,9 @@
 # return (observer_policy norm_reward, VecNormalize's reward scaling); unscaled, its critic's
 # loss is in the thousands and the shared gradient-norm clip starves the actor. Paired on the
 # same learner runs, lfl's mean-action score +0.45 [+0.19, +0.92] over 3 seeds (table3_ablations.md).
+# Not the paper's: step 4 also ranks the observed policies' snippets in time order (neural_rank_weight,
+# trex_time's loss on r_phi); paired, lfl's mean-action score +0.07 [+0.00, +0.16] over 5 seeds and
+# above clone_reward on each (table3_ablations.md, rank_term).
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5
@@ -30,6 +33,7 @@ observer:
     neural_reward_init_steps: 3000   # unused with drift (its clone is its last policy)
     neural_consistency_steps: 1000
     neural_policy_model: drift
+    neural_rank_weight: 1.0          # 0 = the paper's step 4
 observer_policy:
   ros__parameters:
     env_id: HalfCheetah-v5
