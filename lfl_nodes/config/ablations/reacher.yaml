@@ -100,3 +100,11 @@ variants:
       improvements, is all that lfl's reward adds to clone_reward's ln pi_phi, from which it starts;
       if 1000 full-batch steps leave r_phi near that start, the action term keeps ranking actions by
       closeness to the clone. The clone is the baseline's
+  rank_term:
+    set: {observer.neural_rank_weight: 1.0}
+    arms: [lfl]
+    why: the time-order ranking term in step 4 (weight 1; trex_time's Bradley-Terry loss on r_phi's
+      summed rewards over snippet pairs of the observed policies), kept on HalfCheetah (+0.07 on the
+      mean action over 5 seeds). Here lfl's reward already ranks segments well (correlation 0.96)
+      and trex_time's does not (0.66), so the question is whether it moves lfl above clone_reward.
+      The clone is the baseline's
