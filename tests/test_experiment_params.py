@@ -24,6 +24,14 @@ def test_the_halfcheetah_file_is_the_papers_experiment():
     assert hopper.algorithm1.absorbing_quantile == 0.0 and hopper.algorithm1.clone_window == 0
 
 
+def test_the_demos_file_is_the_halfcheetah_experiment_with_a_shorter_observer():
+    # The demo keeps its own file (a shorter observer run); it must not drift from the benchmark's.
+    demo = experiment_from_params(CONFIG / "demo_halfcheetah.yaml")
+    bench = experiment_from_params(CONFIG / "mujoco_halfcheetah.yaml")
+    shorter = replace(bench, observer_updates=20, observer=replace(bench.observer, num_updates=20))
+    assert demo.observer_updates == 20 and demo == shorter
+
+
 def test_a_seed_shifts_every_seed_and_overrides_act_as_the_file():
     sets = {"observer.neural_state_head": 64, "observer_policy.num_updates": 5}
     cfg = experiment_from_params(CONFIG / "mujoco_halfcheetah.yaml", seed=3, overrides=sets)

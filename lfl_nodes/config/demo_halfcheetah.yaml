@@ -1,6 +1,7 @@
 # scripts/demo's default run: mujoco_halfcheetah.yaml (the paper's learner, observed updates 30..40,
-# Algorithm 1 with the drift policy model) with the observer's PPO cut from 30 to 20 updates; its
-# reward scaled as in every mujoco file (norm_reward). The committed run, docs/results/demo/, is this file's.
+# Algorithm 1 with the drift policy model and the ranking term) with the observer's PPO cut from 30
+# to 20 updates; its reward scaled as in every mujoco file (norm_reward). tests/test_experiment_params.py
+# checks that the two files differ only there.
 learner:
   ros__parameters:
     env_id: HalfCheetah-v5
@@ -18,6 +19,7 @@ observer:
     fit_every: 11        # one fit once all 11 observed policies are in
     window: 11
     neural_policy_model: drift
+    neural_rank_weight: 1.0          # 0 = the paper's step 4
 observer_policy:
   ros__parameters:
     env_id: HalfCheetah-v5
