@@ -180,7 +180,7 @@ def test_the_ablation_table_compares_with_the_baselines_clone_only_where_the_clo
     assert rows["soft_observer"]["p_lfl_gt_clone_mean_action"] == 1.0
     md = (tmp_path / "table3_ablations.md").read_text()
     assert "`observer.neural_state_head=128`" in md and "0.70 [0.70, 0.70] (b)" in md
-    assert "Not run yet: `all_envs` (`learner.publish_envs=all`)" in md
+    assert f"Not run yet on {env}: `all_envs` (`learner.publish_envs=all`)" in md
     # what the file says was decided from a row is printed beside its reason
     assert f"- `residual` (**{spec['variants']['residual']['verdict']}**): " in md
 

@@ -296,7 +296,9 @@ def _section(spec: dict, env: str, rows: list[dict], not_run: list[dict]) -> str
                 "fields named; rerunning this ablation file reruns them): " + ", ".join(stale_rows) + ".")  # fmt: skip
     if not_run:
         why += (
-            "\n\nNot run yet: " + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run) + "."
+            f"\n\nNot run yet on {env}: "
+            + ", ".join(f"`{r['variant']}` ({sets(r['set']) or 'control'})" for r in not_run)
+            + "."
         )
     return f"## {env}\n\n`scripts/bench_ablations {spec['_path']}`\n\n" + markdown_table(header, table) + "\n\n" + why
 
