@@ -130,6 +130,9 @@ def test_the_correlation_metric_is_exact_for_a_reward_up_to_scale_and_potential_
     offset = lambda s, a, s2: s[:, 0] + a[:, 0] + 5.0  # noqa: E731
     assert return_correlation(eps, segs, offset, per_step=True) == pytest.approx(1.0, abs=1e-12)
     assert np.isnan(return_correlation(eps, segs, zero_reward))
+    # Segments as long as the episodes are the episodes: over two, any reward would score +-1.
+    whole = draw_segments(eps[:2], 100, 200, 400, np.random.default_rng(0))
+    assert len(set(whole)) == 2 and np.isnan(return_correlation(eps[:2], whole, offset))
 
 
 def test_the_clone_reward_is_alpha_m_times_the_clones_log_density():
@@ -267,3 +270,18 @@ def test_a_seed_from_before_its_params_file_changed_is_marked_stale(tmp_path):
     table3.write_table3(tmp_path, None)
     (why,) = json.loads((tmp_path / "table3.json").read_text())["envs"]["Hopper-v5"]["stale_seeds"]["0"]
     assert "gone.yaml" in why and "not found" in why
+
+
+def test_a_correlation_over_two_whole_episodes_is_reported_as_undefined():
+    corr = {"lfl": {"all": 0.9, "own": -1.0, "own_per_step": 1.0}, "trex_time": {"all": float("nan"), "own": 0.5}}
+
+    def record(env: str, corr_min: int = 50, episodes: int = 2) -> dict:
+        config = {"learner": {"env_id": env}, "corr_min": corr_min, "corr_episodes": episodes}
+        return {"config": config, "result": {"reward_corr": corr}}
+
+    # Reacher's episodes are 50 steps: every segment of 50 or more is one of the 2 whole episodes.
+    reacher = table3.corr_detail(record("Reacher-v5"))
+    assert reacher == {"lfl": {"all": 0.9, "own": None, "own_per_step": None}, "trex_time": {"all": None, "own": None}}
+    # HalfCheetah's 1000-step episodes give distinct segments, and so do 3 whole episodes.
+    assert table3.corr_detail(record("HalfCheetah-v5"))["lfl"] == corr["lfl"]
+    assert table3.corr_detail(record("Reacher-v5", episodes=3))["lfl"] == corr["lfl"]

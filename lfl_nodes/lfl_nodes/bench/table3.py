@@ -71,6 +71,21 @@ def not_as_now(record: dict) -> list[str]:
     return config_diff(config, json.loads(json.dumps(asdict(cfg))), cfg)
 
 
+def corr_detail(record: dict) -> dict:
+    """A seed's reward correlations, None where undefined: nan, or "own" (the observer's own
+    rollouts) where its segments could only be its corr_episodes whole episodes (episodes no
+    longer than the shortest segment) and those are under 3: a Pearson over 2 points is +-1
+    whatever the reward (seeds saved before return_correlation said so itself)."""
+    cfg = record["config"]
+    env = cfg.get("learner", {}).get("env_id")
+    steps = gym.spec(env).max_episode_steps if env in gym.registry else None
+    whole = steps is not None and steps <= cfg.get("corr_min", 0) and cfg.get("corr_episodes", 3) < 3
+    return {
+        k: {s: None if (whole and s.startswith("own")) or not np.isfinite(v) else v for s, v in d.items()}
+        for k, d in record["result"]["reward_corr"].items()
+    }
+
+
 def env_table(records: list[dict]) -> dict:
     results = [r["result"] for r in records]
     arms = [a for a in ARMS if all(a in r["scores"] for r in results)]
@@ -90,7 +105,7 @@ def env_table(records: list[dict]) -> dict:
         "learner_first": {m: summary([r["scores"]["learner_first"][m] for r in results]) for m in MODES},
         "reward_corr": corr,
         "reward_corr_per_step": per_step,  # the same on returns per step (no length effect)
-        "reward_corr_detail": [r["reward_corr"] for r in results],
+        "reward_corr_detail": [corr_detail(r) for r in records],
         "prob_improvement": pi.get("mean_action", {}),
         "prob_improvement_sampled": pi.get("sampled", {}),
         "params_file": records[0].get("params_file", ""),
@@ -183,7 +198,9 @@ def env_markdown(env: str, t: dict) -> str:
     corr = "; ".join(f"{k} {v:.2f} (per step {ps.get(k, float('nan')):.2f})" for k, v in t["reward_corr"].items())
     corr = corr or "not measured"
     detail = "\n".join(
-        f"- seed {i}: " + "; ".join(f"{k}: " + ", ".join(f"{s} {v:.2f}" for s, v in d.items()) for k, d in c.items())
+        f"- seed {i}: "
+        + "; ".join(f"{k}: " + ", ".join(f"{s} {'n/a' if v is None else f'{v:.2f}'}" for s, v in d.items())
+                    for k, d in c.items())  # fmt: skip
         for i, c in zip(t.get("seed_list", range(t["seeds"])), t["reward_corr_detail"], strict=True)
     )  # fmt: skip
     checks = "; ".join(f"{k}: {'yes' if v else '**no**'}" for k, v in targets(t).items())
@@ -211,7 +228,8 @@ episodes per policy (seeds {t["eval_seed"]}..), the same for every arm. ![{env}]
 Reward correlation (Pearson, predicted vs true return of 100 held-out segments of 50-1000 steps from
 the learner's unobserved, first and last observed policies and every arm's final policy; mean over
 seeds): {corr}. Per seed (all: every source; all_per_step: returns per step, which takes out what the
-segments' lengths explain; learner: the learner's policies only; own: the reward's own observer):
+segments' lengths explain; learner: the learner's policies only; own: the reward's own observer;
+n/a: over fewer than 3 distinct segments, e.g. episodes no longer than the shortest segment):
 {detail}
 
 {window_text(t) if "learner_window" in t else ""}

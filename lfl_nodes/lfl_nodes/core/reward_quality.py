@@ -55,10 +55,13 @@ def segment_returns(episodes: list[Episode], segments: list[tuple[int, int, int]
 def return_correlation(episodes: list[Episode], segments: list[tuple[int, int, int]], reward_fn: Callable,
                        gamma: float = 1.0, potential: Callable | None = None, per_step: bool = False
                        ) -> float:  # fmt: skip
-    """Pearson correlation of predicted and true segment returns (nan when either is constant).
-    ``per_step``: of the returns divided by the segments' lengths. Over segments of different
-    lengths, any reward whose mean is not 0 correlates with the true return through the lengths
-    alone; per step, that part is gone."""
+    """Pearson correlation of predicted and true segment returns (nan when either is constant, or
+    over fewer than 3 distinct segments, where it is +-1 whatever the reward: e.g. segments no
+    shorter than the episodes are whole episodes). ``per_step``: of the returns divided by the
+    segments' lengths. Over segments of different lengths, any reward whose mean is not 0
+    correlates with the true return through the lengths alone; per step, that part is gone."""
+    if len(set(segments)) < 3:
+        return float("nan")
     pred = segment_returns(episodes, segments, reward_fn, gamma, potential)
     true = segment_returns(episodes, segments, None, gamma)
     if per_step:
