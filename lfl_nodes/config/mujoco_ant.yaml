@@ -10,8 +10,10 @@
 # Not the paper's: the learner starts with ln std -1 (init_log_std; the paper's 0). At std 1 a
 # sampled step's control cost (about 2.1) exceeds Ant's survival reward (1); at std 0.37 the same
 # PPO walks (docs/results/learner_curve_Ant-v5_init_log_std.md). The window 15..35 is the earliest
-# of the paper's spacing whose last policy clears the zero action in both modes while rising
-# (sampled 734 -> 1079, mean action 1029 -> 1682; 10..30 ends at 966 sampled).
+# of the paper's spacing whose last policy clears the zero action in both modes while rising on
+# seed 0's learner curve (sampled 734 -> 1079, mean action 1029 -> 1682; 10..30 ends at 966
+# sampled). Over Table 3's 5 seeds it clears it on the mean action on all 5 and sampled on 4
+# (seed 2: 948; docs/results/analysis_Ant-v5.md).
 # Not the paper's: the observer's PPO scales its reward by the running std of the discounted
 # return (observer_policy norm_reward, VecNormalize's reward scaling); on HalfCheetah and Hopper,
 # unscaled, the critic's loss is in the thousands and the shared gradient-norm clip starves the actor. Not measured on
