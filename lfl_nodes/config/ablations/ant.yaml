@@ -48,6 +48,7 @@ variants:
       on the mean action on every seed, lfl below clone_reward on 2 of 3; the sampled gain is the
       clone's std, lfl narrows from it as much as the baseline does (0.13 in ln std)
   budget_60:
+    verdict: "open, 2 of 3 seeds run (lfl paired +0.06 and -0.03 on the mean action, never above clone_reward)"
     set: {observer_policy.num_updates: 60}
     arms: [lfl, clone_reward]
     why: the observer's PPO for 60 updates in place of 30 (both arms, the same budget for each). In
@@ -71,3 +72,15 @@ variants:
       pairs and 6 improvements in place of 4), reaching back to where the learner still gains most
       per update. Ant's default already spaces its policies 5 updates apart (the paper's spacing), so
       this is the window lever left to try
+  residual_alpha:
+    set: {observer.neural_residual: true, observer.neural_residual_scale: 0.7}
+    arms: [lfl]
+    why: r_phi - alpha_m ln pi_phi (alpha_m = 0.7), the lfl reward less clone_reward's, Theorem 2's
+      r_bar without the clone's log-density; lost on HalfCheetah and Reacher (3 seeds each). The
+      clone is the baseline's
+  rank_term:
+    set: {observer.neural_rank_weight: 1.0}
+    arms: [lfl]
+    why: the time-order ranking term in step 4 (weight 1), kept on HalfCheetah (+0.07 on the mean
+      action over 5 seeds). On Ant trex_time, fitted on the same time-order pairs, leads both modes
+      (0.86 against lfl's 0.42 on the mean action). The clone is the baseline's
