@@ -101,6 +101,7 @@ variants:
       if 1000 full-batch steps leave r_phi near that start, the action term keeps ranking actions by
       closeness to the clone. The clone is the baseline's
   rank_term:
+    verdict: "open: lfl paired +0.13 [-0.09, +0.30] on the mean action (0.59 / 0.72 / 0.71, up on 2 of 3 seeds), still below clone_reward on 2 of 3 (P 0.33); sampled +0.01. Not the default: 3 seeds, inside the noise"
     set: {observer.neural_rank_weight: 1.0}
     arms: [lfl]
     why: the time-order ranking term in step 4 (weight 1; trex_time's Bradley-Terry loss on r_phi's
