@@ -338,7 +338,8 @@ def write_ablations(specs: list[dict], out_dir: Path) -> Path:
           "the same to the last digit: Table 3's seed or a control's; a seed's learner is the same run "
           "only on the same CPU model); - where there is none. corr: Pearson correlation of "
           "lfl's segment returns with the true ones on the learner's policies, and over every source "
-          "per step.\n\n"
+          "per step (the learner's policies and the final policies of the arms the row ran: it compares "
+          "only between rows that ran the same arms).\n\n"
           + "\n\n".join(m for _, _, m in sections) + "\n")  # fmt: skip
     data = {"envs": {env: d for env, d, _ in sections}}
     return write_results("table3_ablations", data, md, out_dir)
