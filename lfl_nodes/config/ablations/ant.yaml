@@ -79,7 +79,7 @@ variants:
       r_bar without the clone's log-density; lost on HalfCheetah and Reacher (3 seeds each). The
       clone is the baseline's
   rank_term:
-    verdict: "open, 2 of 3 seeds run: lfl 0.47 / 0.55 on the mean action against 0.20 / 0.51 (paired +0.27, +0.04), above clone_reward on both (0.43, 0.40); sampled 1.06 / 1.37 against 1.02 / 1.39"
+    verdict: "open: lfl paired +0.09 [-0.03, +0.27] on the mean action (0.47 / 0.55 / 0.38, up on 2 of 3 seeds), above clone_reward on 2 of 3 (P 0.44); sampled 1.06 / 1.37 / 1.66. Not the default on 3 seeds inside the noise"
     set: {observer.neural_rank_weight: 1.0}
     arms: [lfl]
     why: the time-order ranking term in step 4 (weight 1), kept on HalfCheetah (+0.07 on the mean
