@@ -12,6 +12,9 @@
 # keeps the learner's fixed-std class), so that the improvement targets can say where the learner
 # grew surer. Paired on the same learner runs, lfl's mean-action score +0.12 [+0.01, +0.22] over
 # 5 seeds (table3_ablations.md); on HalfCheetah it changed nothing.
+# Not the paper's: step 4 also ranks the observed policies' snippets in time order (neural_rank_weight,
+# trex_time's loss on r_phi); paired, lfl's mean-action score +0.12 [-0.07, +0.26] over 5 seeds,
+# inside the noise but the direction it took on HalfCheetah and Ant (table3_ablations.md, rank_term).
 learner:
   ros__parameters:
     env_id: Reacher-v5
@@ -37,6 +40,7 @@ observer:
     neural_clone_window: 0
     neural_policy_model: drift
     neural_policy_std: state   # step 1's std a function of the state (table3_ablations.md)
+    neural_rank_weight: 1.0    # 0 = the paper's step 4
 observer_policy:
   ros__parameters:
     env_id: Reacher-v5
