@@ -13,7 +13,7 @@
 # grew surer. Paired on the same learner runs, lfl's mean-action score +0.12 [+0.01, +0.22] over
 # 5 seeds (table3_ablations.md); on HalfCheetah it changed nothing.
 # Not the paper's: step 4 also ranks the observed policies' snippets in time order (neural_rank_weight,
-# trex_time's loss on r_phi); paired, lfl's mean-action score +0.12 [-0.07, +0.26] over 5 seeds,
+# trex_time's loss on r_phi); paired, lfl's mean-action score +0.14 [-0.07, +0.26] over 5 seeds,
 # inside the noise but the direction it took on HalfCheetah and Ant (table3_ablations.md, rank_term).
 learner:
   ros__parameters:
