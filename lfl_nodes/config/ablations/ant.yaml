@@ -79,7 +79,7 @@ variants:
       r_bar without the clone's log-density; lost on HalfCheetah and Reacher (3 seeds each). The
       clone is the baseline's
   rank_term:
-    verdict: "wins, not yet the default: lfl paired +0.06 [-0.01, +0.21] on the mean action over 5 seeds (up on 4), IQM 0.48 against clone_reward's 0.46 (P 0.56); sampled +0.04 [+0.00, +0.11], 1.28 against 1.22 (P 0.56). Still below the clone on every seed and below trex_time. The default once Table 3's Ant row is rerun on it (about 45 min a seed)"
+    verdict: "open, inside the noise, not yet the default: lfl paired +0.06 [-0.01, +0.21] on the mean action over 5 seeds (up on 4), IQM 0.48 against clone_reward's 0.46 (P 0.56); sampled +0.04 [+0.00, +0.11], 1.28 against 1.22 (P 0.56). Still below the clone on every seed and below trex_time. The default once Table 3's Ant row is rerun on it (about 45 min a seed)"
     set: {observer.neural_rank_weight: 1.0}
     arms: [lfl]
     why: the time-order ranking term in step 4 (weight 1), kept on HalfCheetah (+0.07 on the mean

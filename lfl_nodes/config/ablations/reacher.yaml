@@ -107,7 +107,7 @@ variants:
       closeness to the clone. The clone is the baseline's
   rank_term:
     base: {observer.neural_rank_weight: 0.0}  # measured before the ranking term
-    verdict: "kept, the params-file default: lfl paired +0.14 [-0.07, +0.26] on the mean action over 5 seeds (up on 3), IQM 0.64 against clone_reward's 0.60 (P 0.40) with a std of 0.06 against 0.23; sampled +0.01 (1.28 against 1.26, P 0.76). Inside the noise here; kept for the same direction as on HalfCheetah (+0.07 on 5 seeds) and Ant (+0.09 on 3)"
+    verdict: "kept, the params-file default: lfl paired +0.14 [-0.07, +0.26] on the mean action over 5 seeds (up on 3), IQM 0.64 against clone_reward's 0.60 (P 0.40) with a std of 0.06 against 0.23; sampled +0.00 (1.28 against 1.26, P 0.76). Inside the noise here; kept for the same direction as on HalfCheetah (+0.07 on 5 seeds) and Ant (+0.06 on 5)"
     set: {observer.neural_rank_weight: 1.0}
     arms: [lfl]
     why: the time-order ranking term in step 4 (weight 1; trex_time's Bradley-Terry loss on r_phi's
