@@ -40,7 +40,7 @@ variants:
       the clone that both arms start from are fitted on them, and lfl moves the mean away from a
       good clone (analysis_Reacher-v5.md). On HalfCheetah it lost (3 seeds, before reward scaling)
   all_envs_default:
-    verdict: "open, the strongest row so far: lfl paired +0.13 [+0.04, +0.25] on the mean action (0.84 / 0.76 / 0.81, up on 3 of 3), above clone_reward in both modes (P 0.89 / 0.89), still below its clone (0.90) on every seed. 2 more seeds, then Table 3's Reacher row on it"
+    verdict: "open at 5 seeds: lfl 0.84 / 0.76 / 0.81 / 0.51 / 0.62 on the mean action against Table 3's 0.59 / 0.72 / 0.71 / 0.58 / 0.62 (up on 3, down 0.07 on seed 3), still below its clone (0.87-0.93) on every seed; not the default"
     set: {learner.publish_envs: all}
     arms: [lfl, clone_reward]
     why: all_envs again on today's params file (step 1's state-dependent std), so that its verdict
